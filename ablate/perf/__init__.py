@@ -1,0 +1,25 @@
+"""`ablate bench model|env|sensors`: speed benchmarks, each in its own module here.
+
+Every benchmark measures its candidates side by side in one process and reports medians and
+ratios, because these machines are noisy; none of them is a unit test.
+"""
+
+import importlib
+
+BENCHES = {
+    "model": "ablate.perf.model",
+    "env": "ablate.perf.env",
+    "sensors": "ablate.perf.sensors",
+}
+
+
+def add_arguments(p):
+    sub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for name, module in BENCHES.items():
+        bp = sub.add_parser(name, help=f"{name} speed benchmark")
+        importlib.import_module(module).add_arguments(bp)
+        bp.set_defaults(_bench=module)
+
+
+def main(args):
+    return importlib.import_module(args._bench).main(args)
