@@ -241,14 +241,14 @@ def from_args(args, **extra) -> RunConfig:
     return preset(args.preset, over)
 
 
-def describe(cls=RunConfig, prefix: str = "") -> list[str]:
-    """One line per field: dotted key, default, help."""
+def describe(cfg=None, prefix: str = "") -> list[str]:
+    """One line per field of `cfg` (default: RunConfig()): dotted key, value, help."""
+    cfg = RunConfig() if cfg is None else cfg
     lines = []
-    hints = typing.get_type_hints(cls)
-    for f in dataclasses.fields(cls):
-        if dataclasses.is_dataclass(hints[f.name]):
-            lines += describe(hints[f.name], f"{prefix}{f.name}.")
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            lines += describe(value, f"{prefix}{f.name}.")
         else:
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            lines.append(f"{prefix}{f.name} = {default!r}  # {f.metadata['help']}")
+            lines.append(f"{prefix}{f.name} = {value!r}  # {f.metadata['help']}")
     return lines

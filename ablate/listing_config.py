@@ -8,12 +8,5 @@ def add_arguments(p):
 
 
 def main(args):
-    cfg = config.from_args(args)
-    print("\n".join(config.describe()) if args.preset == "quick" and not args.overrides
-          else "\n".join(_lines(cfg)))
+    print("\n".join(config.describe(config.from_args(args))))
     return 0
-
-
-def _lines(cfg):
-    import json
-    return json.dumps(config.to_dict(cfg), indent=2).splitlines()
