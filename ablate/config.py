@@ -52,7 +52,8 @@ class SensorConfig:
     bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)")
     bev_x_range: list = opt([-8.0, 40.0], "BEV extent along ego x (forward), metres")
     bev_y_range: list = opt([-24.0, 24.0], "BEV extent along ego y (left), metres")
-    lidar_channels: int = opt(16, "LiDAR elevation channels")
+    lidar_channels: int = opt(32, "LiDAR elevation channels, evenly spaced over lidar_elev_deg")
+    lidar_elev_deg: list = opt([-25.0, 5.0], "LiDAR elevation of the lowest and highest channel, degrees")
     lidar_azimuths: int = opt(360, "LiDAR rays per channel over 360 degrees")
     lidar_range: float = opt(50.0, "LiDAR maximum range in clear weather, metres")
     lidar_height: float = opt(2.5, "LiDAR mount height above ground, metres")
@@ -76,6 +77,8 @@ class DataConfig:
     shard_frames: int = opt(256, "frames per shard file")
     workers: int = opt(2, "parallel collection workers")
     augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels")
+    aug_yaw_deg: float = opt(5.0, "max yaw of the augmentation, degrees (bounded so the camera shift fits)")
+    aug_prob: float = opt(0.9, "probability a training frame is augmented (TransFuser: 0.9)")
     data_dir: str = opt("data", "root of the cached datasets (one directory per data config)")
 
 
@@ -90,12 +93,31 @@ class TrainConfig:
     device: str = opt("cpu", "cpu | cuda")
     threads: int = opt(0, "torch intra-op threads; 0 = all cores")
     loader_workers: int = opt(0, "DataLoader worker processes")
+    schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the epochs)")
+    grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping")
 
 
 @dataclass
 class AgentConfig:
     creep: bool = opt(True, "TransFuser's stuck/creep rule: after a long stop, creep forward")
     max_speed: float = opt(12.0, "speed cap of the controller, m/s")
+    turn_kp: float = opt(2.0, "turn PID P gain (error: aim-point bearing / 90 deg; output: fraction of max steer)")
+    turn_ki: float = opt(0.3, "turn PID I gain (integral = mean of the last turn_n errors)")
+    turn_kd: float = opt(0.5, "turn PID D gain (per control step difference)")
+    turn_n: int = opt(20, "turn PID window, steps")
+    speed_kp: float = opt(0.5, "speed PID P gain (error m/s; output: fraction of max acceleration)")
+    speed_ki: float = opt(0.1, "speed PID I gain")
+    speed_kd: float = opt(0.0, "speed PID D gain")
+    speed_n: int = opt(20, "speed PID window, steps")
+    clip_delta: float = opt(2.0, "speed error clip, m/s (TransFuser: 0.25, one-sided)")
+    max_throttle: float = opt(0.75, "max acceleration command (TransFuser: 0.75)")
+    max_decel: float = opt(0.4, "max deceleration command of the speed loop without the brake rule")
+    brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s (TransFuser: 0.4)")
+    brake_ratio: float = opt(1.1, "speed / desired speed above which the brake rule brakes (TransFuser: 1.1)")
+    brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)")
+    creep_after_s: float = opt(20.0, "stopped this long, the creep rule starts (TransFuser: 55 s)")
+    creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)")
+    creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)")
 
 
 @dataclass
@@ -123,7 +145,7 @@ _PRESET_OVERRIDES = {
     "quick": {},
     "tiny": {
         "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25},
-        "sensors": {"camera_hw": [32, 128], "bev_hw": [32, 32], "lidar_channels": 8, "lidar_azimuths": 180},
+        "sensors": {"camera_hw": [32, 128], "bev_hw": [32, 32], "lidar_channels": 16, "lidar_azimuths": 180},
         "world": {"route_length_m": 120.0, "longest6_routes": 6, "town05_routes": 2,
                   "town05_length_factor": 1.0, "train_routes": 4, "density": 0.5},
         "data": {"shard_frames": 32, "workers": 1},
@@ -134,7 +156,7 @@ _PRESET_OVERRIDES = {
         "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4,
                   "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
         "sensors": {"camera_hw": [160, 704], "camera_hfov_deg": 132.0, "bev_hw": [256, 256],
-                    "lidar_channels": 32, "lidar_azimuths": 1024},
+                    "lidar_channels": 64, "lidar_azimuths": 512},
         "world": {"route_length_m": 1500.0, "train_routes": 200},
         "train": {"epochs": 31, "batch_size": 12, "lr": 1e-4},
     },

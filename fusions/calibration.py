@@ -61,6 +61,13 @@ class Calibration:
             uv = uvw[:, :2] / uvw[:, 2:3]
         return uv, depth
 
+    def unproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """[N,2] pixels (u, v) and [N] depths along the optical axis -> [N,3] ego points."""
+        uv = np.asarray(uv, np.float64)
+        rays = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(self.K).T   # z_cam = 1
+        pc = rays * np.asarray(depth, np.float64)[:, None]
+        return pc @ self.R_cam_from_ego + np.array(self.cam_xyz)
+
     # -- BEV ------------------------------------------------------------------------------
     @property
     def bev_res(self) -> tuple[float, float]:

@@ -1,0 +1,188 @@
+"""Closed-loop agents: model -> waypoints -> PID controller -> action; and the expert wrapper.
+
+`PIDController` follows TransFuser's controller (team_code_transfuser/model.py `control_pid`
+of the TPAMI 2022 code; gains in its config.py): the desired speed is the spacing of the first
+two predicted waypoints divided by their 0.5 s interval, the aim point is the midpoint of the
+first two waypoints, its bearing (normalised by 90 degrees) is the error of a turn PID, and the
+brake rule is "desired speed < brake_speed or speed / desired > brake_ratio". The PID is
+TransFuser's: integral = mean of the last n errors, derivative = last difference.
+
+What differs, and why (docs/agent.md has the tuning runs): our vehicle is highway-env's
+kinematic bicycle (acceleration and front-wheel angle are commanded directly, no drag, no
+engine), so the gains are retuned for it and the speed loop may command a mild deceleration
+(a symmetric error clip) instead of only coasting, because nothing slows a kinematic car down.
+
+Action: (acceleration, steering) in [-1, 1]^2, scaled by the env (see `ablate.bench.env`);
+this module works in physical units (m/s^2, wheel angle in rad, left positive in the ego
+frame) and converts in `to_env_action`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from ablate.data import LIDAR_MAX, WAYPOINT_DT
+
+# Fallbacks if the env does not export its action scaling (highway-env ContinuousAction's own).
+ACC_MAX = 5.0                 # m/s^2 at action[0] = +-1
+STEER_MAX = math.pi / 4       # rad at action[1] = +-1
+
+
+def env_action_scaling():
+    """(acc_max m/s^2, steer_max rad, steer_sign) of the env's action, read from the env module
+    if it declares them. steer_sign = +1 if a positive action steers LEFT in the ego frame."""
+    try:
+        from ablate.bench import env as E
+    except Exception:                      # noqa: BLE001 - the env may be absent in unit tests
+        return ACC_MAX, STEER_MAX, -1.0
+    acc = float(getattr(E, "ACC_MAX", getattr(E, "ACCELERATION_MAX", ACC_MAX)))
+    steer = float(getattr(E, "STEER_MAX", getattr(E, "STEERING_MAX", STEER_MAX)))
+    sign = float(getattr(E, "STEER_SIGN_LEFT", -1.0))
+    return acc, steer, sign
+
+
+class PID:
+    """TransFuser's PIDController: integral = window mean, derivative = last difference."""
+
+    def __init__(self, kp: float, ki: float = 0.0, kd: float = 0.0, n: int = 20):
+        self.kp, self.ki, self.kd, self.n = float(kp), float(ki), float(kd), int(n)
+        self.reset()
+
+    def reset(self) -> None:
+        self.window = deque([0.0] * self.n, maxlen=self.n)
+
+    def step(self, error: float) -> float:
+        self.window.append(float(error))
+        integral = float(np.mean(self.window)) if len(self.window) >= 2 else 0.0
+        derivative = self.window[-1] - self.window[-2] if len(self.window) >= 2 else 0.0
+        return self.kp * error + self.ki * integral + self.kd * derivative
+
+
+class PIDController:
+    """Waypoints (ego frame, x forward, y left, metres, 0.5 s apart) -> (acc m/s^2, steer rad)."""
+
+    def __init__(self, agent_cfg, sim_hz: float = 10.0):
+        a = agent_cfg
+        self.cfg = a
+        self.dt = 1.0 / float(sim_hz)
+        self.turn = PID(a.turn_kp, a.turn_ki, a.turn_kd, a.turn_n)
+        self.speed_pid = PID(a.speed_kp, a.speed_ki, a.speed_kd, a.speed_n)
+        self.acc_max, self.steer_max, self.steer_sign = env_action_scaling()
+
+    def reset(self) -> None:
+        self.turn.reset()
+        self.speed_pid.reset()
+
+    def control(self, waypoints, speed: float, target_point=None, desired_speed: float | None = None):
+        """Returns (action [2] float32 in [-1,1], info dict)."""
+        a = self.cfg
+        wp = np.asarray(waypoints, np.float64).reshape(-1, 2)
+        speed = float(speed)
+        if desired_speed is None:
+            desired_speed = float(np.linalg.norm(wp[1] - wp[0])) / WAYPOINT_DT if len(wp) > 1 \
+                else float(np.linalg.norm(wp[0])) / WAYPOINT_DT
+        desired_speed = min(desired_speed, float(a.max_speed))
+        brake = desired_speed < a.brake_speed or (speed / max(desired_speed, 1e-6)) > a.brake_ratio
+
+        aim = (wp[1] + wp[0]) / 2.0 if len(wp) > 1 else wp[0]
+        # bearing of the aim point, left positive, normalised by 90 degrees (TransFuser's angle)
+        angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
+        if speed < 0.01:
+            angle = 0.0          # standing still: do not wind up the integral
+        steer = float(np.clip(self.turn.step(angle), -1.0, 1.0))   # fraction of the max wheel angle
+
+        delta = float(np.clip(desired_speed - speed, -a.clip_delta, a.clip_delta))
+        throttle = float(np.clip(self.speed_pid.step(delta), -a.max_decel, a.max_throttle))
+        if brake:
+            # a full stop request brakes hard; an overspeed only as hard as brake_decel
+            throttle = -1.0 if desired_speed < a.brake_speed else -float(a.brake_decel)
+        acc_cmd = float(np.clip(throttle, -1.0, 1.0))
+        action = np.array([acc_cmd, self.steer_sign * steer], np.float32)
+        return action, {"desired_speed": desired_speed, "brake": bool(brake), "steer": steer,
+                        "angle": angle, "aim": aim.tolist()}
+
+
+class ModelAgent:
+    """A trained DrivingModel driving through the PID controller; `act(obs) -> action`."""
+
+    def __init__(self, model, cfg, device="cpu"):
+        import torch
+        agent_cfg = getattr(cfg, "agent", cfg)
+        sim_hz = float(cfg.world.sim_hz) if hasattr(cfg, "world") else 10.0
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        self.cfg = agent_cfg
+        self.sim_hz = sim_hz
+        self.controller = PIDController(agent_cfg, sim_hz)
+        self._box = safety_box_mask(cfg.sensors) if hasattr(cfg, "sensors") else None
+        self.reset()
+
+    def reset(self, env=None) -> None:
+        self.controller.reset()
+        self.stopped_s = 0.0
+        self.creep_left_s = 0.0
+        self.last = {}
+
+    def _batch(self, obs) -> dict:
+        import torch
+        d = self.device
+        return {
+            "camera": torch.as_tensor(np.asarray(obs["camera"], np.uint8), device=d).unsqueeze(0),
+            "lidar": torch.as_tensor(np.asarray(obs["lidar"], np.float32), device=d).unsqueeze(0),
+            "target_point": torch.as_tensor(np.asarray(obs["target_point"], np.float32).reshape(2),
+                                            device=d).unsqueeze(0),
+            "speed": torch.as_tensor(np.asarray(obs["speed"], np.float32).reshape(1), device=d),
+        }
+
+    def _obstacle_ahead(self, obs) -> bool:
+        """TransFuser's safety box for creeping: LiDAR returns above ground just ahead."""
+        if self._box is None:
+            return False
+        lidar = np.asarray(obs["lidar"], np.float32)
+        return float(lidar[1][self._box].sum() * LIDAR_MAX) >= 3.0
+
+    def act(self, obs):
+        import torch
+        with torch.inference_mode():
+            wp = self.model(self._batch(obs))[0].float().cpu().numpy()
+        speed = float(np.asarray(obs["speed"]).reshape(()))
+        desired = None
+        if self.cfg.creep:
+            self.stopped_s = self.stopped_s + 1.0 / self.sim_hz if speed < 0.1 else 0.0
+            if self.stopped_s > self.cfg.creep_after_s and self.creep_left_s <= 0:
+                self.creep_left_s = self.cfg.creep_s
+            if self.creep_left_s > 0:
+                self.creep_left_s -= 1.0 / self.sim_hz
+                if not self._obstacle_ahead(obs):
+                    desired = float(self.cfg.creep_speed)
+        action, info = self.controller.control(wp, speed, obs.get("target_point"), desired_speed=desired)
+        self.last = dict(info, waypoints=wp)
+        return action
+
+
+def safety_box_mask(sensor_cfg) -> np.ndarray:
+    """BEV cells of the box x in (2.5, 8.5) m, |y| < 1.5 m: just ahead of the ego, in its lane."""
+    from fusions.calibration import Calibration
+    c = Calibration.from_sensor_config(sensor_cfg).bev_cell_centres()
+    return (c[..., 0] > 2.5) & (c[..., 0] < 8.5) & (np.abs(c[..., 1]) < 1.5)
+
+
+class ExpertAgent:
+    """The privileged expert behind the same `reset(env)` / `act(obs)` interface."""
+
+    needs_sensors = False
+
+    def __init__(self):
+        self.expert = None
+
+    def reset(self, env=None) -> None:
+        from ablate.bench.expert import Expert
+        if env is None:
+            raise ValueError("ExpertAgent.reset(env) needs the env (the expert reads its state)")
+        self.expert = Expert(env)
+
+    def act(self, obs):
+        return self.expert.act()

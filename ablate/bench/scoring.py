@@ -1,0 +1,191 @@
+"""Infractions, route scores (RC / IS / DS) and per-km rates, as on the CARLA leaderboard 1.0.
+
+Pure Python + numpy; no simulator import, so results tooling can use it anywhere.
+
+Rules (leaderboard 1.0 ``statistics_manager.py``, per-km rates as in TransFuser's corrected
+``tools/result_parser.py``):
+
+* ``RC`` (route completion) = 100 x completed fraction of the route length, in %.
+* ``IS`` (infraction score) = product over events of the penalty of each event:
+  pedestrian collision 0.50, vehicle collision 0.60, static collision 0.65, red light 0.70;
+  times ``(1 - off_route_pct / 100)`` where ``off_route_pct`` is the distance driven outside
+  the route lanes as a percentage of the *completed* route (the leaderboard's
+  "x % of the completed route"). ``Dev``, ``TO`` and ``Block`` carry no penalty; they end the
+  route, so they cost route completion instead.
+* ``DS`` (driving score) of a route = ``RC x IS`` (never below 0).
+* Suite ``DS``, ``RC``, ``IS`` = plain means over routes.
+* Per-km rates = total events of a kind over all routes / total km driven, where
+  km driven = sum over routes of ``completion x length_km`` (the corrected TransFuser way; the
+  leaderboard 1.0 itself summed per-route rates, which over-weights short failed routes).
+* ``OR`` is reported like TransFuser: total km driven off-route / total km driven x 100,
+  i.e. the percentage of the driven distance that was off-route (not an event count).
+  ``OR_events`` (number of off-route episodes per km) is returned as an extra key.
+* A km-driven total of 0 is floored at 1 m (0.001 km, the leaderboard's floor) so an agent
+  that never moves but collides still gets a finite, large rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+KINDS = ("Ped", "Veh", "Stat", "Red", "OR", "Dev", "TO", "Block")
+PENALTIES = {"Ped": 0.50, "Veh": 0.60, "Stat": 0.65, "Red": 0.70}
+ROUTE_ENDING = ("Dev", "TO", "Block")
+MIN_KM = 0.001
+
+#: Column names of the infraction rates, in the order of the paper's Table I.
+RATE_KEYS = KINDS
+
+
+@dataclass
+class Event:
+    """One infraction. ``t`` in simulated seconds, ``x, y`` world metres; ``value`` is the
+    off-route distance in metres for ``OR`` events and unused (0) otherwise."""
+
+    kind: str
+    t: float
+    x: float
+    y: float
+    actor_id: int | str | None = None
+    value: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown event kind {self.kind!r} (known: {', '.join(KINDS)})")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Event":
+        return cls(kind=d["kind"], t=float(d["t"]), x=float(d["x"]), y=float(d["y"]),
+                   actor_id=d.get("actor_id"), value=float(d.get("value", 0.0)))
+
+
+class EventLog:
+    """Collects events; a hit of the same kind on the same actor within ``window_s`` seconds of
+    the last *counted* hit on it is a repeat and is ignored (CARLA's CollisionTest uses 5 s).
+    Events without an actor id are always counted."""
+
+    def __init__(self, window_s: float = 5.0):
+        self.window_s = float(window_s)
+        self.events: list[Event] = []
+        self._last: dict[tuple, float] = {}
+
+    def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0) -> bool:
+        """Record an event; returns True if it was counted, False if it was a repeat."""
+        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value))
+        if actor_id is not None:
+            key = (kind, actor_id)
+            last = self._last.get(key)
+            if last is not None and ev.t - last < self.window_s:
+                return False
+            self._last[key] = ev.t
+        self.events.append(ev)
+        return True
+
+    def count(self, kind: str) -> int:
+        return sum(e.kind == kind for e in self.events)
+
+    def __len__(self) -> int:
+        return len(self.events)
+
+    def __iter__(self):
+        return iter(self.events)
+
+
+@dataclass
+class RouteRecord:
+    """The outcome of one route. ``completion`` in 0..1; ``off_route_m`` metres driven outside
+    the route lanes; ``status`` e.g. "Completed", "Failed - Dev", "Failed - TO",
+    "Failed - Block", "Failed - Agent error"."""
+
+    suite: str
+    route_id: int | str
+    map_name: str
+    weather: str
+    daylight: str
+    length_m: float
+    completion: float
+    events: list[Event] = field(default_factory=list)
+    status: str = "Completed"
+    duration_s: float = 0.0
+    off_route_m: float = 0.0
+
+    @property
+    def km_driven(self) -> float:
+        return max(0.0, min(1.0, self.completion)) * self.length_m / 1000.0
+
+    def count(self, kind: str) -> int:
+        return sum(e.kind == kind for e in self.events)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["events"] = [e.to_dict() for e in self.events]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RouteRecord":
+        d = dict(d)
+        events = [e if isinstance(e, Event) else Event.from_dict(e) for e in d.pop("events", [])]
+        return cls(suite=d["suite"], route_id=d["route_id"], map_name=d.get("map_name", ""),
+                   weather=d.get("weather", ""), daylight=d.get("daylight", ""),
+                   length_m=float(d["length_m"]), completion=float(d["completion"]), events=events,
+                   status=d.get("status", "Completed"), duration_s=float(d.get("duration_s", 0.0)),
+                   off_route_m=float(d.get("off_route_m", 0.0)))
+
+
+def off_route_m(rec: RouteRecord) -> float:
+    """Metres driven off-route: ``rec.off_route_m``, or, if that is 0, the sum of the values
+    of its ``OR`` events (producers may fill either)."""
+    if rec.off_route_m > 0:
+        return float(rec.off_route_m)
+    return float(sum(e.value for e in rec.events if e.kind == "OR"))
+
+
+def off_route_pct(rec: RouteRecord) -> float:
+    """Off-route distance as % of the completed route length, in [0, 100]."""
+    driven_m = rec.km_driven * 1000.0
+    off = off_route_m(rec)
+    if off <= 0:
+        return 0.0
+    if driven_m <= 0:
+        return 100.0
+    return float(min(100.0, 100.0 * off / driven_m))
+
+
+def score_route(rec: RouteRecord) -> dict:
+    """{"DS", "RC", "IS"} of one route (RC and DS in %, IS in 0..1)."""
+    rc = 100.0 * float(np.clip(rec.completion, 0.0, 1.0))
+    is_ = 1.0
+    for e in rec.events:
+        is_ *= PENALTIES.get(e.kind, 1.0)
+    is_ *= 1.0 - off_route_pct(rec) / 100.0
+    return {"DS": max(rc * is_, 0.0), "RC": rc, "IS": is_}
+
+
+def aggregate(records) -> dict:
+    """Suite metrics: DS, RC, IS (means over routes), the eight per-km rates (OR as % of the
+    driven distance, see the module docstring), ``OR_events``, ``km_driven`` and ``n_routes``."""
+    records = list(records)
+    out: dict = {"n_routes": len(records)}
+    if not records:
+        out.update({k: float("nan") for k in ("DS", "RC", "IS")})
+        out.update({k: float("nan") for k in KINDS})
+        out.update({"OR_events": float("nan"), "km_driven": 0.0})
+        return out
+    scores = [score_route(r) for r in records]
+    for k in ("DS", "RC", "IS"):
+        out[k] = float(np.mean([s[k] for s in scores]))
+    km = float(sum(r.km_driven for r in records))
+    denom = max(km, MIN_KM)
+    for k in KINDS:
+        if k == "OR":
+            out[k] = 100.0 * sum(off_route_m(r) for r in records) / 1000.0 / denom
+        else:
+            out[k] = sum(r.count(k) for r in records) / denom
+    out["OR_events"] = sum(r.count("OR") for r in records) / denom
+    out["km_driven"] = km
+    return out

@@ -1,0 +1,490 @@
+"""`ablate sweep`: an ablation grid of runs on a local process pool or on Ray.
+
+A grid is the product of ``--fusions``, ``--pos-enc``, ``--sensor-enc``, ``--seeds`` and any
+number of ``--grid key=v1,v2`` axes over config fields, on top of the usual
+``--preset/--config/--set`` base config. The unit of work is one run,
+``ablate.pipeline.run(cfg) -> run_dir`` (injectable: ``sweep(..., runner=f)`` or the
+module-level ``RUNNER``), which itself skips finished stages and resumes interrupted ones.
+
+* The training dataset of each distinct data config is collected once, in the driver,
+  before any run starts (``ablate.data.collect``), so parallel runs share it.
+* A run whose ``metrics.json`` already holds every suite of ``cfg.eval.suites`` is skipped.
+  Any other existing run directory is re-run and resumes where it stopped.
+* A failed run (exception, or a crashed worker process) writes ``error.txt`` (traceback)
+  into its run directory and the sweep continues; a later successful run removes it.
+* Local backend: up to ``--workers`` runs at once, each in its own spawned process (a crash
+  cannot take the pool down), with ``--cpus-per-run`` torch/OpenMP threads.
+  Ray backend (``pip install ray``): each run is a Ray task with ``num_cpus``/``num_gpus``;
+  ``--address`` joins an existing cluster, otherwise a local instance is started.
+* At the end a summary (run, status, minutes, DS per suite) is printed and optionally
+  written (``--summary file.csv|.json``); the exit code is 1 if any run failed.
+"""
+
+from __future__ import annotations
+
+import importlib
+import itertools
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from pathlib import Path
+
+from ablate import config as C
+
+#: Default unit of work and dataset collector; tests and labs may replace them.
+RUNNER = "ablate.pipeline:run"
+COLLECTOR = "ablate.data:collect"
+ERROR_FILE = "error.txt"
+PAPER_FUSIONS = ("latent", "late", "geometric", "transfuser", "spatial")
+
+
+# --------------------------------------------------------------------------- naming
+def _resolve(spec):
+    """A callable from a callable or a "module:attr" string."""
+    if callable(spec):
+        return spec
+    mod, _, attr = str(spec).partition(":")
+    obj = importlib.import_module(mod)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _spec_of(fn):
+    """'module:qualname' for an importable top-level callable, else the object itself."""
+    if isinstance(fn, str):
+        return fn
+    mod, qual = getattr(fn, "__module__", None), getattr(fn, "__qualname__", "")
+    if mod and mod != "__main__" and "<" not in qual:
+        try:
+            if _resolve(f"{mod}:{qual}") is fn:
+                return f"{mod}:{qual}"
+        except Exception:  # noqa: BLE001
+            pass
+    return fn
+
+
+def run_name(cfg) -> str:
+    """The run directory name: ``ablate.pipeline.run_name`` when it exists, else a fallback
+    ``<fusion>[-pe<X>][-se<X>]-s<seed>-<hash of the rest of the config>``."""
+    try:
+        from ablate.pipeline import run_name as pipeline_run_name  # noqa: PLC0415
+    except ImportError:
+        pipeline_run_name = None
+    if pipeline_run_name is not None:
+        return pipeline_run_name(cfg)
+    d = C.to_dict(cfg)
+    for k in ("seed", "results_dir"):
+        d.pop(k, None)
+    for k in ("workers", "data_dir"):
+        d["data"].pop(k, None)
+    d["eval"].pop("workers", None)
+    import hashlib  # noqa: PLC0415
+    h = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
+    parts = [cfg.fusion]
+    if cfg.model.pos_enc != "default":
+        parts.append(f"pe{cfg.model.pos_enc}")
+    if cfg.model.sensor_enc != "default":
+        parts.append(f"se{cfg.model.sensor_enc}")
+    return "-".join(parts + [f"s{cfg.seed}", h])
+
+
+def run_dir(cfg) -> Path:
+    return Path(cfg.results_dir) / run_name(cfg)
+
+
+def dataset_key(cfg) -> str:
+    try:
+        from ablate.data import dataset_key as key  # noqa: PLC0415
+        return key(cfg)
+    except ImportError:
+        return C.config_hash({"sensors": C.to_dict(cfg.sensors), "world": C.to_dict(cfg.world),
+                              "data": C.to_dict(cfg.data)})
+
+
+def is_finished(cfg, rd: Path | None = None) -> bool:
+    """metrics.json exists and holds every suite the config evaluates."""
+    rd = Path(rd or run_dir(cfg))
+    try:
+        m = json.loads((rd / "metrics.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+    return all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
+
+
+# --------------------------------------------------------------------------- the grid
+def parse_values(raw: str) -> list:
+    """'1e-3,3e-4' -> [0.001, 0.0003]; a JSON list ('[[2,8],[5,22]]') is taken as the values."""
+    raw = raw.strip()
+    if raw.startswith("["):
+        try:
+            v = json.loads(raw)
+            if isinstance(v, list):
+                return v
+        except json.JSONDecodeError:
+            pass
+    out = []
+    for item in raw.split(","):
+        item = item.strip()
+        try:
+            out.append(json.loads(item))
+        except json.JSONDecodeError:
+            out.append(item)
+    return out
+
+
+def parse_grid(items) -> dict:
+    grid = {}
+    for item in items or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise C.ConfigError(f"--grid expects key=v1,v2,..., got '{item}'")
+        grid[key.strip()] = parse_values(raw)
+    return grid
+
+
+def parse_seeds(text) -> list[int]:
+    """'0,1,2' or '0-2' or '3' (a count is not assumed: '3' means seed 3)."""
+    seeds = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if "-" in part[1:]:
+            a, b = part.split("-", 1)
+            seeds += list(range(int(a), int(b) + 1))
+        elif part:
+            seeds.append(int(part))
+    return seeds
+
+
+def _nested(key: str, value) -> dict:
+    out: dict = {}
+    node = out
+    *parents, leaf = key.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[leaf] = value
+    return out
+
+
+def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("default",), seeds=(0,),
+           grid: dict | None = None) -> list:
+    """The RunConfigs of a grid (product of all axes), built strictly from ``base``."""
+    base_tree = C.to_dict(base) if not isinstance(base, dict) else base
+    axes = list((grid or {}).items())
+    cfgs = []
+    for fusion, pe, se, seed, *vals in itertools.product(fusions, pos_encs, sensor_encs, seeds,
+                                                          *[v for _, v in axes]):
+        over = {"fusion": fusion, "seed": int(seed), "model": {"pos_enc": pe, "sensor_enc": se}}
+        for (key, _), v in zip(axes, vals):
+            over = C._merge(over, _nested(key, v))
+        cfgs.append(C.from_dict(C.RunConfig, C._merge(base_tree, over)))
+    return cfgs
+
+
+def reference_sweep(base) -> list:
+    """The committed reference sweep: five fusions x 3 seeds; spatial without sensor encoding
+    and without positional encoding x 3 seeds; camera-only and LiDAR-only x 1 seed."""
+    return (expand(base, PAPER_FUSIONS, seeds=(0, 1, 2))
+            + expand(base, ("spatial",), sensor_encs=("off",), seeds=(0, 1, 2))
+            + expand(base, ("spatial",), pos_encs=("none",), seeds=(0, 1, 2))
+            + expand(base, ("camera_only", "lidar_only"), seeds=(0,)))
+
+
+# --------------------------------------------------------------------------- one run
+def _write_error(rd: Path, text: str) -> None:
+    rd.mkdir(parents=True, exist_ok=True)
+    tmp = rd / f".{ERROR_FILE}.tmp{os.getpid()}"
+    tmp.write_text(text)
+    os.replace(tmp, rd / ERROR_FILE)
+
+
+def _set_threads(threads: int) -> None:
+    if threads and threads > 0:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[var] = str(threads)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(threads)
+
+
+def execute(runner, cfg_dict: dict, threads: int = 0) -> dict:
+    """Run one config; never raises. Returns {"run", "run_dir", "status", "seconds", "error"}."""
+    t0 = time.time()
+    _set_threads(threads)
+    cfg = C.from_dict(C.RunConfig, cfg_dict)
+    rd = run_dir(cfg)
+    try:
+        out = _resolve(runner)(cfg)
+        rd = Path(out) if out else rd
+        (rd / ERROR_FILE).unlink(missing_ok=True)
+        return {"run": rd.name, "run_dir": str(rd), "status": "done", "seconds": time.time() - t0, "error": ""}
+    except BaseException as e:  # noqa: BLE001 - recorded, the sweep goes on
+        tb = traceback.format_exc()
+        _write_error(rd, f"run {rd.name} failed after {time.time() - t0:.1f} s\n{tb}")
+        msg = f"{type(e).__name__}: {e}".splitlines()[0][:300]
+        return {"run": rd.name, "run_dir": str(rd), "status": "failed", "seconds": time.time() - t0, "error": msg}
+
+
+def _child(runner, cfg_dict, threads, conn) -> None:
+    try:
+        conn.send(execute(runner, cfg_dict, threads))
+    finally:
+        conn.close()
+
+
+# --------------------------------------------------------------------------- backends
+@dataclass
+class Job:
+    cfg: object
+    run_dir: Path
+    resumed: bool = False
+    result: dict = field(default_factory=dict)
+
+
+def _crashed(job: Job, why: str) -> dict:
+    _write_error(job.run_dir, f"run {job.run_dir.name}: {why}\n")
+    return {"run": job.run_dir.name, "run_dir": str(job.run_dir), "status": "failed", "seconds": 0.0,
+            "error": why}
+
+
+def _run_local(jobs, runner, workers, threads, report):
+    ctx = mp.get_context("spawn")
+    pending = list(jobs)
+    active = {}   # sentinel -> (process, conn, job, t0)
+    while pending or active:
+        while pending and len(active) < max(1, workers):
+            job = pending.pop(0)
+            recv, send = ctx.Pipe(duplex=False)
+            p = ctx.Process(target=_child, args=(runner, C.to_dict(job.cfg), threads, send),
+                            name=f"sweep-{job.run_dir.name}", daemon=False)
+            p.start()
+            send.close()
+            active[p.sentinel] = (p, recv, job, time.time())
+        ready = wait(list(active))
+        for s in ready:
+            p, recv, job, t0 = active.pop(s)
+            res = None
+            try:
+                if recv.poll():
+                    res = recv.recv()
+            except (EOFError, OSError):
+                res = None
+            p.join()
+            recv.close()
+            if res is None:
+                res = _crashed(job, f"worker process died (exit code {p.exitcode})")
+                res["seconds"] = time.time() - t0
+            report(job, res)
+
+
+def _run_inline(jobs, runner, threads, report):
+    for job in jobs:
+        report(job, execute(runner, C.to_dict(job.cfg), threads))
+
+
+def _run_ray(jobs, runner, address, cpus_per_run, gpus_per_run, report):
+    try:
+        import ray  # noqa: PLC0415
+    except ImportError as e:
+        raise C.ConfigError("the Ray backend needs Ray: pip install ray (or the 'ray' extra: "
+                            "pip install -e '.[ray]')") from e
+    if not ray.is_initialized():
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+    task = ray.remote(execute).options(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)
+    refs = {}
+    for job in jobs:
+        refs[task.remote(runner, C.to_dict(job.cfg), int(cpus_per_run) if cpus_per_run >= 1 else 1)] = job
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        for ref in done:
+            job = refs.pop(ref)
+            try:
+                res = ray.get(ref)
+            except Exception as e:  # noqa: BLE001 - a crashed worker / lost node
+                res = _crashed(job, f"Ray task failed: {type(e).__name__}: {str(e).splitlines()[0][:300]}")
+            report(job, res)
+
+
+# --------------------------------------------------------------------------- the sweep
+def sweep(cfgs, *, backend="local", workers=1, runner=None, collector=None, collect=True, address=None,
+          cpus_per_run=None, gpus_per_run=0, progress=True, log=None) -> list[dict]:
+    """Run every config (skipping finished ones); returns one summary row per config:
+    ``{"run", "run_dir", "status" (done | skipped | failed), "resumed", "seconds", "error",
+    "fusion", "seed", "suites": {suite: DS}}``."""
+    runner = _spec_of(runner if runner is not None else RUNNER)
+    collector = collector if collector is not None else COLLECTOR
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    cpus = os.cpu_count() or 1
+    if cpus_per_run is None:
+        cpus_per_run = max(1, cpus // max(1, workers)) if backend == "local" else 1
+    # dedupe (the same run requested twice is one run)
+    jobs, seen = [], set()
+    for cfg in cfgs:
+        rd = run_dir(cfg)
+        if rd in seen:
+            continue
+        seen.add(rd)
+        jobs.append(Job(cfg, rd))
+    rows: dict = {}
+    todo = []
+    for job in jobs:
+        if is_finished(job.cfg, job.run_dir):
+            rows[job.run_dir] = {"run": job.run_dir.name, "run_dir": str(job.run_dir), "status": "skipped",
+                                 "seconds": 0.0, "error": ""}
+        else:
+            job.resumed = job.run_dir.exists()
+            todo.append(job)
+    log(f"sweep: {len(jobs)} runs, {len(jobs) - len(todo)} already finished, {len(todo)} to run "
+        f"({backend}, {workers if backend == 'local' else 'ray'} workers)")
+    # the dataset of each data config once, before any run
+    if collect and todo:
+        by_key: dict = {}
+        for job in todo:
+            by_key.setdefault(dataset_key(job.cfg), []).append(job)
+        for key, group in list(by_key.items()):
+            t0 = time.time()
+            try:
+                _resolve(collector)(group[0].cfg)
+                log(f"sweep: dataset {key} ready ({time.time() - t0:.0f} s)")
+            except Exception as e:  # noqa: BLE001
+                why = f"dataset collection failed: {type(e).__name__}: {e}"
+                log(f"sweep: {why}; {len(group)} run(s) depending on it are marked failed")
+                tb = traceback.format_exc()
+                for job in group:
+                    _write_error(job.run_dir, f"{why}\n{tb}")
+                    rows[job.run_dir] = {"run": job.run_dir.name, "run_dir": str(job.run_dir), "status": "failed",
+                                         "seconds": 0.0, "error": why}
+                todo = [j for j in todo if j not in group]
+    n_done = [0]
+
+    def report(job, res):
+        n_done[0] += 1
+        rows[job.run_dir] = res
+        tail = f": {res['error']}" if res["status"] == "failed" else ""
+        if progress:
+            log(f"sweep: [{n_done[0]}/{len(todo)}] {res['run']} {res['status']} "
+                f"({res['seconds'] / 60:.1f} min){tail}")
+
+    if todo:
+        if backend == "ray":
+            _run_ray(todo, runner, address, cpus_per_run, gpus_per_run, report)
+        elif backend == "local":
+            if workers <= 0:
+                _run_inline(todo, runner, cpus_per_run, report)
+            else:
+                _run_local(todo, runner, workers, cpus_per_run, report)
+        else:
+            raise C.ConfigError(f"unknown backend '{backend}' (known: local, ray)")
+    out = []
+    for job in jobs:
+        r = dict(rows[job.run_dir])
+        r["resumed"] = job.resumed and r["status"] != "skipped"
+        r["fusion"], r["seed"] = job.cfg.fusion, job.cfg.seed
+        r["suites"] = _suite_ds(Path(r.get("run_dir") or job.run_dir))
+        out.append(r)
+    return out
+
+
+def _suite_ds(rd: Path) -> dict:
+    try:
+        m = json.loads((rd / "metrics.json").read_text())
+        return {s: v.get("DS") for s, v in (m.get("suites") or {}).items()}
+    except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+        return {}
+
+
+def format_summary(rows) -> str:
+    suites = list(dict.fromkeys(s for r in rows for s in r["suites"]))
+    head = ["run", "status", "min"] + [f"DS {s}" for s in suites]
+    table = [head]
+    for r in rows:
+        status = r["status"] + (" (resumed)" if r.get("resumed") else "")
+        table.append([r["run"], status, f"{r['seconds'] / 60:.1f}"]
+                     + ["" if r["suites"].get(s) is None else f"{r['suites'][s]:.1f}" for s in suites])
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
+    counts = {k: sum(r["status"] == k for r in rows) for k in ("done", "skipped", "failed")}
+    lines.append(f"{len(rows)} runs: {counts['done']} done, {counts['skipped']} skipped (finished before), "
+                 f"{counts['failed']} failed" + ("; see error.txt in their run directories" if counts["failed"] else ""))
+    failed = [r for r in rows if r["status"] == "failed"]
+    for r in failed:
+        lines.append(f"  failed {r['run']}: {r['error']}")
+    return "\n".join(lines)
+
+
+def write_summary(rows, path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".json":
+        path.write_text(json.dumps(rows, indent=1, default=str))
+        return
+    import csv  # noqa: PLC0415
+    suites = list(dict.fromkeys(s for r in rows for s in r["suites"]))
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "fusion", "seed", "status", "resumed", "seconds", "error"] + [f"DS_{s}" for s in suites])
+        for r in rows:
+            w.writerow([r["run"], r["fusion"], r["seed"], r["status"], r["resumed"], f"{r['seconds']:.1f}", r["error"]]
+                       + [r["suites"].get(s, "") for s in suites])
+
+
+# --------------------------------------------------------------------------- CLI
+def _csv(text):
+    return [x.strip() for x in str(text).split(",") if x.strip()]
+
+
+def add_arguments(parser) -> None:
+    C.add_config_arguments(parser)
+    parser.add_argument("--fusions", default=",".join(PAPER_FUSIONS),
+                        help=f"comma-separated fusions (default: {','.join(PAPER_FUSIONS)})")
+    parser.add_argument("--pos-enc", default="default",
+                        help="comma-separated positional encodings: default,sinusoidal,learned,none")
+    parser.add_argument("--sensor-enc", default="default", help="comma-separated sensor encodings: default,on,off")
+    parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2 or 0-2 (default: 0)")
+    parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                        help="an extra grid axis over any config field, e.g. --grid train.lr=1e-3,3e-4 (repeatable)")
+    parser.add_argument("--reference", action="store_true",
+                        help="the reference sweep: 5 fusions x 3 seeds, spatial w/o sensor enc. and w/o pos. enc. "
+                             "x 3 seeds, camera_only and lidar_only x 1 seed (ignores the axes above)")
+    parser.add_argument("--backend", default="local", choices=("local", "ray"))
+    parser.add_argument("--workers", type=int, default=1,
+                        help="local backend: runs at once, each in its own process (0 = in this process)")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    parser.add_argument("--cpus-per-run", type=float, default=None,
+                        help="CPUs per run (torch threads locally; Ray num_cpus). Default: cores / workers locally, 1 on Ray")
+    parser.add_argument("--gpus-per-run", type=float, default=0, help="Ray num_gpus per run (default 0)")
+    parser.add_argument("--no-collect", action="store_true", help="do not pre-collect the shared datasets")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
+    parser.add_argument("--summary", default=None, help="also write the summary to this .csv or .json file")
+
+
+def build_configs(args) -> list:
+    base = C.from_args(args)
+    if args.reference:
+        return reference_sweep(base)
+    return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc), parse_seeds(args.seeds),
+                  parse_grid(args.grid))
+
+
+def main(args) -> int:
+    cfgs = build_configs(args)
+    if args.dry_run:
+        for cfg in cfgs:
+            rd = run_dir(cfg)
+            state = "finished" if is_finished(cfg, rd) else ("partial" if rd.exists() else "new")
+            print(f"{state:8s} {rd}")
+        print(f"{len(cfgs)} runs", file=sys.stderr)
+        return 0
+    cpus = args.cpus_per_run
+    if cpus is not None and args.backend == "local":
+        cpus = int(cpus)
+    rows = sweep(cfgs, backend=args.backend, workers=args.workers, collect=not args.no_collect,
+                 address=args.address, cpus_per_run=cpus, gpus_per_run=args.gpus_per_run)
+    print(format_summary(rows))
+    if args.summary:
+        write_summary(rows, args.summary)
+    return 1 if any(r["status"] == "failed" for r in rows) else 0

@@ -1,0 +1,274 @@
+"""`ablate table`: the paper's Table I (Longest6) and Table II (Town05 Long) from results.
+
+The LaTeX copies the paper's layout: ``c|ccc|cccccccc`` (Table I, in ``table*``) or ``c|ccc``
+(Table II, in ``table``), bold column heads with arrows, ``\\hline`` under the head, the
+baselines (Latent TransFuser, Late Fusion, Geometric Fusion, TransFuser) above a separating
+``\\hline``, the proposed method and its ablations below it, a closing ``\\hline``; the best
+value of each column in ``\\bfseries`` (ties all bold; highest for DS/RC/IS, lowest for the
+infractions), compared at the printed precision.
+
+Sources: results directories, summary CSVs, CARLA leaderboard JSON (see ablate.results).
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from ablate import results as R
+
+CAPTIONS = {"longest6": "Longest6 Benchmark Results", "town05long": "Town05 Long Benchmark Results"}
+TEX_LABELS = {"longest6": "tab:1", "town05long": "tab:2"}
+FULL = R.METRICS                      # Table I
+SCORES_ONLY = R.SCORES                # Table II
+ARROW_TEX = {True: "$\\uparrow$", False: "$\\downarrow$"}
+ARROW_MD = {True: "↑", False: "↓"}
+
+
+def columns_for(suite: str, columns: str = "auto") -> tuple[str, ...]:
+    if columns == "full" or (columns == "auto" and suite == "longest6"):
+        return FULL
+    if columns in ("scores", "auto"):
+        return SCORES_ONLY
+    raise ValueError(f"unknown column set {columns!r} (known: auto, full, scores)")
+
+
+def tex_escape(s: str) -> str:
+    rep = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+           "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+    return "".join(rep.get(c, c) for c in str(s))
+
+
+def _isnan(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def best_rows(frame: pd.DataFrame, metric: str, digits: int) -> set:
+    """Methods whose printed mean is the best of the column (all of them on a tie)."""
+    vals = {m: float(f"{float(v):.{digits}f}") for m, v in frame[metric].items() if not _isnan(float(v))}
+    if not vals:
+        return set()
+    best = max(vals.values()) if R.HIGHER_IS_BETTER[metric] else min(vals.values())
+    return {m for m, v in vals.items() if v == best}
+
+
+def resolve_stat(frame: pd.DataFrame, stat: str, metrics) -> str:
+    if stat != "auto":
+        return stat
+    n = max((frame[f"{k}_n"].max() for k in metrics), default=1)
+    return "std" if n > 1 else "mean"
+
+
+def _cell(frame, m, k, stat, digits, md: bool) -> str:
+    v = frame.at[m, k]
+    text = R.fmt(float(v), digits)
+    if stat == "std":
+        sd = frame.at[m, f"{k}_std"]
+        if not _isnan(float(sd)):
+            text += f" ± {R.fmt(float(sd), digits)}" if md else f" $\\pm$ {R.fmt(float(sd), digits)}"
+    elif stat == "ci":
+        lo, hi = frame.at[m, f"{k}_lo"], frame.at[m, f"{k}_hi"]
+        if not (_isnan(float(lo)) or _isnan(float(hi))):
+            iv = f"[{R.fmt(float(lo), digits)}, {R.fmt(float(hi), digits)}]"
+            text += f" {iv}" if md else f" {{\\scriptsize {iv}}}"
+    return text
+
+
+def split_rows(methods, baselines=None) -> tuple[list, list]:
+    base = set(baselines) if baselines is not None else set(R.BASELINES)
+    return [m for m in methods if m in base], [m for m in methods if m not in base]
+
+
+def render_latex(frame: pd.DataFrame, suite: str, *, columns="auto", stat="mean", digits=2, labels=None,
+                 caption=None, tex_label=None, baselines=None, header_comment=None) -> str:
+    """LaTeX of Table I / II for the rows of ``frame`` (index = method ids, in order)."""
+    metrics = columns_for(suite, columns)
+    stat = resolve_stat(frame, stat, metrics)
+    full = len(metrics) > 3
+    env = "table*" if full else "table"
+    spec = "c|ccc|" + "c" * (len(metrics) - 3) if full else "c|ccc"
+    bold = {k: best_rows(frame, k, digits) for k in metrics}
+    head = " & ".join(["\\textbf{Method}"] + [f"\\textbf{{{k} {ARROW_TEX[R.HIGHER_IS_BETTER[k]]}}}"
+                                                for k in metrics])
+    above, below = split_rows(list(frame.index), baselines)
+
+    def row(m):
+        cells = [tex_escape(R.method_label(m, labels))]
+        for k in metrics:
+            c = _cell(frame, m, k, stat, digits, md=False)
+            cells.append(("\\bfseries " + c) if m in bold[k] else c)
+        return " & ".join(cells) + " \\\\"
+
+    lines = []
+    if header_comment:
+        lines += [f"% {line}" for line in header_comment.splitlines()]
+    lines += [f"\\begin{{{env}}}[htbp]",
+              f"\\caption{{{caption if caption is not None else CAPTIONS.get(suite, tex_escape(suite) + ' Results')}}}",
+              "\\begin{center}",
+              f"\\begin{{tabular}}{{{spec}}}",
+              head + " \\\\ \\hline"]
+    lines += [row(m) for m in above]
+    if above and below:
+        lines.append("\\hline")
+    lines += [row(m) for m in below]
+    lines += ["\\hline",
+              "\\end{tabular}",
+              f"\\label{{{tex_label or TEX_LABELS.get(suite, 'tab:' + suite)}}}",
+              "\\end{center}",
+              f"\\end{{{env}}}"]
+    return "\n".join(lines) + "\n"
+
+
+def render_markdown(frame: pd.DataFrame, suite: str, *, columns="auto", stat="mean", digits=2, labels=None,
+                    caption=None, baselines=None, header_comment=None) -> str:
+    """The same table as GitHub Markdown (bold with **; baselines first)."""
+    metrics = columns_for(suite, columns)
+    stat = resolve_stat(frame, stat, metrics)
+    bold = {k: best_rows(frame, k, digits) for k in metrics}
+    above, below = split_rows(list(frame.index), baselines)
+    lines = []
+    if header_comment:
+        lines += [f"<!-- {line} -->" for line in header_comment.splitlines()]
+    if caption is None:
+        caption = CAPTIONS.get(suite, f"{suite} results")
+    if caption:
+        lines += [f"**{caption}**", ""]
+    lines.append("| Method | " + " | ".join(f"{k} {ARROW_MD[R.HIGHER_IS_BETTER[k]]}" for k in metrics) + " |")
+    lines.append("|:--|" + "|".join("--:" for _ in metrics) + "|")
+    for m in above + below:
+        cells = [R.method_label(m, labels).replace("|", "\\|")]
+        for k in metrics:
+            c = _cell(frame, m, k, stat, digits, md=True)
+            cells.append(f"**{c}**" if m in bold[k] else c)
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def git_revision(cwd=None) -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=cwd, capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def command_line(argv=None) -> str:
+    import shlex  # noqa: PLC0415
+    return "ablate " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+
+
+def header_line(argv=None) -> str:
+    return f"generated by `{command_line(argv)}` at git revision {git_revision()}; do not edit by hand"
+
+
+def parse_labels(items) -> dict:
+    out = {}
+    for item in items or []:
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise ValueError(f"--label expects METHOD=LABEL, got {item!r}")
+        out[R.canonical_method(k)] = v
+    return out
+
+
+def make_table(sources, suite="longest6", *, fmt="latex", rows=None, labels=None, stat="auto", columns="auto",
+               digits=2, caption=None, tex_label=None, baselines=None, confidence=0.95, n_resamples=2000,
+               header_comment=None) -> str:
+    """Load sources and render the table as a string (the API behind `ablate table`)."""
+    res = R.load_sources(sources, suite=suite)
+    if res.runs.empty or suite not in set(res.runs["suite"]):
+        have = ", ".join(res.suites()) if len(res.runs) else "none"
+        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))} (suites: {have})")
+    metrics = columns_for(suite, columns)
+    frame = R.table_frame(res, suite, rows, ci=(stat == "ci"), confidence=confidence,
+                          n_resamples=n_resamples, metrics=metrics)
+    kw = dict(columns=columns, stat=stat, digits=digits, labels=labels, caption=caption,
+              baselines=baselines, header_comment=header_comment)
+    if fmt == "markdown":
+        return render_markdown(frame, suite, **kw)
+    return render_latex(frame, suite, tex_label=tex_label, **kw)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("sources", nargs="*", default=["results"],
+                        help="results dirs / run dirs, summary .csv files, CARLA .json files "
+                             "(METHOD=file.json[@SUITE]); default: results")
+    parser.add_argument("--suite", default="longest6", help="suite to tabulate (default: longest6)")
+    parser.add_argument("--columns", default="auto", choices=("auto", "full", "scores"),
+                        help="full = Table I (DS RC IS + 8 infractions), scores = Table II (DS RC IS); "
+                             "auto = full for longest6, scores otherwise")
+    parser.add_argument("--stat", default="auto", choices=("auto", "mean", "std", "ci"),
+                        help="cell content: mean, mean +- std over seeds, or mean [95%% bootstrap CI]; "
+                             "auto = std when any row has several seeds")
+    parser.add_argument("--rows", default=None,
+                        help="rows in order, method ids or paper labels separated by ';' "
+                             "(e.g. 'transfuser;spatial;spatial,sensor_enc=off')")
+    parser.add_argument("--label", action="append", default=[], metavar="METHOD=LABEL",
+                        help="row label of a method (repeatable)")
+    parser.add_argument("--baselines", default=None,
+                        help="';'-separated method ids above the separating line "
+                             "(default: latent;late;geometric;transfuser)")
+    parser.add_argument("--caption", default=None, help="table caption (default: the paper's)")
+    parser.add_argument("--tex-label", default=None, help="\\label of the table (default tab:1 / tab:2)")
+    parser.add_argument("--digits", type=int, default=2, help="decimals (default 2, as in the paper)")
+    parser.add_argument("--confidence", type=float, default=0.95, help="CI level (default 0.95)")
+    parser.add_argument("--n-resamples", type=int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--format", dest="fmt", default="latex", choices=("latex", "markdown"))
+    parser.add_argument("--no-header", action="store_true", help="omit the generated-by comment line")
+    parser.add_argument("--compare", default=None, metavar="REFERENCE",
+                        help="also print paired bootstrap comparisons of every row against REFERENCE "
+                             "(needs per-route records) to stderr")
+    parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
+
+
+def main(args) -> int:
+    try:
+        labels = parse_labels(args.label)
+        res_rows = None
+        if args.rows:
+            res_rows = [R.canonical_method(x.strip()) for x in args.rows.split(";") if x.strip()]
+        baselines = [R.canonical_method(x.strip()) for x in args.baselines.split(";")] if args.baselines else None
+        text = make_table(args.sources, args.suite, fmt=args.fmt, rows=res_rows, labels=labels, stat=args.stat,
+                          columns=args.columns, digits=args.digits, caption=args.caption,
+                          tex_label=args.tex_label, baselines=baselines, confidence=args.confidence,
+                          n_resamples=args.n_resamples, header_comment=None if args.no_header else header_line())
+    except (ValueError, FileNotFoundError) as e:
+        print(f"ablate table: error: {e}", file=sys.stderr)
+        return 2
+    if args.output:
+        out = Path(args.output)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        print(f"wrote {out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    if args.compare:
+        print_comparisons(args.sources, args.suite, R.canonical_method(args.compare), res_rows,
+                          columns_for(args.suite, args.columns))
+    return 0
+
+
+def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, file=None) -> None:
+    file = file or sys.stderr
+    res = R.load_sources(sources, suite=suite)
+    methods = rows or res.methods(suite)
+    print(f"paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI], p):", file=file)
+    for m in methods:
+        if m == reference:
+            continue
+        parts = []
+        for k in metrics:
+            try:
+                c = R.paired_compare(res.routes, suite, m, reference, k)
+                parts.append(f"{k} {c['diff']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}] p={c['p_value']:.3f}")
+            except ValueError as e:
+                parts.append(f"{k} n/a ({e})")
+                break
+        print(f"  {R.method_label(m)}: " + "; ".join(parts), file=file)

@@ -1,0 +1,174 @@
+"""RegNetY backbones, written from the published design-space generator.
+
+Radosavovic et al., "Designing Network Design Spaces" (CVPR 2020). A RegNet is fixed by six
+numbers: initial width w0, slope wa, multiplier wm, depth d, group width g and bottleneck ratio b
+(1.0 for all named models here). Block j gets the continuous width u_j = w0 + wa * j, which is
+snapped to w0 * wm ** round(log(u_j / w0) / log(wm)) and quantised to a multiple of 8; runs of
+equal widths form the stages. The Y variant adds squeeze-excitation (ratio 0.25 of the block's
+*input* width) after the grouped 3x3 conv. Stem: 3x3 conv, stride 2, 32 channels, BN, ReLU.
+
+`create_backbone(name, in_channels)` returns a module whose forward gives the four stage outputs
+(strides 4, 8, 16, 32); `model.py` also drives `stem` and `stages` one by one to interleave the
+fusion. Without the classifier the parameter counts equal timm / pycls (see tests/test_backbones.py).
+Hand-written because timm needs torchvision (a multi-GB CUDA install on these machines).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class RegNetParams:
+    w0: int          # initial width
+    wa: float        # width slope
+    wm: float        # width multiplier (log-step between stages)
+    depth: int       # number of blocks
+    group_w: int     # group width of the 3x3 conv
+    se_ratio: float = 0.25
+    bottleneck: float = 1.0
+    stem_w: int = 32
+
+
+# The published RegNetY configurations (pycls model zoo / timm `model_cfgs`).
+REGNETY = {
+    "regnety_002": RegNetParams(w0=24, wa=36.44, wm=2.49, depth=13, group_w=8),
+    "regnety_004": RegNetParams(w0=48, wa=27.89, wm=2.09, depth=16, group_w=8),
+    "regnety_006": RegNetParams(w0=48, wa=32.54, wm=2.32, depth=15, group_w=16),
+    "regnety_008": RegNetParams(w0=56, wa=38.84, wm=2.40, depth=14, group_w=16),
+    "regnety_016": RegNetParams(w0=48, wa=20.71, wm=2.65, depth=27, group_w=24),
+    "regnety_032": RegNetParams(w0=80, wa=42.63, wm=2.66, depth=21, group_w=24),
+}
+
+# Parameter counts of the reference models *with* their 1000-class classifier (timm / pycls).
+REFERENCE_PARAMS = {
+    "regnety_002": 3_162_996,
+    "regnety_004": 4_344_144,
+    "regnety_006": 6_055_160,
+    "regnety_008": 6_263_168,
+    "regnety_016": 11_202_430,
+    "regnety_032": 19_436_338,
+}
+
+
+def _quantize(x: float, q: int) -> int:
+    return int(round(x / q) * q)
+
+
+def stage_specs(p: RegNetParams, width_mult: float = 1.0) -> list[tuple[int, int, int]]:
+    """[(width, depth, group_width)] per stage from the generator (width_mult 1.0 = published)."""
+    u = [p.w0 + p.wa * j for j in range(p.depth)]                       # continuous widths
+    e = [round(math.log(x / p.w0) / math.log(p.wm)) for x in u]          # snapped exponents
+    widths = [_quantize(p.w0 * p.wm ** k, 8) for k in e]                 # quantised to 8
+    stages: list[list[int]] = []
+    for w in widths:                                                     # runs -> stages
+        if stages and stages[-1][0] == w:
+            stages[-1][1] += 1
+        else:
+            stages.append([w, 1])
+    out = []
+    for w, d in stages:
+        w = w * width_mult
+        g = min(p.group_w, max(8, _quantize(w, 8)))                      # group width <= width
+        wb = max(g, _quantize(w * p.bottleneck, g))                      # width divisible by g
+        out.append((int(wb / p.bottleneck), d, g))
+    return out
+
+
+class SqueezeExcite(nn.Module):
+    def __init__(self, width: int, rd: int):
+        super().__init__()
+        self.fc1 = nn.Conv2d(width, rd, 1)
+        self.fc2 = nn.Conv2d(rd, width, 1)
+
+    def forward(self, x):                                     # x: [B,C,H,W]
+        s = x.mean((2, 3), keepdim=True)                      # [B,C,1,1]
+        s = torch.sigmoid(self.fc2(F.relu(self.fc1(s))))
+        return x * s
+
+
+def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
+                         nn.BatchNorm2d(cout))
+
+
+class YBlock(nn.Module):
+    """1x1 -> grouped 3x3 (stride) -> SE -> 1x1, residual, ReLU."""
+
+    def __init__(self, cin: int, cout: int, stride: int, group_w: int, se_ratio: float, b: float):
+        super().__init__()
+        wb = int(round(cout * b))
+        self.conv1 = conv_bn(cin, wb, 1)
+        self.conv2 = conv_bn(wb, wb, 3, stride, groups=wb // group_w)
+        self.se = SqueezeExcite(wb, int(round(cin * se_ratio)))
+        self.conv3 = conv_bn(wb, cout, 1)
+        nn.init.zeros_(self.conv3[1].weight)                 # residual branch starts at zero
+        self.shortcut = conv_bn(cin, cout, 1, stride) if (cin != cout or stride != 1) else nn.Identity()
+
+    def forward(self, x):                                     # x: [B,cin,H,W]
+        y = F.relu(self.conv1(x))
+        y = F.relu(self.conv2(y))                             # [B,wb,H/s,W/s]
+        y = self.conv3(self.se(y))                            # [B,cout,H/s,W/s]
+        return F.relu(y + self.shortcut(x))
+
+
+class RegNet(nn.Module):
+    """stem (stride 2) + 4 stages (each starts with a stride-2 block)."""
+
+    def __init__(self, p: RegNetParams, in_channels: int = 3, width_mult: float = 1.0):
+        super().__init__()
+        self.params = p
+        specs = stage_specs(p, width_mult)
+        assert len(specs) == 4, f"expected 4 stages, got {specs}"
+        stem_w = max(8, _quantize(p.stem_w * width_mult, 8))
+        self.stem = nn.Sequential(conv_bn(in_channels, stem_w, 3, 2), nn.ReLU(inplace=True))
+        self.widths = tuple(w for w, _, _ in specs)
+        stages, cin = [], stem_w
+        for w, d, g in specs:
+            blocks = [YBlock(cin if i == 0 else w, w, 2 if i == 0 else 1, g, p.se_ratio, p.bottleneck)
+                      for i in range(d)]
+            stages.append(nn.Sequential(*blocks))
+            cin = w
+        self.stages = nn.ModuleList(stages)
+        self._init()
+
+    def _init(self):
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    @staticmethod
+    def feature_shapes(hw) -> list[tuple[int, int]]:
+        """Spatial sizes of the 4 stage outputs for an input of size hw (each conv: ceil(x/2))."""
+        h, w = (math.ceil(hw[0] / 2), math.ceil(hw[1] / 2))
+        shapes = []
+        for _ in range(4):
+            h, w = math.ceil(h / 2), math.ceil(w / 2)
+            shapes.append((h, w))
+        return shapes
+
+    def forward(self, x) -> list[torch.Tensor]:               # x: [B,in,H,W]
+        x = self.stem(x)                                      # [B,stem,H/2,W/2]
+        feats = []
+        for stage in self.stages:
+            x = stage(x)
+            feats.append(x)                                   # strides 4, 8, 16, 32
+        return feats
+
+
+def list_backbones() -> list[str]:
+    return list(REGNETY)
+
+
+def create_backbone(name: str, in_channels: int = 3, width_mult: float = 1.0) -> RegNet:
+    """A RegNetY by name ('regnety_002' ... 'regnety_032') with `in_channels` input channels."""
+    if name not in REGNETY:
+        raise ValueError(f"unknown backbone '{name}' (known: {', '.join(REGNETY)})")
+    if not (isinstance(width_mult, (int, float)) and width_mult > 0):
+        raise ValueError(f"width_mult must be a positive number, got {width_mult!r}")
+    return RegNet(REGNETY[name], in_channels, float(width_mult))

@@ -1,0 +1,127 @@
+"""DrivingModel = camera RegNetY + LiDAR RegNetY + a registered fusion + the waypoint head.
+
+One forward for every fusion (it never looks at a fusion's name, only at its declared inputs):
+
+    camera uint8 [B,3,H,W] -> /255, ImageNet mean/std   --stem--stage0..3--+
+    lidar  float [B,2,Hb,Wb] (or the coordinate image) --stem--stage0..3--+-- exchange(s) after
+                                                                             each stage s
+    join(cam, lidar) -> [B,512] -> head(., target_point, speed) -> waypoints [B,T,2] (ego, m)
+
+`build_model(model_cfg, calibration, fusion_name)` reads an `ablate.config.ModelConfig`
+(duck-typed; `fusions` never imports `ablate`) and takes image / BEV sizes from the Calibration.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from fusions.backbones import RegNet, create_backbone
+from fusions.head import WaypointHead
+from fusions.registry import get_fusion
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+SENSOR_ENC = {"on": True, "off": False}
+
+
+def coordinate_image(hw) -> torch.Tensor:
+    """[1, 2, H, W]: x (columns) and y (rows) in [-1, 1], Latent TransFuser's LiDAR input."""
+    h, w = hw
+    y, x = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+    return torch.stack([x, y])[None]
+
+
+class DrivingModel(nn.Module):
+    def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw):
+        super().__init__()
+        self.cam_backbone, self.lidar_backbone = cam_backbone, lidar_backbone
+        self.fusion, self.head = fusion, head
+        self.image_hw, self.bev_hw = tuple(image_hw), tuple(bev_hw)
+        self.lidar_input = fusion.lidar_input
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255, persistent=False)
+        if self.lidar_input == "latent":
+            self.register_buffer("coords", coordinate_image(bev_hw), persistent=False)
+
+    # -- inputs ---------------------------------------------------------------------------
+    def _camera(self, batch):
+        if self.cam_backbone is None:
+            return None
+        cam = batch["camera"]                                    # uint8 [B,3,H,W]
+        if tuple(cam.shape[-2:]) != self.image_hw:
+            raise ValueError(f"camera is {tuple(cam.shape[-2:])}, the model was built for {self.image_hw}")
+        return (cam.float() - self.mean) / self.std              # float [B,3,H,W]
+
+    def _lidar(self, batch, n):
+        if self.lidar_backbone is None:
+            return None
+        if self.lidar_input == "latent":
+            return self.coords.expand(n, -1, -1, -1)              # [B,2,Hb,Wb], ignores the sensor
+        lidar = batch["lidar"]                                   # float [B,2,Hb,Wb]
+        if tuple(lidar.shape[-2:]) != self.bev_hw:
+            raise ValueError(f"lidar is {tuple(lidar.shape[-2:])}, the model was built for {self.bev_hw}")
+        return lidar.float()
+
+    # -- forward --------------------------------------------------------------------------
+    @staticmethod
+    def _run(module, x):
+        return None if x is None else module(x)
+
+    def features(self, batch) -> torch.Tensor:
+        """The fused vector [B, 512]."""
+        n = batch["target_point"].shape[0]
+        cam, lid = self._camera(batch), self._lidar(batch, n)
+        cam = self._run(self.cam_backbone.stem if cam is not None else None, cam)
+        lid = self._run(self.lidar_backbone.stem if lid is not None else None, lid)
+        for s in range(4):
+            cam = self._run(self.cam_backbone.stages[s] if cam is not None else None, cam)
+            lid = self._run(self.lidar_backbone.stages[s] if lid is not None else None, lid)
+            cam, lid = self.fusion.exchange(s, cam, lid)
+        return self.fusion.join(cam, lid)
+
+    def forward(self, batch) -> torch.Tensor:
+        """batch: camera, lidar, target_point [B,2], speed [B] -> waypoints [B,T,2] float32."""
+        fused = self.features(batch)                             # [B,512]
+        wps = self.head(fused, batch["target_point"].float(), batch.get("speed"))
+        return wps.float()
+
+
+def resolve_encodings(model_cfg, fusion_cls) -> tuple[str, bool]:
+    """ModelConfig.pos_enc / sensor_enc ('default' = the fusion's own) -> (pos_enc, sensor_enc)."""
+    pos = fusion_cls.default_pos_enc if model_cfg.pos_enc == "default" else model_cfg.pos_enc
+    if model_cfg.sensor_enc == "default":
+        sen = fusion_cls.default_sensor_enc
+    elif model_cfg.sensor_enc in SENSOR_ENC:
+        sen = SENSOR_ENC[model_cfg.sensor_enc]
+    else:
+        raise ValueError(f"config key 'model.sensor_enc': expected on | off | default, got {model_cfg.sensor_enc!r}")
+    from fusions.encodings import POS_ENCODINGS
+    if pos not in POS_ENCODINGS:
+        raise ValueError(f"config key 'model.pos_enc': expected {' | '.join(POS_ENCODINGS)} | default, "
+                         f"got {model_cfg.pos_enc!r}")
+    return pos, sen
+
+
+def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
+    """The driving model of `fusion_name` with the backbones and sizes of `model_cfg` / `calibration`."""
+    cls = get_fusion(fusion_name)
+    pos_enc, sensor_enc = resolve_encodings(model_cfg, cls)
+    wm = model_cfg.width_mult
+    cam_bb = create_backbone(model_cfg.camera_backbone, 3, wm) if cls.camera_input != "none" else None
+    lid_bb = create_backbone(model_cfg.lidar_backbone, 2, wm) if cls.lidar_input != "none" else None
+    fusion = cls(
+        cam_channels=cam_bb.widths if cam_bb else (0,) * 4,
+        lidar_channels=lid_bb.widths if lid_bb else (0,) * 4,
+        cam_shapes=RegNet.feature_shapes(calibration.image_hw),
+        lidar_shapes=RegNet.feature_shapes(calibration.bev_hw),
+        calibration=calibration, pos_enc=pos_enc, sensor_enc=sensor_enc,
+        n_layers=model_cfg.n_layers, n_heads=model_cfg.n_heads, token_width=model_cfg.token_width,
+        camera_tokens=tuple(model_cfg.camera_tokens), lidar_tokens=tuple(model_cfg.lidar_tokens),
+        dropout=model_cfg.dropout, out_dim=512)
+    head = WaypointHead(512, model_cfg.n_waypoints, model_cfg.use_speed)
+    return DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,164 @@
+"""TransFuser (Chitta et al., TPAMI 2022) and the token-fusion machinery `spatial` and `latent` share.
+
+At each of the 4 stages: average-pool both maps to token grids (TransFuser: image 5x22, BEV 8x8,
+the last-stage map sizes at 160x704 / 256x256; grids are clipped to each stage's map), flatten,
+add the encodings, concatenate camera and LiDAR tokens, run a GPT-style pre-LN self-attention
+stack (ReLU MLP x4, final LayerNorm, N(0, 0.02) init), split, reshape, bilinearly upsample to
+each map and add back (residual). TransFuser's tokens have the stage's own width; with
+`token_width` > 0 (or branches of different widths) a linear projection maps in and out
+(pool and 1x1 conv commute, as do a 1x1 conv and bilinear upsampling, so projections run on
+tokens). Defaults: learned positional encoding, no sensor encoding.
+
+CPU notes: attention is `F.scaled_dot_product_attention` (fused, no materialised [T, T] when
+dropout is 0); dropout modules are skipped entirely when p = 0.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from fusions.encodings import Encoding, to_map, to_tokens
+from fusions.late import SumJoin
+from fusions.registry import Fusion, register
+
+
+def clip_grid(tokens, shape) -> tuple[int, int]:
+    """Token grid (h, w) no larger than the map it is pooled from."""
+    return min(int(tokens[0]), shape[0]), min(int(tokens[1]), shape[1])
+
+
+def pool(x, grid):
+    """[B,C,H,W] -> [B,C,gh,gw] average pool (plain avg_pool2d when the grid divides the map)."""
+    h, w = x.shape[-2:]
+    if (h, w) == tuple(grid):
+        return x
+    if h % grid[0] == 0 and w % grid[1] == 0:
+        return F.avg_pool2d(x, (h // grid[0], w // grid[1]))
+    return F.adaptive_avg_pool2d(x, grid)
+
+
+def upsample(x, shape):
+    """[B,C,gh,gw] -> [B,C,H,W] bilinear (TransFuser's F.interpolate, align_corners=False)."""
+    if tuple(x.shape[-2:]) == tuple(shape):
+        return x
+    return F.interpolate(x, size=tuple(shape), mode="bilinear", align_corners=False)
+
+
+def maybe_dropout(p: float) -> nn.Module:
+    return nn.Dropout(p) if p > 0 else nn.Identity()
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, c: int, n_heads: int, dropout: float):
+        super().__init__()
+        if c % n_heads:
+            raise ValueError(f"token width {c} is not divisible by n_heads={n_heads}")
+        self.n_heads, self.dropout = n_heads, dropout
+        self.qkv = nn.Linear(c, 3 * c)
+        self.proj = nn.Linear(c, c)
+        self.resid_drop = maybe_dropout(dropout)
+
+    def forward(self, x):                                     # x: [B,T,C]
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
+        p = self.dropout if self.training else 0.0            # q,k,v: [B,nh,T,hs]
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        y = y.transpose(1, 2).reshape(B, T, C)                # [B,T,C]
+        return self.resid_drop(self.proj(y))
+
+
+class Block(nn.Module):
+    """Pre-LN transformer block: x + attn(ln(x)), x + mlp(ln(x))."""
+
+    def __init__(self, c: int, n_heads: int, dropout: float, expansion: int = 4):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(c), nn.LayerNorm(c)
+        self.attn = SelfAttention(c, n_heads, dropout)
+        self.mlp = nn.Sequential(nn.Linear(c, expansion * c), nn.ReLU(inplace=True),
+                                 nn.Linear(expansion * c, c), maybe_dropout(dropout))
+
+    def forward(self, x):                                     # x: [B,T,C]
+        x = x + self.attn(self.ln1(x))
+        return x + self.mlp(self.ln2(x))
+
+
+class Transformer(nn.Module):
+    """Embedding dropout, n_layers blocks, final LayerNorm (TransFuser's GPT without heads)."""
+
+    def __init__(self, c: int, n_layers: int, n_heads: int, dropout: float):
+        super().__init__()
+        self.drop = maybe_dropout(dropout)
+        self.blocks = nn.Sequential(*[Block(c, n_heads, dropout) for _ in range(n_layers)])
+        self.ln_f = nn.LayerNorm(c)
+        self.apply(self._init)
+
+    @staticmethod
+    def _init(m):
+        if isinstance(m, nn.Linear):
+            nn.init.normal_(m.weight, 0.0, 0.02)
+            nn.init.zeros_(m.bias)
+
+    def forward(self, x):                                     # x: [B,T,C]
+        return self.ln_f(self.blocks(self.drop(x)))
+
+
+def linear_or_identity(cin: int, cout: int, force: bool) -> nn.Module:
+    return nn.Linear(cin, cout) if (force or cin != cout) else nn.Identity()
+
+
+class TokenStage(nn.Module):
+    """One stage: pool -> tokens (+ encodings) -> transformer over both sensors -> residual add."""
+
+    def __init__(self, c_cam, c_lid, cam_grid, lid_grid, width, project, pos_enc, sensor_enc,
+                 n_layers, n_heads, dropout):
+        super().__init__()
+        self.cam_grid, self.lid_grid = cam_grid, lid_grid
+        self.cam_in, self.cam_out = linear_or_identity(c_cam, width, project), linear_or_identity(width, c_cam, project)
+        self.lid_in, self.lid_out = linear_or_identity(c_lid, width, project), linear_or_identity(width, c_lid, project)
+        self.cam_enc = Encoding(width, cam_grid, pos_enc, sensor_enc)
+        self.lid_enc = Encoding(width, lid_grid, pos_enc, sensor_enc)
+        self.transformer = Transformer(width, n_layers, n_heads, dropout)
+        self.n_cam = cam_grid[0] * cam_grid[1]
+
+    def forward(self, cam, lid):                              # cam [B,Cc,H,W], lid [B,Cl,Hb,Wb]
+        tc = self.cam_enc(self.cam_in(to_tokens(pool(cam, self.cam_grid))))   # [B,Nc,c]
+        tl = self.lid_enc(self.lid_in(to_tokens(pool(lid, self.lid_grid))))   # [B,Nl,c]
+        x = self.transformer(torch.cat([tc, tl], 1))                         # [B,Nc+Nl,c]
+        yc = to_map(self.cam_out(x[:, :self.n_cam]), self.cam_grid)          # [B,Cc,gh,gw]
+        yl = to_map(self.lid_out(x[:, self.n_cam:]), self.lid_grid)          # [B,Cl,gh',gw']
+        return cam + upsample(yc, cam.shape[-2:]), lid + upsample(yl, lid.shape[-2:])
+
+
+class TokenFusion(Fusion):
+    """Multi-scale token fusion; subclasses pick the encodings and whether tokens are projected."""
+
+    always_project = False
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        stages = []
+        for s in range(4):
+            c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
+            width = self.token_width or c_cam
+            stages.append(TokenStage(
+                c_cam, c_lid, clip_grid(self.camera_tokens, self.cam_shapes[s]),
+                clip_grid(self.lidar_tokens, self.lidar_shapes[s]), width, self.always_project,
+                self.pos_enc, self.sensor_enc, self.n_layers, self.n_heads, self.dropout))
+        self.stages = nn.ModuleList(stages)
+        self.joiner = SumJoin(self.cam_channels[-1], self.lidar_channels[-1], self.out_dim)
+
+    def exchange(self, stage, cam, lidar):
+        return self.stages[stage](cam, lidar)
+
+    def join(self, cam, lidar):                               # -> [B,512]
+        return self.joiner(cam, lidar)
+
+
+@register("transfuser")
+class TransFuser(TokenFusion):
+    """TransFuser: GPT fusion at 4 scales, learned positional encoding, no sensor encoding."""
+
+    default_pos_enc = "learned"
+    default_sensor_enc = False

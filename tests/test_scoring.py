@@ -1,0 +1,134 @@
+"""CARLA leaderboard 1.0 scoring against hand-computed cases."""
+
+import math
+
+import pytest
+
+from ablate.bench.scoring import KINDS, Event, EventLog, RouteRecord, aggregate, score_route
+
+
+def rec(completion=1.0, length_m=1000.0, events=(), off_route_m=0.0, status="Completed", rid=0):
+    return RouteRecord(suite="longest6", route_id=rid, map_name="m0", weather="Clear", daylight="Noon",
+                       length_m=length_m, completion=completion, events=list(events), status=status,
+                       duration_s=60.0, off_route_m=off_route_m)
+
+
+def ev(kind, t=0.0, actor=None, value=0.0):
+    return Event(kind, t, 1.0, 2.0, actor, value)
+
+
+def test_clean_route():
+    assert score_route(rec()) == {"DS": 100.0, "RC": 100.0, "IS": 1.0}
+
+
+@pytest.mark.parametrize("kind,penalty", [("Ped", 0.50), ("Veh", 0.60), ("Stat", 0.65), ("Red", 0.70)])
+def test_each_collision_and_red_penalty(kind, penalty):
+    s = score_route(rec(events=[ev(kind)]))
+    assert s["IS"] == pytest.approx(penalty)
+    assert s["DS"] == pytest.approx(100 * penalty)
+    s2 = score_route(rec(events=[ev(kind), ev(kind, t=10)]))
+    assert s2["IS"] == pytest.approx(penalty ** 2)
+
+
+@pytest.mark.parametrize("kind", ["Dev", "TO", "Block"])
+def test_route_ending_events_cost_only_completion(kind):
+    s = score_route(rec(completion=0.4, events=[ev(kind)], status=f"Failed - {kind}"))
+    assert s == {"RC": pytest.approx(40.0), "IS": pytest.approx(1.0), "DS": pytest.approx(40.0)}
+
+
+def test_off_route_penalty_is_percentage_of_completed_route():
+    # 500 m driven (50 % of 1 km), 50 m of it off-route -> 10 % -> IS x 0.9
+    s = score_route(rec(completion=0.5, off_route_m=50.0, events=[ev("OR", value=50.0)]))
+    assert s["IS"] == pytest.approx(0.9)
+    assert s["RC"] == pytest.approx(50.0)
+    assert s["DS"] == pytest.approx(45.0)
+    # OR events alone (off_route_m not filled) give the same result
+    s2 = score_route(rec(completion=0.5, events=[ev("OR", value=30.0), ev("OR", value=20.0)]))
+    assert s2["IS"] == pytest.approx(0.9)
+
+
+def test_mixed_route_product():
+    # vehicle 0.6 x red 0.7 x ped 0.5 x (1 - 20/100) ; RC 80
+    s = score_route(rec(completion=0.8, off_route_m=160.0,
+                        events=[ev("Veh", actor=3), ev("Red", actor=9), ev("Ped", actor=5), ev("OR", value=160.0)]))
+    is_ = 0.6 * 0.7 * 0.5 * 0.8
+    assert s["IS"] == pytest.approx(is_)
+    assert s["DS"] == pytest.approx(80 * is_)
+
+
+def test_off_route_clipped_and_not_moving():
+    assert score_route(rec(completion=0.1, off_route_m=500.0))["IS"] == 0.0
+    s = score_route(rec(completion=0.0, off_route_m=1.0))
+    assert s == {"DS": 0.0, "RC": 0.0, "IS": 0.0}
+
+
+def test_event_log_dedup_same_actor_window():
+    log = EventLog(window_s=2.0)
+    assert log.add("Veh", 0.0, 0, 0, actor_id=7)
+    assert not log.add("Veh", 0.5, 0, 0, actor_id=7)      # repeat
+    assert not log.add("Veh", 1.9, 0, 0, actor_id=7)      # still inside 2 s of the counted hit
+    assert log.add("Veh", 0.6, 0, 0, actor_id=8)          # another actor
+    assert log.add("Stat", 1.0, 0, 0, actor_id=7)         # another kind
+    assert log.add("Veh", 2.5, 0, 0, actor_id=7)          # window over
+    assert log.add("OR", 3.0, 0, 0, value=4.0)            # no actor: always counted
+    assert log.add("OR", 3.1, 0, 0, value=4.0)
+    assert log.count("Veh") == 3 and len(log) == 6
+
+
+def test_unknown_kind():
+    with pytest.raises(ValueError, match="Ped"):
+        Event("Foo", 0, 0, 0)
+
+
+def test_roundtrip():
+    r = rec(completion=0.7, events=[ev("Veh", t=1.5, actor=3), ev("OR", value=12.5)], off_route_m=12.5,
+            status="Failed - TO", rid="r3")
+    d = r.to_dict()
+    import json
+    r2 = RouteRecord.from_dict(json.loads(json.dumps(d)))
+    assert r2 == r
+    assert r2.events[0].actor_id == 3
+
+
+def test_aggregate_hand_computed():
+    r1 = rec(completion=1.0, length_m=1000, events=[ev("Veh", actor=1), ev("Red", actor=2)], rid=1)
+    r2 = rec(completion=0.5, length_m=2000, events=[ev("Ped", actor=3), ev("TO")],
+             status="Failed - TO", off_route_m=100.0, rid=2)
+    r3 = rec(completion=0.25, length_m=2000, events=[ev("Block"), ev("Stat", actor=4), ev("Veh", actor=5)],
+             status="Failed - Block", rid=3)
+    a = aggregate([r1, r2, r3])
+    # route scores
+    ds1, is1 = 100 * 0.6 * 0.7, 0.6 * 0.7
+    is2 = 0.5 * (1 - 100 / 1000)          # 100 m off-route of 1000 m driven
+    ds2 = 50 * is2
+    is3 = 0.65 * 0.6
+    ds3 = 25 * is3
+    assert a["DS"] == pytest.approx((ds1 + ds2 + ds3) / 3)
+    assert a["RC"] == pytest.approx((100 + 50 + 25) / 3)
+    assert a["IS"] == pytest.approx((is1 + is2 + is3) / 3)
+    # km driven = 1.0 + 1.0 + 0.5 = 2.5
+    assert a["km_driven"] == pytest.approx(2.5)
+    assert a["n_routes"] == 3
+    assert a["Veh"] == pytest.approx(2 / 2.5)
+    assert a["Ped"] == pytest.approx(1 / 2.5)
+    assert a["Stat"] == pytest.approx(1 / 2.5)
+    assert a["Red"] == pytest.approx(1 / 2.5)
+    assert a["Dev"] == 0.0
+    assert a["TO"] == pytest.approx(1 / 2.5)
+    assert a["Block"] == pytest.approx(1 / 2.5)
+    # OR: 0.1 km off-route / 2.5 km driven x 100 = 4 (% of the driven distance)
+    assert a["OR"] == pytest.approx(4.0)
+    assert set(KINDS) <= set(a)
+
+
+def test_aggregate_not_the_leaderboard_sum_of_route_rates():
+    # leaderboard 1.0 would give 1/0.1 + 0/1 = 10 collisions per km; corrected: 1 / 1.1
+    a = aggregate([rec(completion=0.1, events=[ev("Veh", actor=1)]), rec(completion=1.0)])
+    assert a["Veh"] == pytest.approx(1 / 1.1)
+
+
+def test_aggregate_empty_and_zero_km():
+    a = aggregate([])
+    assert a["n_routes"] == 0 and math.isnan(a["DS"])
+    z = aggregate([rec(completion=0.0, events=[ev("Veh", actor=1)])])
+    assert z["km_driven"] == 0.0 and z["Veh"] == pytest.approx(1000.0)

@@ -1,0 +1,133 @@
+"""Sweep: grid expansion, skipping finished runs, resuming, failure isolation, Ray backend."""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+from ablate import config as C
+from ablate import sweep as S
+
+
+def fake_runner(cfg):
+    """Writes a metrics.json like a real run; fails for geometric, dies for lidar_only,
+    and fails seed 1 while FAIL_SEED1 exists (an 'interruption')."""
+    rd = S.run_dir(cfg)
+    rd.mkdir(parents=True, exist_ok=True)
+    root = Path(cfg.results_dir)
+    with open(root / "calls.log", "a") as f:
+        f.write(rd.name + "\n")
+    (rd / "config.json").write_text(json.dumps(C.to_dict(cfg)))
+    if cfg.fusion == "geometric":
+        raise RuntimeError("boom: geometric is broken")
+    if cfg.fusion == "lidar_only":
+        os._exit(3)  # a hard crash of the worker process
+    if cfg.seed == 1 and (root / "FAIL_SEED1").exists():
+        (rd / "partial.txt").write_text("stage 1 done")
+        raise RuntimeError("interrupted mid-run")
+    suites = {s: {"DS": 10.0 * (cfg.seed + 1), "RC": 50.0, "IS": 0.5} for s in cfg.eval.suites}
+    (rd / "metrics.json").write_text(json.dumps({"run": rd.name, "fusion": cfg.fusion, "seed": cfg.seed,
+                                                 "suites": suites}))
+    return rd
+
+
+def fake_collector(cfg):
+    root = Path(cfg.results_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "collect.log", "a") as f:
+        f.write(S.dataset_key(cfg) + "\n")
+    return root
+
+
+def base(tmp_path):
+    return C.preset("tiny", {"results_dir": str(tmp_path / "results"), "eval": {"suites": ["longest6"]}})
+
+
+def calls(tmp_path):
+    p = tmp_path / "results" / "calls.log"
+    return p.read_text().split() if p.exists() else []
+
+
+def test_expand_grid_and_strictness(tmp_path):
+    cfgs = S.expand(base(tmp_path), ["transfuser", "spatial"], ["default", "none"], ["default"], [0, 1],
+                    S.parse_grid(["train.lr=1e-3,3e-4"]))
+    assert len(cfgs) == 2 * 2 * 2 * 2
+    assert {c.train.lr for c in cfgs} == {1e-3, 3e-4}
+    assert {c.model.pos_enc for c in cfgs} == {"default", "none"}
+    assert len({S.run_dir(c) for c in cfgs}) == len(cfgs)          # distinct run names
+    with pytest.raises(C.ConfigError, match="nope"):
+        S.expand(base(tmp_path), ["late"], grid={"train.nope": [1]})
+    assert S.parse_seeds("0-2,5") == [0, 1, 2, 5]
+    assert S.parse_values("[[2,8],[5,22]]") == [[2, 8], [5, 22]]
+    ref = S.reference_sweep(base(tmp_path))
+    assert len(ref) == 5 * 3 + 3 + 3 + 2
+
+
+def test_failure_isolation_resume_and_skip(tmp_path):
+    b = base(tmp_path)
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "FAIL_SEED1").write_text("")
+    cfgs = S.expand(b, ["late", "geometric", "lidar_only"], seeds=[0, 1])
+    rows = S.sweep(cfgs, workers=2, runner=fake_runner, collector=fake_collector, progress=False,
+                   log=lambda m: None)
+    st = {(r["fusion"], r["seed"]): r["status"] for r in rows}
+    assert st[("late", 0)] == "done"
+    assert st[("late", 1)] == "failed"          # interrupted
+    assert st[("geometric", 0)] == st[("geometric", 1)] == "failed"
+    assert st[("lidar_only", 0)] == "failed"    # worker crash recorded, others went on
+    err = (S.run_dir(cfgs[2]) / S.ERROR_FILE).read_text()
+    assert "boom: geometric is broken" in err and "Traceback" in err
+    assert "exit code 3" in (S.run_dir(cfgs[4]) / S.ERROR_FILE).read_text()
+    # the dataset is collected once for the shared data config
+    assert len((tmp_path / "results" / "collect.log").read_text().split()) == 1
+    assert "failed" in S.format_summary(rows)
+
+    # second sweep: finished runs are skipped, the interrupted one resumes and succeeds
+    (tmp_path / "results" / "FAIL_SEED1").unlink()
+    n_before = len(calls(tmp_path))
+    rows2 = S.sweep(S.expand(b, ["late"], seeds=[0, 1]), workers=0, runner=fake_runner,
+                    collector=fake_collector, progress=False, log=lambda m: None)
+    st2 = {r["seed"]: r for r in rows2}
+    assert st2[0]["status"] == "skipped"
+    assert st2[1]["status"] == "done" and st2[1]["resumed"]
+    assert calls(tmp_path)[n_before:] == [S.run_dir(cfgs[1]).name]
+    assert not (S.run_dir(cfgs[1]) / S.ERROR_FILE).exists()
+    assert st2[1]["suites"]["longest6"] == 20.0
+    out = tmp_path / "summary.csv"
+    S.write_summary(rows2, out)
+    assert "skipped" in out.read_text()
+
+
+def test_cli_dry_run_and_summary(tmp_path, capsys):
+    from ablate.cli import main
+    rc = main(["sweep", "--preset", "tiny", "--set", f"results_dir={tmp_path}/r", "--fusions", "late,spatial",
+               "--seeds", "0-1", "--sensor-enc", "default,off", "--dry-run"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert out.count("new") == 8
+
+
+try:
+    import ray
+except ImportError:
+    ray = None
+
+
+@pytest.mark.skipif(ray is None and not os.environ.get("CI"), reason="ray not installed (required when CI is set)")
+def test_ray_backend_local_instance(tmp_path):
+    assert ray is not None, "the Ray backend test needs Ray under CI: pip install ray"
+    _ray = ray
+    import ray.cloudpickle as rcp
+    rcp.register_pickle_by_value(sys.modules[__name__])   # workers need not import this test file
+    _ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+    try:
+        cfgs = S.expand(base(tmp_path), ["late", "geometric"], seeds=[0, 1])
+        rows = S.sweep(cfgs, backend="ray", runner=fake_runner, collector=fake_collector, cpus_per_run=1,
+                       progress=False, log=lambda m: None)
+    finally:
+        _ray.shutdown()
+    st = {(r["fusion"], r["seed"]): r["status"] for r in rows}
+    assert st == {("late", 0): "done", ("late", 1): "done", ("geometric", 0): "failed", ("geometric", 1): "failed"}
+    assert (S.run_dir(cfgs[2]) / S.ERROR_FILE).exists()
