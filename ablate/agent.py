@@ -32,16 +32,14 @@ STEER_MAX = math.pi / 4       # rad at action[1] = +-1
 
 
 def env_action_scaling():
-    """(acc_max m/s^2, steer_max rad, steer_sign) of the env's action, read from the env module
-    if it declares them. steer_sign = +1 if a positive action steers LEFT in the ego frame."""
+    """(acc_max m/s^2, brake_max m/s^2, steer_max rad, steer_sign) of the env's action.
+    steer_sign = +1 if a positive action steers LEFT in the ego frame; our env follows CARLA
+    (positive = right), so it is -1."""
     try:
-        from ablate.bench import env as E
+        from ablate.bench.actors import EgoVehicle
     except Exception:                      # noqa: BLE001 - the env may be absent in unit tests
-        return ACC_MAX, STEER_MAX, -1.0
-    acc = float(getattr(E, "ACC_MAX", getattr(E, "ACCELERATION_MAX", ACC_MAX)))
-    steer = float(getattr(E, "STEER_MAX", getattr(E, "STEERING_MAX", STEER_MAX)))
-    sign = float(getattr(E, "STEER_SIGN_LEFT", -1.0))
-    return acc, steer, sign
+        return ACC_MAX, ACC_MAX, STEER_MAX, -1.0
+    return float(EgoVehicle.MAX_ACCEL), float(EgoVehicle.MAX_BRAKE), float(EgoVehicle.MAX_STEER), -1.0
 
 
 class PID:
@@ -70,7 +68,7 @@ class PIDController:
         self.dt = 1.0 / float(sim_hz)
         self.turn = PID(a.turn_kp, a.turn_ki, a.turn_kd, a.turn_n)
         self.speed_pid = PID(a.speed_kp, a.speed_ki, a.speed_kd, a.speed_n)
-        self.acc_max, self.steer_max, self.steer_sign = env_action_scaling()
+        self.acc_max, self.brake_max, self.steer_max, self.steer_sign = env_action_scaling()
 
     def reset(self) -> None:
         self.turn.reset()

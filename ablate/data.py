@@ -297,13 +297,54 @@ def collect(cfg, progress: bool = True, workers: int | None = None) -> Path:
         if 'pool' in locals() and pool is not None:
             pool.terminate()
         bar.close()
-    ordered = [markers[int(r.index)] for r in routes]
-    shards = [dict(s, route=m["route"]) for m in ordered for s in m["shards"]]
-    write_json_atomic(manifest, {
-        "version": DATA_VERSION, "key": root.name, "n_frames": int(sum(s["n_frames"] for s in shards)),
+    write_manifest(root, cfg, [markers[int(r.index)] for r in routes])
+    return root
+
+
+def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
+    """manifest.json from the per-route markers (in route order)."""
+    shards = [dict(s, route=m["route"]) for m in markers for s in m["shards"]]
+    p = Path(root) / "manifest.json"
+    write_json_atomic(p, {
+        "version": DATA_VERSION, "key": Path(root).name, "n_frames": int(sum(s["n_frames"] for s in shards)),
         "n_waypoints": int(cfg.model.n_waypoints), "waypoint_dt": WAYPOINT_DT,
-        "routes": [{k: v for k, v in m.items() if k != "shards"} for m in ordered],
+        "routes": [{k: v for k, v in m.items() if k != "shards"} for m in markers],
         "shards": shards})
+    return p
+
+
+def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0) -> Path:
+    """A dataset in the collected format with random sensors and smooth random-curvature
+    labels (no simulator): for trainer tests and speed benchmarks. Returns root."""
+    root = Path(root)
+    (root / "shards").mkdir(parents=True, exist_ok=True)
+    (root / "routes").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    H, W = cfg.sensors.camera_hw
+    hb, wb = cfg.sensors.bev_hw
+    T = int(cfg.model.n_waypoints)
+    markers = []
+    for r in range(routes):
+        n = frames
+        speed = rng.uniform(2.0, 10.0, n).astype(np.float32)
+        curv = rng.uniform(-0.05, 0.05, n)
+        s = speed[:, None] * WAYPOINT_DT * np.arange(1, T + 1)[None]          # arc length [n,T]
+        wp = np.stack([np.where(np.abs(curv[:, None]) > 1e-6, np.sin(curv[:, None] * s) / curv[:, None], s),
+                       np.where(np.abs(curv[:, None]) > 1e-6, (1 - np.cos(curv[:, None] * s)) / curv[:, None], 0)],
+                      -1).astype(np.float32)
+        arrays = {
+            "camera": rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8),
+            "lidar": rng.integers(0, LIDAR_MAX + 1, (n, 2, hb, wb), dtype=np.uint8),
+            "target_point": (wp[:, -1] * 2.0).astype(np.float32),
+            "speed": speed, "waypoints": wp,
+            "pose": np.zeros((n, 3), np.float32), "t": np.arange(n, dtype=np.float32) * 0.5,
+            "route": np.full(n, r, np.int32)}
+        shard = _write_shard(root, f"r{r:04d}_000", arrays)
+        m = {"route": r, "map_name": "synthetic", "weather": "clear", "daylight": "noon", "length_m": 0.0,
+             "status": "Completed", "n_steps": 0, "n_frames": n, "wall_s": 0.0, "shards": [shard]}
+        write_json_atomic(root / "routes" / f"r{r:04d}.json", m)
+        markers.append(m)
+    write_manifest(root, cfg, markers)
     return root
 
 

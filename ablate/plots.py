@@ -94,8 +94,7 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
 
 
 def _intervals(res: R.Results, suite, m, k, confidence, n_resamples):
-    have_routes = len(res.routes) and ((res.routes["suite"] == suite) & (res.routes["method"] == m)).any()
-    if have_routes:
+    if m in R.methods_with_routes(res, suite):
         _, lo, hi = R.bootstrap_ci(res.routes, suite, m, k, confidence=confidence, n_resamples=n_resamples)
         return lo, hi
     g = res.runs[(res.runs["suite"] == suite) & (res.runs["method"] == m)]

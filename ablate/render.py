@@ -148,25 +148,45 @@ def _scene_of(env):
     raise AttributeError("the env exposes no scene() accessor")
 
 
+def _driver(env):
+    """The expert's act(obs) if it is available, else a plain pure-pursuit on the target point."""
+    try:
+        from ablate.bench.expert import Expert
+    except ImportError:
+        print("ablate render: ablate.bench.expert not available, following the target point instead",
+              file=sys.stderr)
+
+        def follow(obs):
+            tx, ty = (float(v) for v in obs["target_point"])
+            steer = float(np.clip(-2.0 * np.arctan2(ty, max(tx, 1.0)), -1, 1))   # +steer = right
+            accel = float(np.clip(0.5 * (6.0 - float(obs["speed"])), -1, 1))
+            return np.array([accel, steer], np.float32)
+        return follow
+    expert = Expert(env)
+    return lambda obs: expert.act()
+
+
 def _frames_from_route(cfg, args, n_steps: int, keep):
     from ablate.bench.env import DrivingEnv
-    from ablate.bench.expert import Expert
     from ablate.bench.suites import get_suite
 
-    routes = get_suite(args.suite, cfg.world)
+    try:
+        routes = get_suite(args.suite, cfg.world)
+    except KeyError as e:
+        raise config.ConfigError(f"--suite {args.suite}: {e.args[0]}") from None
     if not 0 <= args.route < len(routes):
         raise config.ConfigError(f"--route {args.route}: suite {args.suite} has routes 0..{len(routes) - 1}")
     route = routes[args.route]
     env = DrivingEnv(route, cfg, sensors=True, seed=args.seed)
     obs, info = env.reset(seed=args.seed)
-    expert = Expert(env)
+    act = _driver(env)
     out = []
     for step in range(n_steps + 1):
         if keep(step):
             out.append((obs, _scene_of(env), info, step))
         if step == n_steps:
             break
-        obs, _, terminated, truncated, info = env.step(expert.act())
+        obs, _, terminated, truncated, info = env.step(act(obs))
         if terminated or truncated:
             out.append((obs, _scene_of(env), info, step + 1))
             break
@@ -183,7 +203,7 @@ def main(args) -> int:
     for flag, value, known in (("--weather", args.weather, WEATHERS), ("--daylight", args.daylight, DAYLIGHTS)):
         if value is not None and value not in known:
             raise config.ConfigError(f"{flag} {value!r}: known are {', '.join(known)}")
-    out = Path(args.out or (f"render_demo.png" if args.demo else f"render_{args.suite}_{args.route}.png"))
+    out = Path(args.out or ("render_demo.png" if args.demo else f"render_{args.suite}_{args.route}.png"))
     kind = out.suffix.lower()
     if kind not in (".png", ".gif", ".mp4"):
         raise config.ConfigError(f"--out {out}: use a .png, .gif or .mp4 file")

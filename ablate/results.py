@@ -569,8 +569,7 @@ def table_frame(results: Results, suite: str, methods=None, *, ci: bool = False,
     records exist, else a bootstrap over seeds)."""
     summ = summarize(results.runs, suite, metrics)
     methods = list(methods) if methods else results.methods(suite)
-    have_routes = set(results.routes.loc[results.routes["suite"] == suite, "method"]) \
-        if len(results.routes) else set()
+    have_routes = methods_with_routes(results, suite)
     rows = []
     for m in methods:
         s = summ[summ["method"] == m].set_index("metric")
@@ -590,6 +589,21 @@ def table_frame(results: Results, suite: str, methods=None, *, ci: bool = False,
                 row[f"{k}_lo"], row[f"{k}_hi"] = lo, hi
         rows.append(row)
     return pd.DataFrame(rows).set_index("method")
+
+
+def methods_with_routes(results: Results, suite: str) -> set:
+    """Methods all of whose runs on ``suite`` have per-route records (so route-level CIs
+    describe the same data as the means); the others get a bootstrap over seeds."""
+    if not len(results.routes):
+        return set()
+    r = results.routes[results.routes["suite"] == suite]
+    with_routes = set(zip(r["method"], r["run"]))
+    runs = results.runs[results.runs["suite"] == suite]
+    out = set()
+    for m, g in runs.groupby("method"):
+        if all((m, run) in with_routes for run in g["run"]):
+            out.add(m)
+    return out
 
 
 def fmt(x, digits=2) -> str:

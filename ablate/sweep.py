@@ -251,8 +251,8 @@ def _crashed(job: Job, why: str) -> dict:
             "error": why}
 
 
-def _run_local(jobs, runner, workers, threads, report):
-    ctx = mp.get_context("spawn")
+def _run_local(jobs, runner, workers, threads, report, start_method="spawn"):
+    ctx = mp.get_context(start_method)
     pending = list(jobs)
     active = {}   # sentinel -> (process, conn, job, t0)
     while pending or active:
@@ -293,11 +293,16 @@ def _run_ray(jobs, runner, address, cpus_per_run, gpus_per_run, report):
         raise C.ConfigError("the Ray backend needs Ray: pip install ray (or the 'ray' extra: "
                             "pip install -e '.[ray]')") from e
     if not ray.is_initialized():
-        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
+        ray.init(address=address, ignore_reinit_error=True, include_dashboard=False)
     task = ray.remote(execute).options(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)
     refs = {}
     for job in jobs:
-        refs[task.remote(runner, C.to_dict(job.cfg), int(cpus_per_run) if cpus_per_run >= 1 else 1)] = job
+        # Ray workers may run in another directory (or on another node with a shared filesystem):
+        # give them absolute results / data paths (neither is part of a run's name or dataset key)
+        d = C.to_dict(job.cfg)
+        d["results_dir"] = str(Path(d["results_dir"]).resolve())
+        d["data"]["data_dir"] = str(Path(d["data"]["data_dir"]).resolve())
+        refs[task.remote(runner, d, int(cpus_per_run) if cpus_per_run >= 1 else 1)] = job
     while refs:
         done, _ = ray.wait(list(refs), num_returns=1)
         for ref in done:
@@ -311,7 +316,7 @@ def _run_ray(jobs, runner, address, cpus_per_run, gpus_per_run, report):
 
 # --------------------------------------------------------------------------- the sweep
 def sweep(cfgs, *, backend="local", workers=1, runner=None, collector=None, collect=True, address=None,
-          cpus_per_run=None, gpus_per_run=0, progress=True, log=None) -> list[dict]:
+          cpus_per_run=None, gpus_per_run=0, progress=True, log=None, start_method="spawn") -> list[dict]:
     """Run every config (skipping finished ones); returns one summary row per config:
     ``{"run", "run_dir", "status" (done | skipped | failed), "resumed", "seconds", "error",
     "fusion", "seed", "suites": {suite: DS}}``."""
@@ -371,12 +376,13 @@ def sweep(cfgs, *, backend="local", workers=1, runner=None, collector=None, coll
 
     if todo:
         if backend == "ray":
-            _run_ray(todo, runner, address, cpus_per_run, gpus_per_run, report)
+            # Ray ships the callable itself (cloudpickle); its workers need not import the caller
+            _run_ray(todo, _resolve(runner), address, cpus_per_run, gpus_per_run, report)
         elif backend == "local":
             if workers <= 0:
                 _run_inline(todo, runner, cpus_per_run, report)
             else:
-                _run_local(todo, runner, workers, cpus_per_run, report)
+                _run_local(todo, runner, workers, cpus_per_run, report, start_method)
         else:
             raise C.ConfigError(f"unknown backend '{backend}' (known: local, ray)")
     out = []

@@ -318,7 +318,7 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
             opt.step()
             step += 1
             k = len(b["speed"])
-            tot += float(loss) * k
+            tot += loss.item() * k
             n += k
             bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
         bar.close()

@@ -33,6 +33,7 @@ Tests are generated from `list_fusions()`, so a registered fusion is tested auto
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 
 import torch.nn as nn
 
@@ -43,6 +44,7 @@ CAMERA_INPUTS = ("camera", "none")
 # Built-in fusions, in the order `list_fusions()` reports them.
 BUILTIN = ("late", "geometric", "transfuser", "latent", "spatial", "camera_only", "lidar_only")
 
+ENTRY_POINT_GROUP = "fusion_ablate.fusions"
 _REGISTRY: dict[str, type] = {}
 _loaded = False
 
@@ -101,12 +103,22 @@ def register(name: str):
     return deco
 
 
+def unregister(name: str) -> None:
+    """Remove a registered fusion (for tests and notebooks that re-run a @register cell)."""
+    get_fusion(name)
+    del _REGISTRY[name]
+
+
 def _load_builtins():
+    """Import the built-in fusions, then plugins declared under the entry-point group
+    `fusion_ablate.fusions` (a package's `[project.entry-points."fusion_ablate.fusions"]`)."""
     global _loaded
     if not _loaded:
         _loaded = True
         for mod in BUILTIN:                     # each module is named after its fusion
             importlib.import_module(f"fusions.{mod}")
+        for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+            ep.load()
 
 
 def get_fusion(name: str) -> type:
@@ -133,5 +145,5 @@ def fusion_defaults(name: str) -> dict:
             "lidar_input": cls.lidar_input, "camera_input": cls.camera_input}
 
 
-__all__ = ["Fusion", "RegistryError", "register", "create_fusion", "list_fusions", "fusion_defaults",
+__all__ = ["Fusion", "RegistryError", "register", "unregister", "create_fusion", "list_fusions", "fusion_defaults",
            "get_fusion", "POS_ENCODINGS", "LIDAR_INPUTS", "BUILTIN"]

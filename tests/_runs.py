@@ -40,7 +40,8 @@ def synthetic_records(suite: str, key: str, n_routes: int, quality: float) -> li
 
 def write_run(root: Path, fusion: str, seed: int, quality: float, sensor_enc="default", pos_enc="default",
               suites=(("longest6", 6), ("town05long", 2)), lr=None) -> Path:
-    over = {"fusion": fusion, "seed": seed, "model": {"sensor_enc": sensor_enc, "pos_enc": pos_enc}}
+    se_cfg = ("on" if sensor_enc else "off") if isinstance(sensor_enc, bool) else sensor_enc
+    over = {"fusion": fusion, "seed": seed, "model": {"sensor_enc": se_cfg, "pos_enc": pos_enc}}
     if lr is not None:
         over["train"] = {"lr": lr}
     cfg = to_dict(preset("tiny", over))

@@ -12,8 +12,21 @@ import pytest
 
 from ablate import config
 from ablate.bench import frames
-from ablate.bench.scene import (DAYLIGHTS, GREEN, MARK_WHITE, OFFROAD, POLE, RED, ROAD, SIDEWALK,
-                                STATIC, VEHICLE, WEATHERS, YELLOW, MapRaster)
+from ablate.bench.scene import (
+    DAYLIGHTS,
+    GREEN,
+    MARK_WHITE,
+    OFFROAD,
+    POLE,
+    RED,
+    ROAD,
+    SIDEWALK,
+    STATIC,
+    VEHICLE,
+    WEATHERS,
+    YELLOW,
+    MapRaster,
+)
 from ablate.bench.sensor_scenes import dense_scene, road_map, scene_at
 from ablate.bench.sensors import BEV_SPLIT_Z, SensorRig
 from fusions.calibration import Calibration
@@ -138,7 +151,7 @@ def test_lidar_box_hits_on_its_faces_and_cells(rig, raster):
 def test_kerbs_lift_ground_returns(rig, raster):
     pts = rig.lidar_points(scene_at(raster=raster), rng())
     world = frames.ego_to_world(pts[:, :2], np.array([150.0, 5.25]), 0.0)
-    sem, hgt = raster.lookup(world)
+    sem, _ = raster.lookup(world)
     walk = sem == SIDEWALK
     assert walk.sum() > 10 and np.abs(pts[walk, 2] - 0.15).max() < 0.25
     road = sem == ROAD
@@ -197,6 +210,16 @@ def test_light_state_is_legible_at_braking_distance(rig, raster, state, daylight
     # Facing away: no lamp colour at all.
     back = rig.camera(scene_at([pole], [dict(light, facing=0.0)], daylight=daylight, raster=raster), rng())
     assert lamp_pixels(back[:, max(0, v - 8):v + 9, max(0, u - 6):u + 7], state).sum() == 0
+
+
+@pytest.mark.parametrize("preset,dist", [("quick", 45.0), ("paper", 25.0), ("tiny", 25.0)])
+def test_red_lamp_is_at_least_3x3_pixels(raster, preset, dist):
+    rig = make_rig(preset)
+    light = dict(xyz=(dist, -3.0, 4.6), facing=math.pi, state=RED)
+    img = rig.camera(scene_at([], [light], raster=raster), rng())
+    (u, v), = rig.calib.project(np.array([light["xyz"]]))[0]
+    u, v = int(u), int(v)
+    assert has_3x3(lamp_pixels(img[:, max(0, v - 10):v + 11, max(0, u - 10):u + 11], RED))
 
 
 def test_light_state_is_invisible_to_the_lidar(rig, raster):
@@ -306,3 +329,17 @@ def test_offroad_outside_the_raster(rig):
     tiny = MapRaster(0.0, 0.0, 1.0, np.full((2, 2), OFFROAD, np.uint8), np.zeros((2, 2), np.float32))
     obs = rig.observe(scene_at(raster=tiny, ego_xy=(500.0, 500.0)), rng())
     assert obs["camera"].shape[0] == 3 and obs["lidar"][0].sum() > 0
+
+
+# ------------------------------------------------------------------------------- render ---
+def test_render_demo_writes_a_side_by_side_png(tmp_path):
+    from PIL import Image
+
+    from ablate.cli import main
+    out = tmp_path / "demo.png"
+    assert main(["render", "--demo", "--daylight", "night", "--out", str(out)]) == 0
+    img = Image.open(out)
+    # camera (64x256 -> 256x1024) + BEV (256) + map (256) + 2 gaps; caption strip below.
+    assert img.size == (1024 + 256 + 256 + 8, 256 + 22)
+    assert main(["render", "--demo", "--weather", "snow", "--out", str(out)]) == 2
+    assert main(["render", "--demo", "--out", str(tmp_path / "demo.jpg")]) == 2

@@ -70,8 +70,9 @@ def test_failure_isolation_resume_and_skip(tmp_path):
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "FAIL_SEED1").write_text("")
     cfgs = S.expand(b, ["late", "geometric", "lidar_only"], seeds=[0, 1])
+    # fork keeps the test fast; real sweeps spawn (the default)
     rows = S.sweep(cfgs, workers=2, runner=fake_runner, collector=fake_collector, progress=False,
-                   log=lambda m: None)
+                   log=lambda m: None, start_method="fork")
     st = {(r["fusion"], r["seed"]): r["status"] for r in rows}
     assert st[("late", 0)] == "done"
     assert st[("late", 1)] == "failed"          # interrupted
@@ -98,6 +99,13 @@ def test_failure_isolation_resume_and_skip(tmp_path):
     out = tmp_path / "summary.csv"
     S.write_summary(rows2, out)
     assert "skipped" in out.read_text()
+
+
+def test_spawned_worker_default_start_method(tmp_path):
+    cfgs = S.expand(base(tmp_path), ["late"], seeds=[0])
+    rows = S.sweep(cfgs, workers=1, runner=fake_runner, collector=fake_collector, progress=False,
+                   log=lambda m: None, cpus_per_run=1)
+    assert [r["status"] for r in rows] == ["done"]
 
 
 def test_cli_dry_run_and_summary(tmp_path, capsys):

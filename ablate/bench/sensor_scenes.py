@@ -10,9 +10,25 @@ from __future__ import annotations
 import numpy as np
 
 from ablate.bench import frames
-from ablate.bench.scene import (CROSSWALK, KERB, MARK_WHITE, MARK_YELLOW, OFFROAD, PEDESTRIAN, POLE, RED,
-                                ROAD, SIDEWALK, STATIC, STOP_LINE, VEHICLE, Boxes, LightHeads, MapRaster,
-                                Scene)
+from ablate.bench.scene import (
+    CROSSWALK,
+    KERB,
+    MARK_WHITE,
+    MARK_YELLOW,
+    OFFROAD,
+    PEDESTRIAN,
+    POLE,
+    RED,
+    ROAD,
+    SIDEWALK,
+    STATIC,
+    STOP_LINE,
+    VEHICLE,
+    Boxes,
+    LightHeads,
+    MapRaster,
+    Scene,
+)
 
 LANE_W = 3.5
 

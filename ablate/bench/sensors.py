@@ -33,16 +33,34 @@ from dataclasses import dataclass
 import numpy as np
 
 from ablate.bench import frames
-from ablate.bench.scene import (CROSSWALK, KERB, MARK_WHITE, MARK_YELLOW, OFFROAD, PEDESTRIAN, POLE,
-                                RED, ROAD, SIDEWALK, STATIC, STOP_LINE, VEHICLE, GREEN, YELLOW,
-                                Scene)
+from ablate.bench.scene import (
+    CROSSWALK,
+    DAYLIGHTS,
+    GREEN,
+    KERB,
+    MARK_WHITE,
+    MARK_YELLOW,
+    OFFROAD,
+    PEDESTRIAN,
+    RED,
+    ROAD,
+    SIDEWALK,
+    STATIC,
+    STOP_LINE,
+    VEHICLE,
+    WEATHERS,
+    YELLOW,
+    Scene,
+)
 
 BEV_SPLIT_Z = 0.2        # metres over road level: the two BEV height bins are below / above
 BEV_CLIP = 5             # counts per cell are clipped here and divided by it
 NEAR = 0.05              # camera near plane, metres
-LAMP_SIZE_M = 0.6        # lit lamp edge in metres (a real lamp is ~0.3 m: oversized 2x, see docs)
+LAMP_SIZE_M = 0.35       # lamp edge in metres (a real lamp is ~0.3 m); see LAMP_MIN_PX for distance
 LAMP_MIN_PX = 3.2        # bloom: a lit lamp is never drawn smaller than this many pixels across
+LAMP_MIN_COS = 0.5       # a head is seen lit within 60 deg of the direction it faces (visors)
 GROUND_MAX_M = 2000.0    # ground beyond this is sky (horizon)
+MIP_LEVELS = 5           # ground texture pyramid: 2x .. 32x the raster cell
 
 # Surface albedo (linear 0..1 RGB) by MapRaster class.
 _PALETTE = np.zeros((256, 3), np.float32)
@@ -79,7 +97,7 @@ class Weather:
     saturation: float       # colour saturation of the scene
     overcast: float         # 0 = blue sky, 1 = uniform grey sky
     fog_m: float            # e-folding distance of the fog / haze, metres
-    wet: float              # 0..1: darker, glossier road
+    wet: float              # 0..1: darker road surface
     rain: float             # 0..1: streak density on the camera
     cam_noise: float        # pixel noise sigma at noon (0..1 units); grows in the dark
     lidar_drop: float       # fraction of LiDAR returns lost
@@ -89,7 +107,7 @@ class Weather:
     directional: float      # weight of directional (sun) shading
 
 
-DAYLIGHTS = {
+DAYLIGHT_PARAMS = {
     "noon": Daylight(1.00, (1.00, 1.00, 1.00), (0.30, 0.50, 0.85), (0.72, 0.82, 0.93), 65, 30, False),
     "morning": Daylight(0.85, (1.00, 0.96, 0.88), (0.35, 0.52, 0.82), (0.85, 0.84, 0.82), 25, 100, False),
     "sunset": Daylight(0.70, (1.10, 0.82, 0.60), (0.30, 0.32, 0.60), (0.98, 0.62, 0.35), 6, 260, False),
@@ -98,7 +116,7 @@ DAYLIGHTS = {
     "night": Daylight(0.06, (0.70, 0.80, 1.10), (0.01, 0.015, 0.04), (0.05, 0.06, 0.10), -30, 0, True),
 }
 
-WEATHERS = {
+WEATHER_PARAMS = {
     #                 light  sat  overc  fog_m   wet  rain noise drop  sigma range clutter dirw
     "clear": Weather(1.00, 1.00, 0.00, 900.0, 0.0, 0.0, 0.008, 0.00, 0.02, 1.00, 0.000, 1.0),
     "cloudy": Weather(0.80, 0.75, 0.75, 450.0, 0.0, 0.0, 0.010, 0.00, 0.02, 1.00, 0.000, 0.3),
@@ -109,9 +127,12 @@ WEATHERS = {
 }
 
 
+assert tuple(WEATHER_PARAMS) == WEATHERS and tuple(DAYLIGHT_PARAMS) == DAYLIGHTS, "scene.py names changed"
+
+
 def _check_conditions(scene: Scene) -> tuple[Weather, Daylight]:
     try:
-        return WEATHERS[scene.weather], DAYLIGHTS[scene.daylight]
+        return WEATHER_PARAMS[scene.weather], DAYLIGHT_PARAMS[scene.daylight]
     except KeyError:
         raise ValueError(f"unknown weather/daylight {scene.weather!r}/{scene.daylight!r} "
                          f"(known: {', '.join(WEATHERS)} / {', '.join(DAYLIGHTS)})") from None
@@ -133,6 +154,45 @@ def _not_ego(boxes) -> np.ndarray:
     ly = boxes.xy[:, 0] * s - boxes.xy[:, 1] * c
     inside = (np.abs(lx) < boxes.size[:, 0] / 2) & (np.abs(ly) < boxes.size[:, 1] / 2) & (boxes.z0 < 0.5)
     return ~inside
+
+
+_MIP_CACHE: dict = {}
+_PALETTE4 = np.concatenate([(_PALETTE * 255.0 + 0.5).astype(np.uint8),
+                            (_IS_ROADLIKE * 255).astype(np.uint8)[:, None]], 1)      # [256,4]
+
+
+def _mips(raster) -> dict:
+    """Levels 1..MIP_LEVELS of a raster's colours (level k: cells 2^k times the raster's,
+    each a 2x2 box filter of the one below), flattened into one uint8 [N,4] table (RGB +
+    road fraction) with per-level offsets and shapes, plus an OFFROAD row at the end.
+    Built once per MapRaster and process (rasters are cached by the world, so the few maps
+    of a process share it)."""
+    key = id(raster.sem)
+    hit = _MIP_CACHE.get(key)
+    if hit is not None and hit[0] is raster.sem:
+        return hit[1]
+    c = _PALETTE4[raster.sem]
+    levels = []
+    for _ in range(MIP_LEVELS):
+        h, w = c.shape[0] // 2 * 2, c.shape[1] // 2 * 2
+        if h < 2 or w < 2:
+            break
+        q = c[0:h:2, 0:w:2].astype(np.uint16)
+        q += c[1:h:2, 0:w:2]
+        q += c[0:h:2, 1:w:2]
+        q += c[1:h:2, 1:w:2]
+        q += 2
+        q >>= 2
+        c = q.astype(np.uint8)
+        levels.append(c)
+    shapes = np.array([lv.shape[:2] for lv in levels], np.int64).reshape(-1, 2)
+    offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] * shapes[:, 1])[:-1]]).astype(np.int64)
+    table = np.concatenate([lv.reshape(-1, 4) for lv in levels] + [_PALETTE4[OFFROAD][None]])
+    mip = {"table": table, "shapes": shapes, "offsets": offsets, "res": float(raster.res)}
+    if len(_MIP_CACHE) >= 3:
+        _MIP_CACHE.pop(next(iter(_MIP_CACHE)))
+    _MIP_CACHE[key] = (raster.sem, mip)
+    return mip
 
 
 class SensorRig:
@@ -173,6 +233,7 @@ class SensorRig:
         # Ray directions in the ego frame, scaled so that t along d IS the camera depth.
         self._dirs = (d_cam @ cal.R_cam_from_ego).astype(np.float64)       # [P,3]
         self._dir_norm = np.linalg.norm(self._dirs, axis=1).astype(np.float32)
+        self._dx, self._dy, self._dz = (np.ascontiguousarray(self._dirs[:, k], np.float32) for k in range(3))
         self._origin = np.asarray(cal.cam_xyz, np.float64)
         self._f = float(f)
         dz = self._dirs[:, 2]
@@ -184,6 +245,12 @@ class SensorRig:
         self._g_xy = self._origin[:2] + tg[:, None] * self._dirs[self._gidx, :2]   # ego-frame ground points
         self._g_depth = tg.astype(np.float32)                                      # camera depth
         self._g_dist = (tg * self._dir_norm[self._gidx]).astype(np.float32)        # euclidean
+        # Ground footprint of each pixel (geometric mean of its width across and along the
+        # viewing direction) -> the mip level of the surface texture.
+        sin_graze = np.abs(dz[self._gidx]) / self._dir_norm[self._gidx]
+        fp = self._g_dist / f / np.sqrt(np.maximum(sin_graze, 1e-6))
+        self._g_log_fp = np.log2(np.maximum(fp, 1e-6)).astype(np.float32)
+        self._mip_px: dict = {}
         # Fine ground texture only near the camera (it would alias in the distance).
         self._g_tex_amp = (0.10 * np.exp(-self._g_dist / 25.0)).astype(np.float32)
         # Sky: elevation of each ray for the gradient.
@@ -205,6 +272,39 @@ class SensorRig:
         ang = np.arctan2(y, np.maximum(x, 1e-3))
         beam = np.exp(-(ang / 0.35) ** 2) * np.exp(-r / 40.0) * np.clip((x - 2.0) / 4.0, 0.0, 1.0)
         return (1.3 * beam).astype(np.float32)
+
+    # -- ground texture filtering: a mip-map of the surface colours per map ---------------
+    def _ground_colour(self, raster, world: np.ndarray, sem: np.ndarray):
+        """Albedo [G,3] and road fraction [G] of the ground pixels: the raster's own cells
+        where a pixel covers about one cell, coarser mip levels where it covers many (so thin
+        lane lines fade into the distance instead of breaking up into random dashes)."""
+        mip = _mips(raster)
+        key = (mip["res"], mip["shapes"].tobytes())
+        per = self._mip_px.get(key)
+        if per is None:        # per-pixel level constants (the footprints are fixed per rig)
+            level = np.clip(np.floor(self._g_log_fp - math.log2(mip["res"])), 0, len(mip["shapes"]))
+            level = level.astype(np.int64)
+            far = np.nonzero(level > 0)[0]
+            lv = level[far] - 1
+            per = (far, 1.0 / (mip["res"] * 2.0 ** level[far]), mip["shapes"][lv, 0], mip["shapes"][lv, 1],
+                   mip["offsets"][lv])
+            if len(self._mip_px) >= 8:
+                self._mip_px.clear()
+            self._mip_px[key] = per
+        col = _PALETTE[sem]
+        road = _IS_ROADLIKE[sem].astype(np.float32)
+        far, inv_cell, hk, wk, off = per
+        if len(far) == 0 or len(mip["shapes"]) == 0:
+            return col, road
+        wf = world[far]
+        j = np.floor((wf[:, 0] - raster.x0) * inv_cell).astype(np.int64)
+        i = np.floor((wf[:, 1] - raster.y0) * inv_cell).astype(np.int64)
+        flat = off + i * wk + j
+        flat[(i < 0) | (i >= hk) | (j < 0) | (j >= wk)] = len(mip["table"]) - 1
+        v = mip["table"][flat].astype(np.float32) * np.float32(1 / 255)
+        col[far] = v[:, :3]
+        road[far] = v[:, 3]
+        return col, road
 
     def _background(self, weather: Weather, day: Daylight) -> dict:
         """Per-condition constant layers of the image: sky, ground lighting, ground fog."""
@@ -271,11 +371,12 @@ class SensorRig:
             world[raised] = pw
             zbuf[gi[raised]] = t
             fog[gi[raised], 0] = self._fog(t * self._dir_norm[gi[raised]], weather)
+        col, roadlike = self._ground_colour(scene.map, world, sem)
         tex = _hash01(np.floor(world[:, 0] * 2.0), np.floor(world[:, 1] * 2.0)) - 0.5
         shade = 1.0 + self._g_tex_amp * tex
         if weather.wet > 0:
-            shade = np.where(_IS_ROADLIKE[sem], shade * np.float32(1.0 - 0.35 * weather.wet), shade)
-        albedo[gi] = _PALETTE[sem] * shade[:, None]
+            shade *= 1.0 - np.float32(0.35 * weather.wet) * roadlike
+        albedo[gi] = col * shade[:, None]
 
         # ---- boxes and traffic lights, z-buffered against the ground and each other --
         sun_yaw = float(frames.world_yaw_to_ego(math.radians(day.sun_az_deg), scene.ego_heading))
@@ -289,7 +390,7 @@ class SensorRig:
         img = albedo * light
         img *= bg["tint"]
         img += emit
-        fog[glow] *= 0.5                  # lamps shine through fog more than reflected light does
+        fog[glow] *= 0.35                 # lamps shine through fog more than reflected light does
         img += (bg["fog_col"] - img) * fog
         if weather.saturation < 1.0:
             luma = (img[:, :1] * np.float32(0.299) + img[:, 1:2] * np.float32(0.587)
@@ -378,38 +479,43 @@ class SensorRig:
         k = np.arange(total) - np.repeat(start, cnt)
         rwb = rw[bi]
         pix = (rect[bi, 1] + k // rwb) * w + rect[bi, 0] + k % rwb
-        # Ray / oriented-box slab test in each box's local frame (t = camera depth).
-        c, s = np.cos(yaw), np.sin(yaw)
+        # Ray / oriented-box slab test in each box's local frame (t = camera depth), float32.
+        c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
         o = self._origin
-        ox = (o[0] - xy[:, 0]) * c + (o[1] - xy[:, 1]) * s
-        oy = -(o[0] - xy[:, 0]) * s + (o[1] - xy[:, 1]) * c
-        oz = o[2] - z0 - size[:, 2] / 2
-        half = size / 2
-        d = self._dirs[pix]
+        ox = ((o[0] - xy[:, 0]) * c + (o[1] - xy[:, 1]) * s).astype(np.float32)
+        oy = (-(o[0] - xy[:, 0]) * s + (o[1] - xy[:, 1]) * c).astype(np.float32)
+        oz = (o[2] - z0 - size[:, 2] / 2).astype(np.float32)
+        half = (size / 2).astype(np.float32)
+        dx, dy, dz = self._dx[pix], self._dy[pix], self._dz[pix]
         cb, sb = c[bi], s[bi]
-        dl = np.stack([d[:, 0] * cb + d[:, 1] * sb, -d[:, 0] * sb + d[:, 1] * cb, d[:, 2]], 1)
-        ol = np.stack([ox[bi], oy[bi], oz[bi]], 1)
-        hb = half[bi]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / np.where(np.abs(dl) < 1e-12, 1e-12, dl)
-            t1 = (-hb - ol) * inv
-            t2 = (hb - ol) * inv
-        tlo = np.minimum(t1, t2)
-        thi = np.maximum(t1, t2)
+        dlx = dx * cb + dy * sb
+        dly = dy * cb - dx * sb
+        tlo, thi, dls = [], [], []
+        for dl, oo, hh_ in ((dlx, ox, half[:, 0]), (dly, oy, half[:, 1]), (dz, oz, half[:, 2])):
+            inv = np.float32(1.0) / np.where(np.abs(dl) < 1e-9, np.float32(1e-9), dl)
+            ob, hb_ = oo[bi], hh_[bi]
+            t1 = (-hb_ - ob) * inv
+            t2 = (hb_ - ob) * inv
+            tlo.append(np.minimum(t1, t2))
+            thi.append(np.maximum(t1, t2))
+            dls.append(dl)
+        tlo = np.stack(tlo, 1)
         axis = tlo.argmax(1)
-        tmin = np.take_along_axis(tlo, axis[:, None], 1)[:, 0]
-        tmax = thi.min(1)
-        hit = (tmax >= tmin) & (tmin > NEAR)
-        if not hit.any():
+        tmin = tlo.max(1)
+        tmax = np.minimum(np.minimum(thi[0], thi[1]), thi[2])
+        hit = np.nonzero((tmax >= tmin) & (tmin > NEAR))[0]
+        if len(hit) == 0:
             return
-        pix, bi, tmin, axis, dl, ol, hb = pix[hit], bi[hit], tmin[hit], axis[hit], dl[hit], ol[hit], hb[hit]
-        tmin32 = tmin.astype(np.float32)
-        np.minimum.at(zbuf, pix, tmin32)
-        win = tmin32 <= zbuf[pix]
-        pix, bi, tmin, axis, dl, ol, hb = pix[win], bi[win], tmin[win], axis[win], dl[win], ol[win], hb[win]
-        # Local hit point and entry face.
-        p = ol + tmin[:, None] * dl
-        sign = -np.sign(np.take_along_axis(dl, axis[:, None], 1)[:, 0])   # outward normal sign
+        pix, tmin = pix[hit], tmin[hit]
+        np.minimum.at(zbuf, pix, tmin)
+        front = tmin <= zbuf[pix]               # the pairs that won their pixel
+        win, pix, tmin = hit[front], pix[front], tmin[front]
+        bi, axis = bi[win], axis[win]
+        dl = np.stack([dls[0][win], dls[1][win], dz[win]], 1)
+        hb = half[bi]
+        # Local hit point (z from the box centre) and entry face.
+        p = np.stack([ox[bi], oy[bi], oz[bi]], 1) + tmin[:, None] * dl
+        sign = -np.sign(dl[np.arange(len(axis)), axis])   # outward normal sign
         face = axis * 2 + (sign > 0)          # 0:-x(rear) 1:+x(front) 2:-y(right) 3:+y(left) 4:bottom 5:top
         # Shading by sun: outward normals in the ego frame.
         cbi, sbi = c[bi], s[bi]
@@ -448,14 +554,13 @@ class SensorRig:
             col[ped & (zl > 0.84 * hh)] = (0.80, 0.62, 0.50)          # head
             col[ped & (zl < 0.45 * hh)] *= 0.45                         # legs
         stat = kind == STATIC
-        if stat.any():
-            band = (np.floor(zl / np.maximum(hh, 1e-3) * 4.0) % 2 == 1)
-            col[stat & band & (face != 5)] = (0.95, 0.95, 0.95)         # reflective stripes
+        if stat.any():                         # cones / barriers (not railings): reflective bands
+            band = (np.floor(zl / np.maximum(hh, 1e-3) * 4.0) % 2 == 1) & (hb[:, 0] < 1.5) & (face != 5)
+            col[stat & band] = (0.95, 0.95, 0.95)
         # Headlight illumination of objects (ego frame hit points).
-        cam_pt = self._origin[None, :2] + tmin[:, None] * self._dirs[pix, :2]
         lit = amb * shade
         if day.lights_on:
-            lit = lit + self._headlight(cam_pt[:, 0], cam_pt[:, 1])
+            lit = lit + self._headlight(self._origin[0] + tmin * self._dx[pix], self._origin[1] + tmin * self._dy[pix])
         albedo[pix] = col
         light[pix, 0] = lit
         emit[pix] = e
@@ -475,7 +580,7 @@ class SensorRig:
         to_cam = cam[None, :2] - lights.xyz[:, :2]
         facing = np.cos(lights.facing) * to_cam[:, 0] + np.sin(lights.facing) * to_cam[:, 1]
         facing = facing / np.maximum(np.hypot(to_cam[:, 0], to_cam[:, 1]), 1e-6)
-        for i in np.nonzero((depth > 0.5) & (facing > 0.1))[0]:
+        for i in np.nonzero((depth > 0.5) & (facing > LAMP_MIN_COS))[0]:
             size = max(LAMP_SIZE_M * self._f / depth[i], LAMP_MIN_PX)
             half = size / 2
             row = _LAMP_ROW.get(int(lights.state[i]), 0)

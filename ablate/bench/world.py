@@ -34,6 +34,7 @@ from ablate.bench.spatial_index import PointGrid
 LANE_W = 3.5            # lane width, m
 SIDEWALK_W = 3.0        # sidewalk width, m
 CROSSWALK_W = 3.0       # crosswalk depth (along the road), m
+JUNCTION_EXTRA = 4.5    # stop line = widest arm's half road + crosswalk + this (turn radii >= 9 m)
 SIDEWALK_H = 0.15       # kerb / sidewalk height over the road, m
 TOWN_SPEED = 9.0        # town speed limit, m/s
 TURN_SPEED = 6.0        # speed limit on junction turn connectors, m/s
@@ -363,7 +364,7 @@ def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_c
     for nd, arms in arms_of.items():
         nmax = max(lanes_of_arm[nd].values())
         corner = len(arms) == 2
-        h = (10.0 + nmax * LANE_W) if corner else (nmax * LANE_W + CROSSWALK_W + 1.5)
+        h = (10.0 + nmax * LANE_W) if corner else (nmax * LANE_W + CROSSWALK_W + JUNCTION_EXTRA)
         J = Junction(len(w.junctions), nodes[nd], arms, h, signalised=not corner,
                      offset=float(rng.uniform(0, 60.0)))
         J.arm_lanes = {a: (lanes_of_arm[nd][a], lanes_of_arm[nd][a]) for a in arms}
@@ -427,7 +428,7 @@ def _finish_junctions(w: World, juncs: dict, roads_in: dict, roads_out: dict) ->
             # crosswalk across the whole arm between the junction box and the stop line
             t = J.h - 0.5 - CROSSWALK_W / 2
             half = max(n_in, n_out) * LANE_W
-            w.crosswalks.append(Crosswalk(C + t * u - (half + 1.5) * r, C + t * u + (half + 1.5) * r, J.idx, ai))
+            w.crosswalks.append(Crosswalk(C + t * u - (half + 2.3) * r, C + t * u + (half + 2.3) * r, J.idx, ai))
             # near-side head (right of the approaching traffic) and a far-side head
             opp = OPP[a]
             n_far = J.arm_lanes[opp][1] if opp in J.arm_lanes else n_in
@@ -796,11 +797,10 @@ def build_raster(world: World) -> MapRaster:
         pts = grid_pts(C[0] - J.h, C[0] + J.h, C[1] - J.h, C[1] + J.h)
         dx, dy = pts[:, 0] - C[0], pts[:, 1] - C[1]
         in_cross = (np.abs(dy) <= hwx) | (np.abs(dx) <= hwy)
-        # rounded kerb corners: sidewalk only within (h - hw) of the square's corner
-        cx = np.sign(dx) * J.h - dx
-        cy = np.sign(dy) * J.h - dy
-        rr = np.minimum(J.h - hwy, J.h - hwx)
-        corner_road = np.hypot(cx, cy) > rr
+        # rounded kerb corners: a fillet of radius rr between the two road edges
+        rr = J.h - max(hwx, hwy)
+        ax, ay = np.abs(dx) - hwy, np.abs(dy) - hwx
+        corner_road = (ax < rr) & (ay < rr) & (np.hypot(rr - ax, rr - ay) > rr)
         put(pts[in_cross | corner_road], ROAD, 0.0)
     for ln in world.lanes:
         if ln.kind == "connector":

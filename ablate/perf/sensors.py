@@ -24,16 +24,19 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the results as JSON")
 
 
-def _median_ms(fn, frames: int) -> float:
+def _median_ms(fn, frames: int) -> tuple[float, float]:
+    """(median wall-clock ms, median CPU ms of this thread) per call.  The CPU time is the
+    better figure on a shared machine: it does not count time the thread spent preempted."""
     import numpy as np
     for _ in range(3):
         fn(0)
-    times = []
+    wall, cpu = [], []
     for i in range(frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn(i)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return float(np.median(wall) * 1e3), float(np.median(cpu) * 1e3)
 
 
 def measure(preset: str, frames: int = 60) -> dict:
@@ -50,15 +53,18 @@ def measure(preset: str, frames: int = 60) -> dict:
     base = dense_scene(0)
     scenes = [dataclasses.replace(base, weather=w, daylight=d) for w, d in CONDITIONS]
     rng = np.random.default_rng(0)
-    cam_ms = _median_ms(lambda i: rig.camera(scenes[i % len(scenes)], rng), frames)
-    lidar_ms = _median_ms(lambda i: rig.bev(rig.lidar_points(scenes[i % len(scenes)], rng)), frames)
+    rig.camera(base, rng)                        # builds the per-map texture pyramid once
+    cam_ms, cam_cpu = _median_ms(lambda i: rig.camera(scenes[i % len(scenes)], rng), frames)
+    lidar_ms, lidar_cpu = _median_ms(lambda i: rig.bev(rig.lidar_points(scenes[i % len(scenes)], rng)), frames)
     pts = rig.lidar_points(base, rng)
-    points_ms = _median_ms(lambda i: rig.lidar_points(scenes[i % len(scenes)], rng), frames)
+    points_ms, points_cpu = _median_ms(lambda i: rig.lidar_points(scenes[i % len(scenes)], rng), frames)
     return {"preset": preset, "camera_hw": list(cal.image_hw), "bev_hw": list(cal.bev_hw),
             "lidar_rays": int(cfg.sensors.lidar_channels * cfg.sensors.lidar_azimuths),
-            "lidar_points": int(len(pts)), "boxes": len(base.boxes),
-            "camera_ms": round(cam_ms, 3), "lidar_bev_ms": round(lidar_ms, 3),
-            "lidar_points_ms": round(points_ms, 3), "frames": frames}
+            "lidar_points": int(len(pts)), "boxes": len(base.boxes), "frames": frames,
+            "camera_ms": round(cam_ms, 3), "lidar_bev_ms": round(lidar_ms, 3), "lidar_points_ms": round(points_ms, 3),
+            "camera_cpu_ms": round(cam_cpu, 3), "lidar_bev_cpu_ms": round(lidar_cpu, 3),
+            "lidar_points_cpu_ms": round(points_cpu, 3), "load_avg_1m": round(os.getloadavg()[0], 2),
+            "cpus": os.cpu_count()}
 
 
 def main(args) -> int:
@@ -69,18 +75,21 @@ def main(args) -> int:
     for r in rows:
         if r["preset"] == "quick":
             r["target_ms"] = TARGET_MS
-            r["within_target"] = r["camera_ms"] <= TARGET_MS and r["lidar_bev_ms"] <= TARGET_MS
+            r["within_target"] = r["camera_cpu_ms"] <= TARGET_MS and r["lidar_bev_cpu_ms"] <= TARGET_MS
     if args.json:
         print(json.dumps({"bench": "sensors", "results": rows}, indent=2))
         return 0
-    print(f"{'preset':<8}{'camera':>10}{'lidar+bev':>12}{'(points)':>10}   image      bev       rays  points")
+    print("median ms per frame, one thread: CPU time (wall clock)")
+    print(f"{'preset':<8}{'camera':>16}{'lidar+bev':>16}{'(points only)':>16}   image     bev      rays  points")
     for r in rows:
-        print(f"{r['preset']:<8}{r['camera_ms']:>8.2f}ms{r['lidar_bev_ms']:>10.2f}ms{r['lidar_points_ms']:>8.2f}ms"
-              f"   {r['camera_hw'][0]}x{r['camera_hw'][1]:<6} {r['bev_hw'][0]}x{r['bev_hw'][1]:<6}"
+        cells = [f"{r[k + '_cpu_ms']:.2f} ({r[k + '_ms']:.2f})" for k in ("camera", "lidar_bev", "lidar_points")]
+        print(f"{r['preset']:<8}{cells[0]:>16}{cells[1]:>16}{cells[2]:>16}"
+              f"   {r['camera_hw'][0]}x{r['camera_hw'][1]:<5} {r['bev_hw'][0]}x{r['bev_hw'][1]:<5}"
               f"{r['lidar_rays']:>7}{r['lidar_points']:>8}")
     for r in rows:
         if "target_ms" in r:
             ok = "within" if r["within_target"] else "OVER"
-            print(f"quick target <= {TARGET_MS:.0f} ms each: {ok} (medians of {r['frames']} frames, "
-                  f"dense scene of {r['boxes']} boxes, 6 weather/daylight conditions)")
+            print(f"quick target <= {TARGET_MS:.0f} ms CPU each: {ok} ({r['frames']} frames of a dense scene with "
+                  f"{r['boxes']} boxes under 6 weather/daylight pairs; load average {r['load_avg_1m']} "
+                  f"on {r['cpus']} cpus)")
     return 0

@@ -1,0 +1,403 @@
+"""The privileged rule-based expert: it reads the simulator state (route, lights, every actor
+and its plan) and drives like a careful human.
+
+Rules (docs/benchmark.md states the numbers):
+* follows the route polyline with pure pursuit (look-ahead 4-12 m growing with speed);
+* speed = min(speed limit, curvature limit a_lat <= 2.0 m/s^2, IDM behind anything in its
+  corridor): vehicles (incl. those predicted along their own planned lanes to enter the
+  corridor within 2.5 s: cut-ins, red-light runners), pedestrians (predicted along their
+  walking path 3 s ahead) and static obstacles;
+* lights: stops for red, and for yellow when it can stop at <= 3.5 m/s^2; it starts braking
+  for a red light at most BRAKE_START_M = 25 m before the stop line; waits at a green light if
+  the junction holds a vehicle of another approach or the exit lane has no room;
+* avoids static obstacles that block its lane by a lane change to a free same-direction lane
+  (a lateral offset of one lane width), waiting behind the obstacle until the gap is free.
+
+`drive_suite` drives the expert over a suite (optionally on a process pool) and returns the
+RouteRecords; `ablate evaluate --agent expert` reuses it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ablate.bench.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
+from ablate.bench.scene import GREEN, RED, YELLOW
+from ablate.bench.world import LANE_W
+
+BRAKE_START_M = 25.0     # never starts braking for a red light earlier than this before the line
+A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
+B_COMF = 2.5             # comfortable deceleration, m/s^2
+YELLOW_B = 3.5           # stops for yellow only if it can with this deceleration
+STOP_BEFORE_M = 1.5      # front bumper stops this far before a stop line
+
+
+def _smooth(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+class Expert:
+    """`Expert(env)`; `act(obs=None) -> float32 [2]` action in the env's convention."""
+
+    def __init__(self, env):
+        self.env = env
+        self.reset()
+
+    def reset(self) -> None:
+        self.zones = []          # avoidance zones: [s_a, s_b, offset, started]
+        self.committed = set()   # stop-line indices where it decided to go on yellow
+        self._zone_ids = set()
+
+    # ---------------------------------------------------------------- helpers
+    def _path(self, ahead: float):
+        env = self.env
+        r = env.route
+        i0 = max(0, env.idx - 3)
+        i1 = min(len(r.s), env.idx + int(ahead) + 2)
+        return r, i0, i1
+
+    def _project(self, pts, P, hd, S):
+        """Nearest path point of each query point: (s, signed lateral (right +), index)."""
+        d = pts[:, None, :] - P[None, :, :]
+        dd = d[..., 0] ** 2 + d[..., 1] ** 2
+        k = np.argmin(dd, axis=1)
+        dk = d[np.arange(len(pts)), k]
+        c, s = np.cos(hd[k]), np.sin(hd[k])
+        along = dk[:, 0] * c + dk[:, 1] * s
+        lat = c * dk[:, 1] - s * dk[:, 0]
+        return S[k] + along, lat, k, np.sqrt(dd[np.arange(len(pts)), k])
+
+    def _predict_vehicle(self, v: TrafficVehicle, taus):
+        w = self.env.world
+        out = []
+        for tau in taus:
+            dist = v.s + v.speed * tau
+            lane = v.lane_id
+            plan = list(v.plan)
+            while dist > w.lanes[lane].length and plan:
+                dist -= w.lanes[lane].length
+                lane = plan.pop(0)
+            ln = w.lanes[lane]
+            out.append(ln.lane.position(min(dist, ln.length), 0.0))
+        return out
+
+    def _predict_ped(self, p: Pedestrian, taus):
+        if not p.walking:
+            return [p.position] * len(taus)
+        out = []
+        for tau in taus:
+            rem = p.speed_pref * tau
+            pos = p.position.copy()
+            seg = p.seg
+            while rem > 0 and seg < len(p.path) - 1:
+                d = p.path[seg + 1] - pos
+                L = float(np.hypot(*d))
+                if L <= rem:
+                    pos = p.path[seg + 1].copy()
+                    rem -= L
+                    seg += 1
+                else:
+                    pos = pos + d / L * rem
+                    rem = 0
+            out.append(pos)
+        return out
+
+    def _remaining_walk(self, p: Pedestrian):
+        out = []
+        pos = p.position
+        for k in range(p.seg + 1, len(p.path)):
+            d = p.path[k] - pos
+            L = float(np.hypot(*d))
+            for t in np.arange(0.5, L + 1e-6, 0.7):
+                out.append(pos + d * (t / max(L, 1e-6)))
+            pos = p.path[k]
+        return out
+
+    # ---------------------------------------------------------------- main
+    def act(self, obs=None) -> np.ndarray:
+        env = self.env
+        e = env.ego
+        w = env.world
+        v = float(e.speed)
+        r, i0, i1 = self._path(max(70.0, v * 7.0))
+        P0, hd, S = r.xy[i0:i1], r.heading[i0:i1], r.s[i0:i1]
+        nrm = np.stack([-np.sin(hd), np.cos(hd)], 1)
+        ego_s, ego_lat, _, _ = self._project(e.position[None], P0, hd, S)
+        ego_s, ego_lat = float(ego_s[0]), float(ego_lat[0])
+        half_l = EgoVehicle.LENGTH / 2
+
+        # ---- static obstacles blocking the route: plan lane-change zones
+        self._plan_zones(P0, hd, S, ego_s)
+        off = np.zeros(len(S))
+        for z in self.zones:
+            s_a, s_b, o, started = z
+            # gate: do not start moving over while the target lane is busy
+            if ego_s > s_a - 25.0 and (not started or abs(ego_lat) < 1.0) and ego_s < s_a:
+                # (re)check the target lane until we have moved over by a metre
+                started = z[3] = self._lane_free(P0, hd, S, ego_s, s_b, o)
+            if not started:
+                continue
+            ramp_in = _smooth((S - (s_a - 18.0)) / 18.0)
+            ramp_out = 1.0 - _smooth((S - s_b) / 18.0)
+            prof = o * np.minimum(ramp_in, ramp_out)
+            off = np.where(np.abs(prof) > np.abs(off), prof, off)
+        self.zones = [z for z in self.zones if z[1] + 20.0 > ego_s]
+        P = P0 + off[:, None] * nrm
+
+        # ---- speed limit and curvature
+        dh = np.diff(np.unwrap(hd))
+        ds = np.maximum(np.diff(S), 1e-3)
+        kappa = np.abs(np.convolve(dh / ds, np.ones(5) / 5, mode="same"))
+        v_curve = np.sqrt(A_LAT / np.maximum(kappa, 1e-4))
+        lim = np.minimum(r.speed[i0:i1][:-1], v_curve)
+        ahead = np.maximum(S[:-1] - ego_s, 0.0)
+        v_allow = np.sqrt(lim ** 2 + 2 * B_COMF * ahead)
+        v_ref = float(min(np.min(v_allow), r.speed[min(env.idx, len(r.speed) - 1)] + 0.0))
+        v_ref = max(v_ref, 0.5)
+        acc = idm(v, v_ref, None, 0.0, a_max=2.5)
+
+        # ---- obstacles in the corridor
+        gaps = []     # (gap to front bumper, speed of obstacle)
+        objs = env.actors.grid.query(e.position, 60.0)
+        taus_v = (0.5, 1.0, 1.5, 2.0, 2.5)
+        taus_p = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+        for o in objs:
+            if isinstance(o, Pedestrian) and getattr(o, "hit", False):
+                continue
+            rel = o.position - e.position
+            if rel @ np.array([math.cos(e.heading), math.sin(e.heading)]) < -8.0:
+                continue
+            if isinstance(o, TrafficVehicle):
+                pts = [o.position] + self._predict_vehicle(o, taus_v)
+                margin = 0.45
+            elif isinstance(o, Pedestrian):
+                pts = [o.position] + self._predict_ped(o, taus_p)
+                if o.walking and o.crossing:
+                    # a crossing pedestrian: yield to its whole remaining walk across the road
+                    pts += self._remaining_walk(o)
+                margin = 0.9
+            else:
+                pts = [o.position]
+                margin = 0.4
+            pts = np.asarray(pts)
+            so, lo, k, dist = self._project(pts, P, hd, S)
+            # lateral half extent of the object seen across the path
+            dpsi = o.heading - hd[k]
+            ext = np.abs(np.cos(dpsi)) * o.size[1] / 2 + np.abs(np.sin(dpsi)) * o.size[0] / 2
+            inside = (np.abs(lo) < EgoVehicle.WIDTH / 2 + ext + margin) & (dist < 6.0)
+            if not inside.any():
+                continue
+            lon_ext = np.abs(np.cos(dpsi)) * o.size[0] / 2 + np.abs(np.sin(dpsi)) * o.size[1] / 2
+            for n in np.nonzero(inside)[0]:
+                g = float(so[n] - ego_s - half_l - lon_ext[n])
+                if g < -half_l - 1.0:
+                    continue       # behind us
+                if n == 0:
+                    vo = float(getattr(o, "speed", 0.0)) * float(np.cos(dpsi[0])) if isinstance(o, TrafficVehicle) else 0.0
+                    gaps.append((g, max(vo, 0.0)))
+                    break
+                if isinstance(o, Pedestrian):
+                    gaps.append((max(g - 1.0, 0.0), 0.0))
+                    break
+                # predicted conflict at time tau: relevant if we would be there around then
+                tau = taus_v[n - 1]
+                if isinstance(o, TrafficVehicle) and abs(math.cos(dpsi[n])) > 0.85 and lo[0] * lo[n] > 0 \
+                        and abs(lo[0]) < abs(lo[n]):
+                    continue       # same-direction vehicle drifting away from us
+                if g < max(v, 1.0) * (tau + 1.5) + 3.0:
+                    gaps.append((max(g, 0.0), 0.0))
+                    break
+
+        # ---- lights and junction rules
+        stop_gap = self._light_gap(ego_s, v, half_l)
+        if stop_gap is not None:
+            gaps.append((stop_gap, 0.0))
+
+        for g, vo in gaps:
+            a = idm(v, v_ref, max(g, 0.01), v - vo, a_max=2.5, b=3.0, s0=2.0 if vo < 0.5 else 3.0, T=1.0)
+            acc = min(acc, a)
+            if g < v * v / (2 * 6.0) + 0.5 and v > 0.5:
+                acc = -8.0
+        if v < 0.3 and acc < 0.3:
+            acc = -2.0          # hold still
+        a_cmd = acc / EgoVehicle.MAX_ACCEL if acc >= 0 else acc / EgoVehicle.MAX_BRAKE
+
+        # ---- steering: pure pursuit on the (offset) path
+        Ld = float(np.clip(2.5 + 0.45 * v, 3.5, 11.0))
+        tgt_s = ego_s + Ld
+        k = min(int(np.searchsorted(S, tgt_s)), len(S) - 1)
+        p = P[k]
+        c, s_ = math.cos(e.heading), math.sin(e.heading)
+        rx, ry = p[0] - e.position[0], p[1] - e.position[1]
+        dx, dy = c * rx + s_ * ry, -s_ * rx + c * ry
+        L2 = max(dx * dx + dy * dy, 1.0)
+        kap = 2.0 * dy / L2
+        beta = math.asin(float(np.clip(kap * EgoVehicle.LENGTH / 2, -0.99, 0.99)))
+        delta = math.atan(2.0 * math.tan(beta))
+        steer = delta / EgoVehicle.MAX_STEER
+        return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
+
+    def _light_gap(self, ego_s, v, half_l):
+        env = self.env
+        w = env.world
+        front = ego_s + half_l
+        for n, (s_stop, j, arm) in enumerate(env.route.stops):
+            d = s_stop - front - STOP_BEFORE_M + 1.0
+            if s_stop < front - 0.5:
+                continue
+            if d > max(BRAKE_START_M, 45.0):
+                return None
+            J = w.junctions[j]
+            st = J.state(arm, env.t)
+            if n in self.committed:
+                return None
+            if st == YELLOW:
+                if d > v * v / (2 * YELLOW_B) and d <= BRAKE_START_M:
+                    return max(d - 1.0, 0.0)
+                if d <= v * v / (2 * YELLOW_B):
+                    self.committed.add(n)
+                return None
+            if st == RED:
+                return max(d - 1.0, 0.0) if d <= BRAKE_START_M else None
+            # green: wait if the junction holds another approach or the exit has no room
+            if d < 12.0:
+                occ = env.actors.junction_occupants.get(j, set())
+                ego_arm = None
+                el = env.actors.ego_lane
+                if el is not None:
+                    ln = w.lanes[el[0]]
+                    if ln.kind == "connector":
+                        ego_arm = ln.arm
+                if ego_arm is None and any(a != arm for a in occ):
+                    return max(d - 1.0, 0.0)
+                if ego_arm is None and self._exit_blocked(s_stop):
+                    return max(d - 1.0, 0.0)
+                if J.time_to_change(arm, env.t) < 0.0:
+                    return None
+            return None
+        return None
+
+    def _exit_blocked(self, s_stop) -> bool:
+        env = self.env
+        r = env.route
+        k = int(np.searchsorted(r.s, s_stop))
+        # the first road lane after the connector
+        seen_conn = False
+        for i in range(k, min(len(r.s), k + 60)):
+            ln = env.world.lanes[int(r.lane[i])]
+            if ln.kind == "connector":
+                seen_conn = True
+            elif seen_conn:
+                for (s2, o) in env.actors.buckets.get(ln.idx, ()):
+                    if o is env.ego:
+                        continue
+                    if s2 < 10.0 and getattr(o, "speed", 0.0) < 1.5:
+                        return True
+                return False
+        return False
+
+    def _plan_zones(self, P, hd, S, ego_s):
+        env = self.env
+        w = env.world
+        sts = [o for o in env.actors.statics if o.blocking and o.actor_id not in self._zone_ids]
+        if not sts:
+            return
+        pts = np.array([o.position for o in sts])
+        near = np.hypot(*(pts - env.ego.position[None]).T) < 60.0
+        if not near.any():
+            return
+        sts = [o for o, n in zip(sts, near) if n]
+        pts = pts[near]
+        so, lo, k, dist = self._project(pts, P, hd, S)
+        hits = [(float(so[n]), o, int(k[n])) for n, o in enumerate(sts)
+                if abs(lo[n]) < EgoVehicle.WIDTH / 2 + o.size[1] / 2 + 0.6 and so[n] > ego_s + 5.0 and dist[n] < 6.0]
+        if not hits:
+            return
+        hits.sort(key=lambda h: h[0])
+        s_a = hits[0][0]
+        group = [h for h in hits if h[0] < s_a + 20.0]
+        s_b = max(h[0] for h in group) + 6.0
+        first = group[0][1]
+        ob_lane = w.lanes[first.lane_id] if first.lane_id >= 0 else None
+        if ob_lane is None:
+            return
+        # lateral offset (relative to the route) of the obstacle lane's centre, then of its neighbours
+        c_pt = ob_lane.lane.position(min(max(first.s, 0.0), ob_lane.length), 0.0)
+        _, rel_c, _, _ = self._project(c_pt[None], P, hd, S)
+        rel_c = float(rel_c[0])
+        targets = []
+        if ob_lane.left >= 0:
+            targets.append(rel_c - LANE_W)
+        if ob_lane.right >= 0:
+            targets.append(rel_c + LANE_W)
+        if not targets:
+            for h in group:
+                self._zone_ids.add(h[1].actor_id)
+            return
+        o = min(targets, key=abs)
+        for z in self.zones:
+            if z[0] - 8.0 <= s_a <= z[1] + 15.0:      # same obstacle group: extend the zone
+                z[1] = max(z[1], s_b)
+                for h in group:
+                    self._zone_ids.add(h[1].actor_id)
+                return
+        self.zones.append([s_a - 3.0, s_b, float(o), False])
+        for h in group:
+            self._zone_ids.add(h[1].actor_id)
+
+    def _lane_free(self, P, hd, S, ego_s, s_b, o) -> bool:
+        """Whether the lane at lateral offset o is free for the whole manoeuvre: nobody
+        beside us, followers far enough back for their closing speed (3 s), leaders ahead."""
+        env = self.env
+        v_e = float(env.ego.speed)
+        objs = [x for x in env.actors.grid.query(env.ego.position, 70.0) if isinstance(x, TrafficVehicle)]
+        if not objs:
+            return True
+        pts = np.array([x.position for x in objs])
+        so, lo, _, dist = self._project(pts, P, hd, S)
+        for x, s_o, l_o, d in zip(objs, so, lo, dist):
+            if abs(l_o - o) > 2.4 or d > 8.0:
+                continue
+            rel = s_o - ego_s
+            if rel < 0:
+                if -rel < 8.0 + max(0.0, x.speed - v_e) * 3.0:
+                    return False
+            elif rel < s_b - ego_s + 10.0:
+                if rel < 10.0 + max(0.0, v_e - x.speed) * 2.0 or x.speed < 1.0:
+                    return False
+        return True
+
+
+# --------------------------------------------------------------------------- suites
+def drive_route(spec, cfg, seed: int | None = None, max_steps: int | None = None):
+    """Drive one route with the expert (sensors off); returns its RouteRecord."""
+    from ablate.bench.env import DrivingEnv  # noqa: PLC0415
+    env = DrivingEnv(spec, cfg, sensors=False, seed=seed if seed is not None else cfg.seed)
+    env.reset()
+    ex = Expert(env)
+    n = 0
+    while True:
+        _, _, term, trunc, info = env.step(ex.act())
+        n += 1
+        if term or trunc or (max_steps and n >= max_steps):
+            return info.get("record") or env._end("Failed - TO", True)[4]["record"]
+
+
+def _drive_one(args):
+    spec, cfg = args
+    return drive_route(spec, cfg)
+
+
+def drive_suite(suite_name: str, cfg, workers: int = 1) -> list:
+    """Expert RouteRecords over a suite, in route order (process pool when workers > 1)."""
+    from ablate.bench.suites import get_suite  # noqa: PLC0415
+    specs = get_suite(suite_name, cfg.world)
+    if workers <= 1:
+        return [drive_route(s, cfg) for s in specs]
+    import multiprocessing as mp  # noqa: PLC0415
+    ctx = mp.get_context("fork")
+    with ctx.Pool(workers) as pool:
+        return pool.map(_drive_one, [(s, cfg) for s in specs], chunksize=1)

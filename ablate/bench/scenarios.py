@@ -1,0 +1,277 @@
+"""Adversarial events along a route (Longest6-style scenarios), planned at reset from the
+route's traffic seed and triggered by the ego's route progress:
+
+* ``cut_in``: a faster car in the adjacent same-direction lane overtakes and cuts in ~6 m
+  ahead of the ego;
+* ``hard_brake``: the lead car (spawned ~22 m ahead if there is none) brakes at 6 m/s^2 to a
+  stop;
+* ``red_runner``: while the ego approaches a junction on green, a car from a crossing approach
+  runs its red light, timed to reach the junction about when the ego would;
+* ``occluded_ped``: a pedestrian steps out from in front of a parked car at the kerb when the
+  ego is at a distance where a vigilant driver can still stop (braking ~4.5 m/s^2).
+
+About one event per EVENT_SPACING_M metres of route (at least one), spaced apart, none in the
+first 40 m. Every event is avoidable by the expert; none is scripted to hit the ego.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ablate.bench.actors import Pedestrian, TrafficVehicle
+from ablate.bench.scene import GREEN
+from ablate.bench.world import DIRS, LANE_W, TOWN_SPEED
+
+EVENT_SPACING_M = 150.0
+KINDS = ("cut_in", "hard_brake", "red_runner", "occluded_ped")
+
+
+class Event:
+    kind = ""
+
+    def __init__(self, env, s_trigger: float):
+        self.env, self.s_trigger = env, float(s_trigger)
+        self.fired = False
+        self.done = False
+
+    def update(self, actors, ego, t):  # pragma: no cover - overridden
+        raise NotImplementedError
+
+
+def _route_lane_at(env, s: float):
+    r = env.route
+    k = min(int(np.searchsorted(r.s, s)), len(r.s) - 1)
+    return env.world.lanes[int(r.lane[k])], k
+
+
+class CutIn(Event):
+    kind = "cut_in"
+
+    def update(self, actors, ego, t):
+        env = self.env
+        if not self.fired:
+            if env.progress < self.s_trigger:
+                return
+            self.fired = True
+            el = actors.ego_lane
+            if el is None or ego.speed < 4.0:
+                self.done = True
+                return
+            ln = env.world.lanes[el[0]]
+            side = ln.left if ln.left >= 0 else ln.right
+            if side < 0 or ln.kind != "road" or ln.length - el[1] < 50.0:
+                self.done = True
+                return
+            adj = env.world.lanes[side]
+            s = el[1] * adj.length / max(ln.length, 1e-6) - 9.0
+            if s < 0 or not actors._free(side, s, 12.0):
+                self.done = True
+                return
+            v = TrafficVehicle(env.world, side, s, ego.speed + 3.0, actors.rng, actors.new_id())
+            v.factor = min(1.25, (ego.speed + 3.5) / max(adj.speed, 1.0))
+            v.lc_timer = -1e9          # no MOBIL: it cuts in on purpose
+            v.ensure_plan()
+            actors.vehicles.append(v)
+            self.car, self.target = v, el[0]
+            return
+        if self.done:
+            return
+        v = self.car
+        if v not in actors.vehicles:
+            self.done = True
+            return
+        el = actors.ego_lane
+        if el is None:
+            return
+        # once its rear is ~6 m ahead of the ego's front: change into the ego's lane
+        tgt = env.world.lanes[self.target]
+        s_v, _ = tgt.lane.local_coordinates(v.position)
+        if s_v - el[1] > 6.0 + v.LENGTH:
+            v.forced_lane = self.target
+            v.lc_timer = 0.0
+            self.done = True
+
+
+class HardBrake(Event):
+    kind = "hard_brake"
+
+    def update(self, actors, ego, t):
+        env = self.env
+        if not self.fired:
+            if env.progress < self.s_trigger:
+                return
+            self.fired = True
+            el = actors.ego_lane
+            if el is None:
+                self.done = True
+                return
+            lead = None
+            for s2, o in actors.buckets.get(el[0], ()):
+                if s2 > el[1] + 5 and isinstance(o, TrafficVehicle) and s2 - el[1] < 35:
+                    lead = o
+                    break
+            if lead is None:
+                ln, _ = _route_lane_at(env, env.progress + 22.0)
+                if ln.kind != "road":
+                    self.done = True
+                    return
+                s, _ = ln.lane.local_coordinates(env.route.xy[min(env.idx + 22, len(env.route.s) - 1)])
+                if not (0 <= s <= ln.length - 5) or not actors._free(ln.idx, s, 15.0):
+                    self.done = True
+                    return
+                lead = TrafficVehicle(env.world, ln.idx, s, ego.speed, actors.rng, actors.new_id())
+                lead.ensure_plan()
+                actors.vehicles.append(lead)
+            self.car = lead
+            self.t_brake = t + 3.0
+            return
+        if self.done:
+            return
+        if t >= self.t_brake:
+            if self.car in actors.vehicles:
+                self.car.forced_brake = (t + 2.5, 6.0)
+            self.done = True
+
+
+class RedRunner(Event):
+    kind = "red_runner"
+
+    def __init__(self, env, s_trigger, stop):
+        super().__init__(env, s_trigger)
+        self.stop = stop
+
+    def update(self, actors, ego, t):
+        env = self.env
+        if self.fired or env.progress < self.s_trigger:
+            return
+        s_stop, j, arm = self.stop
+        J = env.world.junctions[j]
+        if J.state(arm, t) != GREEN or J.time_to_change(arm, t) < 5.0:
+            if env.progress > s_stop - 20.0:
+                self.fired = self.done = True
+            return
+        self.fired = self.done = True
+        v_e = max(ego.speed, 5.0)
+        t_e = max(1.0, (s_stop - env.progress - 2.3) / v_e)
+        w = env.world
+        a_dir = J.arms[arm]
+        cands = []
+        for ln in w.lanes:
+            if ln.kind == "road" and ln.junction == j and ln.signal and ln.arm != arm:
+                b_dir = J.arms[ln.arm]
+                if abs(float(DIRS[a_dir] @ DIRS[b_dir])) < 0.5:      # perpendicular approach
+                    cands.append(ln)
+        if not cands:
+            return
+        ln = cands[int(actors.rng.integers(len(cands)))]
+        v_r = 10.0
+        d = v_r * t_e - 4.0
+        s = ln.length - d
+        if s < 5.0:
+            return
+        for s2, _ in actors.buckets.get(ln.idx, ()):
+            if s2 > s - 10.0:
+                return          # queue or car in the way: skip
+        straight = [c for c in ln.succ if w.lanes[c].turn == "S"]
+        car = TrafficVehicle(w, ln.idx, s, v_r, actors.rng, actors.new_id(), runner=True)
+        car.factor = v_r / max(ln.speed, 1.0)
+        if straight:
+            car.plan = [straight[0]] + list(w.lanes[straight[0]].succ[:1])
+        car.ensure_plan()
+        car.lc_timer = -1e9
+        actors.vehicles.append(car)
+
+
+class OccludedPed(Event):
+    kind = "occluded_ped"
+
+    def __init__(self, env, s_trigger, lane, s_lane, route_s):
+        super().__init__(env, s_trigger)
+        self.lane, self.s_lane, self.route_s = lane, s_lane, route_s
+        actors = env.actors
+        car = actors._parked(lane, s_lane - 3.4)
+        lat0 = LANE_W / 2 + 0.7
+        n = len(env.world.roads[lane.road])
+        a = lane.lane.position(s_lane, lat0)
+        b = lane.lane.position(s_lane, LANE_W / 2 - 2 * n * LANE_W - 2.0)
+        self.ped = Pedestrian([a, b, b + (b - a) / np.linalg.norm(b - a)], 1.8, actors.new_id(), actors.rng,
+                              wait=1e9, role="occluded")
+        self.ped.forced = True
+        actors.peds.append(self.ped)
+        self.car = car
+
+    def update(self, actors, ego, t):
+        if self.fired:
+            return
+        v = max(ego.speed, 3.0)
+        dist = v * v / (2 * 4.5) + 0.8 * v + 6.0
+        if self.env.progress + dist >= self.route_s:
+            self.fired = self.done = True
+            self.ped.walking = True
+            self.ped.wait = 0.0
+
+
+def attach_scenarios(env) -> list:
+    """Plan the route's events (deterministic from the env's traffic rng) and hook them into
+    the actor manager."""
+    r = env.route
+    rng = env.rng
+    w = env.world
+    n_events = max(1, int(round(r.length / EVENT_SPACING_M)))
+    events = []
+    used = []
+
+    def free_at(s):
+        return all(abs(s - u) > 60.0 for u in used) and 40.0 < s < r.length - 30.0
+
+    kinds = list(rng.permutation(KINDS))
+    attempts = 0
+    while len(events) < n_events and attempts < 12:
+        kind = kinds[attempts % len(kinds)]
+        attempts += 1
+        if kind == "red_runner":
+            stops = [st for st in r.stops if free_at(st[0])]
+            if not stops:
+                continue
+            st = stops[int(rng.integers(len(stops)))]
+            events.append(RedRunner(env, st[0] - 38.0, st))
+            used.append(st[0])
+        elif kind == "occluded_ped":
+            cands = []
+            for k in range(0, len(r.s), 10):
+                ln = w.lanes[int(r.lane[k])]
+                if ln.kind == "road" and ln.speed <= TOWN_SPEED + 0.1 and ln.right == -1 and ln.left == -1 \
+                        and ln.length > 70:
+                    s_l, _ = ln.lane.local_coordinates(r.xy[k])
+                    if 30.0 < s_l < ln.length - 25.0 and free_at(float(r.s[k])):
+                        cands.append((float(r.s[k]), ln, s_l))
+            if not cands:
+                continue
+            s_route, ln, s_l = cands[int(rng.integers(len(cands)))]
+            events.append(OccludedPed(env, s_route - 40.0, ln, s_l, s_route))
+            used.append(s_route)
+        elif kind == "cut_in":
+            cands = [float(r.s[k]) for k in range(0, len(r.s), 10)
+                     if (lambda ln: ln.kind == "road" and (ln.left >= 0 or ln.right >= 0))(w.lanes[int(r.lane[k])])
+                     and free_at(float(r.s[k]))]
+            if not cands:
+                continue
+            s = cands[int(rng.integers(len(cands)))]
+            events.append(CutIn(env, s))
+            used.append(s)
+        else:
+            cands = [float(r.s[k]) for k in range(0, len(r.s), 10)
+                     if w.lanes[int(r.lane[k])].kind == "road" and free_at(float(r.s[k]))]
+            if not cands:
+                continue
+            s = cands[int(rng.integers(len(cands)))]
+            events.append(HardBrake(env, s))
+            used.append(s)
+
+    def hook(actors, ego, t):
+        for ev in events:
+            if not ev.done:
+                ev.update(actors, ego, t)
+
+    env.actors.scenario_hooks.append(hook)
+    return events

@@ -1,0 +1,87 @@
+"""Versioned route suites: ``longest6`` (6 maps x 6 routes, each route its own weather x
+daylight pair), ``town05long`` (long routes on the mixed map) and ``train`` (training routes
+from seeds disjoint from both evaluation suites).
+
+Counts and lengths come from `WorldConfig` (presets tiny / quick / paper). A route is fully
+determined by its RouteSpec (map seed, route seed, traffic seed): the same spec and the same
+actions give the same rollout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from ablate.bench.scene import DAYLIGHTS, WEATHERS
+from ablate.bench.world import MAPS, stable_seed
+
+SUITES = ("longest6", "town05long", "train")
+VERSIONS = ("v1",)
+LONGEST6_MAPS = ("town01", "town02", "town03", "town04", "town05", "town06")
+# seed ranges (v1): evaluation suites and training never share a route or traffic seed
+_BASE = {"longest6": 10_000, "town05long": 20_000, "train": 50_000}
+MAP_SEED = 1    # every suite drives the same six maps (as CARLA's towns); routes differ
+
+
+@dataclass(frozen=True)
+class RouteSpec:
+    suite: str
+    index: int
+    map_name: str
+    map_seed: int
+    route_seed: int
+    traffic_seed: int
+    weather: str
+    daylight: str
+    length_m: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @property
+    def route_id(self) -> str:
+        return f"{self.suite}_{self.index:03d}"
+
+
+def get_suite(name: str, world_cfg) -> list[RouteSpec]:
+    """The routes of suite `name` for a WorldConfig (counts/lengths scale with the preset)."""
+    if name not in SUITES:
+        raise KeyError(f"unknown suite '{name}' (known: {', '.join(SUITES)})")
+    version = world_cfg.suite_version
+    if version not in VERSIONS:
+        raise KeyError(f"unknown suite version '{version}' (known: {', '.join(VERSIONS)})")
+    base = _BASE[name]
+    out = []
+    if name == "longest6":
+        n = int(world_cfg.longest6_routes)
+        for i in range(n):
+            m, k = i % len(LONGEST6_MAPS), i // len(LONGEST6_MAPS)
+            # route i = 6k + m on map m: weather (k + m) % 6, daylight k -> every route its own
+            # weather x daylight pair; every map gets all six weathers and all six daylights
+            w, d = WEATHERS[(k + m) % 6], DAYLIGHTS[k % 6]
+            out.append(_spec(name, i, LONGEST6_MAPS[m], base, w, d, world_cfg.route_length_m, version))
+    elif name == "town05long":
+        n = int(world_cfg.town05_routes)
+        for i in range(n):
+            out.append(_spec(name, i, "town05", base, WEATHERS[i % 6], DAYLIGHTS[(i // 6 + i) % 6],
+                             world_cfg.route_length_m * world_cfg.town05_length_factor, version))
+    else:
+        n = int(world_cfg.train_routes)
+        for i in range(n):
+            out.append(_spec(name, i, LONGEST6_MAPS[i % len(LONGEST6_MAPS)], base, WEATHERS[(i * 5) % 6],
+                             DAYLIGHTS[(i // 6) % 6], world_cfg.route_length_m, version))
+    return out
+
+
+def _spec(suite, i, map_name, base, weather, daylight, length, version) -> RouteSpec:
+    assert map_name in MAPS
+    return RouteSpec(suite=suite, index=i, map_name=map_name, map_seed=MAP_SEED,
+                     route_seed=base + stable_seed(version, suite, "route", i) % 9000,
+                     traffic_seed=base + stable_seed(version, suite, "traffic", i) % 9000,
+                     weather=weather, daylight=daylight, length_m=float(length))
+
+
+def get_route(name: str, index: int, world_cfg) -> RouteSpec:
+    suite = get_suite(name, world_cfg)
+    if not 0 <= index < len(suite):
+        raise IndexError(f"suite '{name}' has routes 0..{len(suite) - 1} at this preset, not {index}")
+    return suite[index]

@@ -1,0 +1,168 @@
+"""The closed-loop agent: TransFuser's PID controller on the env's own vehicle model, the brake
+and creep rules, and ModelAgent / ExpertAgent behind one interface."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from ablate import config as C
+from ablate.agent import PID, ExpertAgent, ModelAgent, PIDController
+from ablate.bench.actors import EgoVehicle
+from ablate.bench.frames import world_to_ego
+from ablate.data import WAYPOINT_DT
+
+DT = 0.1
+
+
+def reference_path(kind: str, radius: float = 30.0) -> np.ndarray:
+    """Dense world-frame polyline from the origin heading +x: straight, or 20 m straight then a
+    90-degree turn of `radius` (left = towards world -y, since world y is to the right)."""
+    s = np.arange(0.0, 300.0, 0.25)
+    if kind == "straight":
+        return np.stack([s, np.zeros_like(s)], 1)
+    sign = -1.0 if kind == "left" else 1.0
+    pts = []
+    for si in s:
+        if si < 20:
+            pts.append((si, 0.0))
+        elif (a := (si - 20) / radius) < math.pi / 2:
+            pts.append((20 + radius * math.sin(a), sign * radius * (1 - math.cos(a))))
+        else:
+            pts.append((20 + radius, sign * (radius + si - 20 - radius * math.pi / 2)))
+    return np.array(pts)
+
+
+def follow(path, agent_cfg, v_des=6.0, y0=0.0, h0=0.0, seconds=30.0, n_wp=4):
+    """Drive the env's EgoVehicle with PIDController fed ideal waypoints (the path points the
+    expert would reach at v_des, 0.5 s apart). Returns (cross-track errors, speeds, arc s)."""
+    ds = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    ego = EgoVehicle(np.array([0.0, y0]), h0, 0.0)
+    ctl = PIDController(agent_cfg, 1 / DT)
+    acc_max, brake_max, steer_max, _ = ctl.acc_max, ctl.brake_max, ctl.steer_max, None
+    errs, speeds, arcs = [], [], []
+    for _ in range(int(seconds / DT)):
+        i = int(np.argmin(np.linalg.norm(path - ego.position, axis=1)))
+        errs.append(float(np.linalg.norm(path[i] - ego.position)))
+        speeds.append(float(ego.speed))
+        arcs.append(float(ds[i]))
+        s_wp = ds[i] + v_des * WAYPOINT_DT * np.arange(1, n_wp + 1)
+        wp_world = np.stack([np.interp(s_wp, ds, path[:, 0]), np.interp(s_wp, ds, path[:, 1])], 1)
+        wp = world_to_ego(wp_world, ego.position, ego.heading)
+        tp_w = np.array([[np.interp(ds[i] + 20, ds, path[:, 0]), np.interp(ds[i] + 20, ds, path[:, 1])]])
+        action, _ = ctl.control(wp, ego.speed, world_to_ego(tp_w, ego.position, ego.heading)[0])
+        assert np.all(np.abs(action) <= 1.0)
+        # exactly the env's action scaling (ablate/bench/env.py DrivingEnv.step)
+        acc = action[0] * (acc_max if action[0] >= 0 else brake_max)
+        ego.act({"acceleration": float(acc), "steering": float(action[1] * steer_max)})
+        ego.step(DT)
+        if ds[i] > ds[-1] - 40:
+            break
+    return np.array(errs), np.array(speeds), np.array(arcs)
+
+
+@pytest.fixture(scope="module")
+def agent_cfg():
+    return C.preset("quick").agent
+
+
+@pytest.mark.parametrize("v_des", [4.0, 8.0, 12.0])
+def test_pid_converges_onto_a_straight_line(agent_cfg, v_des):
+    e, v, _ = follow(reference_path("straight"), agent_cfg, v_des, y0=1.5, h0=0.15, seconds=20)
+    after = e[int(8 / DT):]
+    assert after.max() < 0.25, f"cross-track error after 8 s: max {after.max():.2f} m"
+    assert abs(v[-30:].mean() - v_des) < 0.1 * v_des, f"speed {v[-30:].mean():.2f} vs {v_des}"
+    assert v[-30:].std() < 0.3, "speed oscillates"
+
+
+@pytest.mark.parametrize("kind", ["left", "right"])
+@pytest.mark.parametrize("v_des", [5.0, 8.0])
+def test_pid_follows_a_curve(agent_cfg, kind, v_des):
+    e, v, s = follow(reference_path(kind, radius=25.0), agent_cfg, v_des, seconds=40)
+    in_curve = (s > 20) & (s < 20 + 25 * math.pi / 2 + 10)
+    assert in_curve.sum() > 10
+    assert e[in_curve].max() < 1.0, f"max error in the curve {e[in_curve].max():.2f} m"
+    assert e[in_curve].mean() < 0.5
+    assert e[-10:].max() < 0.3, "does not settle onto the exit straight"
+
+
+def test_brake_rule(agent_cfg):
+    ctl = PIDController(agent_cfg)
+    # waypoints bunched together -> desired speed < brake_speed -> full brake
+    a, info = ctl.control(np.array([[0.05, 0], [0.1, 0], [0.12, 0], [0.13, 0]]), speed=5.0)
+    assert info["brake"] and a[0] == -1.0
+    # moving 2 m/s faster than the waypoint spacing says -> brake (speed / desired > 1.1)
+    wp = np.array([[2.0, 0], [4.0, 0], [6.0, 0], [8.0, 0]])      # desired 4 m/s
+    a, info = ctl.control(wp, speed=6.0)
+    assert info["brake"] and -1.0 <= a[0] < 0 and abs(info["desired_speed"] - 4.0) < 1e-6
+    # slower than desired -> throttle, aim to the left -> steer left (negative action, CARLA sign)
+    ctl.reset()
+    a, info = ctl.control(np.array([[2.0, 0.5], [4.0, 1.0], [6.0, 1.5], [8.0, 2.0]]), speed=2.0)
+    assert not info["brake"] and a[0] > 0 and a[1] < 0
+
+
+def test_pid_window_is_transfusers():
+    pid = PID(1.0, 1.0, 1.0, n=4)
+    assert pid.step(1.0) == pytest.approx(1.0 + 0.25 + 1.0)     # mean of [0,0,0,1], diff 1
+    assert pid.step(1.0) == pytest.approx(1.0 + 0.5 + 0.0)
+
+
+class _ConstModel:
+    """A model stand-in that always predicts standing still (for the creep rule)."""
+
+    def __init__(self, wp):
+        self.wp = wp
+
+    def to(self, *_):
+        return self
+
+    def eval(self):
+        return self
+
+    def __call__(self, batch):
+        import torch
+        return torch.as_tensor(self.wp, dtype=torch.float32)[None]
+
+
+def _obs(cfg, speed=0.0):
+    H, W = cfg.sensors.camera_hw
+    hb, wb = cfg.sensors.bev_hw
+    return {"camera": np.zeros((3, H, W), np.uint8), "lidar": np.zeros((2, hb, wb), np.float32),
+            "target_point": np.array([20.0, 0.0], np.float32), "speed": np.float32(speed)}
+
+
+def test_creep_rule_after_a_long_stop():
+    cfg = C.preset("tiny")
+    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, creep=True, creep_after_s=2.0, creep_s=1.0))
+    agent = ModelAgent(_ConstModel(np.zeros((4, 2))), cfg)
+    acts = [agent.act(_obs(cfg)) for _ in range(40)]
+    acc = np.array([a[0] for a in acts])
+    assert (acc[:18] <= 0).all(), "brakes while the model says stop"
+    assert (acc[18:32] > 0).any(), "creeps forward after creep_after_s"
+    # an obstacle in the safety box suppresses creeping
+    agent.reset()
+    obs = _obs(cfg)
+    obs["lidar"][1][agent._box] = 1.0
+    acc = np.array([agent.act(obs)[0] for _ in range(40)])
+    assert (acc <= 0).all()
+
+
+def test_model_agent_drives_the_real_model_deterministically():
+    import torch
+    from ablate.train import build_model
+    cfg = C.preset("tiny", {"fusion": "spatial"})
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    obs = _obs(cfg, speed=3.0)
+    a1 = ModelAgent(model, cfg)
+    out1 = [a1.act(obs) for _ in range(3)]
+    a1.reset()
+    out2 = [a1.act(obs) for _ in range(3)]
+    assert all(np.array_equal(x, y) for x, y in zip(out1, out2))
+    assert all(x.shape == (2,) and np.all(np.abs(x) <= 1) for x in out1)
+
+
+def test_expert_agent_needs_the_env():
+    with pytest.raises(ValueError, match="needs the env"):
+        ExpertAgent().reset(None)

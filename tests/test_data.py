@@ -1,0 +1,186 @@
+"""Expert data collection on the real env: shards, manifest checksums, labels, resume,
+corruption detection, the memory-mapped dataset and the yaw augmentation."""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from ablate import config as C
+from ablate import data
+from ablate.bench.frames import world_to_ego
+from fusions.calibration import Calibration
+
+
+def small_cfg(tmp_path, **data_over):
+    return C.preset("tiny", {"world": {"train_routes": 2, "route_length_m": 60.0},
+                             "data": dict({"data_dir": str(tmp_path / "data"), "workers": 2}, **data_over)})
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("collect")
+    cfg = small_cfg(tmp)
+    root = data.collect(cfg, progress=False)
+    return cfg, root
+
+
+def test_collect_writes_shards_with_checksums(collected):
+    cfg, root = collected
+    man = data.load_manifest(root)
+    assert root.name == data.dataset_key(cfg)
+    assert len(man["routes"]) == 2 and man["n_frames"] > 10
+    assert all(r["status"] == "Completed" for r in man["routes"])
+    H, W = cfg.sensors.camera_hw
+    hb, wb = cfg.sensors.bev_hw
+    for s in man["shards"]:
+        data.verify_shard(root, s)
+        d = root / "shards" / s["name"]
+        cam = np.load(d / "camera.npy", mmap_mode="r")
+        lid = np.load(d / "lidar.npy", mmap_mode="r")
+        assert cam.dtype == np.uint8 and cam.shape[1:] == (3, H, W)
+        assert lid.dtype == np.uint8 and lid.shape[1:] == (2, hb, wb) and lid.max() <= data.LIDAR_MAX
+        assert np.load(d / "waypoints.npy").shape[1:] == (cfg.model.n_waypoints, 2)
+    assert json.loads((root / "dataset.json").read_text()) == data.dataset_spec(cfg)
+
+
+def test_labels_are_the_experts_own_future_positions(collected):
+    cfg, root = collected
+    assert cfg.data.frame_hz == 2.0          # frames 0.5 s apart = the waypoint spacing
+    ds = data.ShardDataset(root)
+    for k in range(len(ds) - 1):
+        a, b = ds.raw(k), ds.raw(k + 1)
+        if a["route"] != b["route"]:
+            continue
+        x, y, h = a["pose"]
+        expect = world_to_ego(np.asarray(b["pose"][:2])[None], (x, y), h)[0]
+        np.testing.assert_allclose(a["waypoints"][0], expect, atol=1e-3)
+        # the waypoints lie ahead, 0.5 s apart, at about the current speed
+        assert a["waypoints"][-1][0] > -0.5
+    spd = np.array([ds.raw(k)["speed"] for k in range(len(ds))])
+    wp1 = np.array([np.linalg.norm(ds.raw(k)["waypoints"][0]) for k in range(len(ds))])
+    moving = spd > 2.0
+    assert moving.sum() > 5
+    assert np.median(np.abs(wp1[moving] / (0.5 * spd[moving]) - 1)) < 0.25
+
+
+def test_dataset_items_are_batches_from_memmaps(collected):
+    import torch
+    cfg, root = collected
+    ds = data.ShardDataset(root)
+    item = ds[0]
+    assert item["camera"].dtype == torch.uint8 and item["lidar"].dtype == torch.float32
+    assert float(item["lidar"].max()) <= 1.0
+    assert isinstance(ds._arrays(0)["camera"], np.memmap)      # bounded memory: memory-mapped
+    loader = torch.utils.data.DataLoader(ds, batch_size=4)
+    b = next(iter(loader))
+    assert b["waypoints"].shape == (4, cfg.model.n_waypoints, 2) and b["speed"].shape == (4,)
+
+
+def test_cache_key_ignores_workers_but_not_content():
+    base = C.preset("tiny")
+    key = data.dataset_key(base)
+    assert data.dataset_key(C.preset("tiny", {"data": {"workers": 7, "augment": False}})) == key
+    assert data.dataset_key(C.preset("tiny", {"fusion": "late", "seed": 3})) == key
+    assert data.dataset_key(C.preset("tiny", {"data": {"frame_hz": 4.0}})) != key
+    assert data.dataset_key(C.preset("tiny", {"model": {"n_waypoints": 6}})) != key
+
+
+def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):
+    cfg = small_cfg(tmp_path, workers=1)
+    root = data.collect(cfg, progress=False)
+    man = data.load_manifest(root)
+    keep = root / "shards" / man["shards"][0]["name"] / "camera.npy"
+    mtime = keep.stat().st_mtime_ns
+    redo = [s for s in man["shards"] if s["route"] == 1]
+    # simulate a crash in route 1: its marker and manifest never written, a temp shard left behind
+    (root / "manifest.json").unlink()
+    (root / "routes" / "r0001.json").unlink()
+    (root / "shards" / f".{redo[0]['name']}.tmp999").mkdir()
+    # and corrupt one of its shard files (must never be reused)
+    bad = root / "shards" / redo[0]["name"] / "lidar.npy"
+    with open(bad, "r+b") as f:
+        f.seek(200)
+        f.write(b"\x07\x07")
+    root2 = data.collect(cfg, progress=False)
+    assert root2 == root
+    man2 = data.load_manifest(root)
+    assert keep.stat().st_mtime_ns == mtime, "a finished route was rewritten"
+    assert [s["sha256"] for s in man2["shards"]] == [s["sha256"] for s in man["shards"]], \
+        "collection is not deterministic (redone route differs)"
+    assert not list((root / "shards").glob(".*tmp*"))
+    data.ShardDataset(root)          # verifies
+
+
+def test_corrupted_shard_is_named_and_never_used(tmp_path, collected):
+    import shutil
+    _, src = collected
+    root = tmp_path / "copy"
+    shutil.copytree(src, root)
+    man = data.load_manifest(root)
+    bad = root / "shards" / man["shards"][-1]["name"] / "camera.npy"
+    with open(bad, "r+b") as f:
+        f.seek(os.path.getsize(bad) - 10)
+        f.write(b"\xff" * 4)
+    with pytest.raises(data.DataError, match="corrupted dataset shard .*camera.npy"):
+        data.ShardDataset(root)
+    with pytest.raises(data.DataError, match=man["shards"][-1]["name"]):
+        data.ShardDataset(root, routes=[man["shards"][-1]["route"]])
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(data.DataError, match="run `ablate collect`"):
+        data.ShardDataset(tmp_path / "nothing")
+
+
+# ---------------------------------------------------------------------------------------------
+# augmentation: one yaw, applied consistently to LiDAR, camera, waypoints and target point
+# ---------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cal():
+    return Calibration.from_sensor_config(C.preset("quick").sensors)
+
+
+def test_yaw_rotates_lidar_and_labels_consistently(cal):
+    aug = data.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
+    theta = math.radians(4.0)
+    p = np.array([[20.0, 3.0]])
+    bev = np.zeros((2, *cal.bev_hw), np.uint8)
+    r, c = cal.ego_to_bev(p)[0]
+    bev[1, r - 1:r + 2, c - 1:c + 2] = 5        # a 3x3 blob around the point
+    sample = {"camera": np.zeros((3, *cal.image_hw), np.uint8), "lidar": bev,
+              "target_point": p[0].astype(np.float32), "waypoints": p.astype(np.float32)}
+    out = aug(sample, theta)
+    q = data.rotate_xy(p, theta)[0]
+    rr, cc = np.argwhere(out["lidar"][1] == 5).mean(0)
+    r2, c2 = cal.ego_to_bev(q[None])[0]
+    assert abs(rr - r2) <= 1 and abs(cc - c2) <= 1, "BEV blob not where the rotated point is"
+    np.testing.assert_allclose(out["target_point"], q, atol=1e-5)
+    np.testing.assert_allclose(out["waypoints"][0], q, atol=1e-5)
+    assert q[1] > p[0, 1]              # positive yaw moves points to the left (ego y left)
+
+
+def test_yaw_shifts_the_camera_like_the_projection(cal):
+    aug = data.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
+    theta = math.radians(3.0)
+    p = np.array([[30.0, 0.0, 1.0]])
+    uv, _ = cal.project(p)
+    u0, v0 = uv[0]
+    q = np.concatenate([data.rotate_xy(p[:, :2], theta), p[:, 2:]], 1)
+    u1 = cal.project(q)[0][0, 0]
+    img = np.zeros((3, *cal.image_hw), np.uint8)
+    img[:, :, int(round(u0))] = 255
+    out = aug.camera(img, theta)
+    col = np.argwhere(out[0, int(v0)] == 255).ravel()
+    assert len(col) and abs(col.mean() - u1) <= 1.0
+
+
+def test_augmentation_is_bounded_and_switchable(cal):
+    aug = data.YawAugment(cal, max_yaw_deg=45.0, prob=1.0)
+    w = cal.image_hw[1]
+    assert cal.K[0, 0] * math.tan(aug.max_yaw) <= 0.0625 * w + 1e-6      # the shift fits
+    rng = np.random.default_rng(0)
+    assert all(abs(aug.sample(rng)) <= aug.max_yaw for _ in range(100))
+    assert data.YawAugment(cal, 5.0, prob=0.0).sample(rng) == 0.0
