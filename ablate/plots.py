@@ -143,7 +143,7 @@ def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None)
         index=rows, columns=cols)
     counts = g.pivot_table(index="weather", columns="daylight", values="DS", aggfunc="count").reindex(
         index=rows, columns=cols).fillna(0)
-    fig, ax = plt.subplots(figsize=(1.3 * table.shape[1] + 2.5, 0.7 * table.shape[0] + 1.5))
+    fig, ax = plt.subplots(figsize=(max(1.3 * table.shape[1] + 2.5, 5.5), 0.7 * table.shape[0] + 1.5))
     im = ax.imshow(table.to_numpy(float), cmap="viridis", vmin=0, vmax=100, aspect="auto")
     for i in range(table.shape[0]):
         for j in range(table.shape[1]):

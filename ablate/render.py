@@ -30,11 +30,13 @@ def add_arguments(p):
     config.add_config_arguments(p)
     p.add_argument("--suite", default="longest6", help="route suite (default: longest6)")
     p.add_argument("--route", type=int, default=0, help="route index within the suite (default: 0)")
-    p.add_argument("--out", default=None, help="output .png, .gif or .mp4 (default: render_<suite>_<route>.png)")
-    p.add_argument("--steps", type=int, default=None, help="expert steps before the picture / length of the clip")
+    p.add_argument("--out", default=None,
+                   help="output .png, .gif or .mp4 (default: render_<suite>_<route>.png)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="expert steps before the picture / length of the clip (default: 40 / 120)")
     p.add_argument("--every", type=int, default=2, help="clip: keep every n-th step (default: 2)")
-    p.add_argument("--weather", default=None, help="re-render under this weather (see ablate.bench.scene.WEATHERS)")
-    p.add_argument("--daylight", default=None, help="re-render under this daylight (see ablate.bench.scene.DAYLIGHTS)")
+    p.add_argument("--weather", default=None, help="re-render under this weather (scene.WEATHERS)")
+    p.add_argument("--daylight", default=None, help="re-render under this daylight (scene.DAYLIGHTS)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise / env seed (default: 0)")
     p.add_argument("--demo", action="store_true", help="render the synthetic dense scene instead of a route")
 
@@ -200,7 +202,8 @@ def main(args) -> int:
     from fusions.calibration import Calibration
 
     cfg = config.from_args(args)
-    for flag, value, known in (("--weather", args.weather, WEATHERS), ("--daylight", args.daylight, DAYLIGHTS)):
+    checks = (("--weather", args.weather, WEATHERS), ("--daylight", args.daylight, DAYLIGHTS))
+    for flag, value, known in checks:
         if value is not None and value not in known:
             raise config.ConfigError(f"{flag} {value!r}: known are {', '.join(known)}")
     out = Path(args.out or ("render_demo.png" if args.demo else f"render_{args.suite}_{args.route}.png"))

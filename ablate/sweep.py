@@ -222,7 +222,10 @@ def execute(runner, cfg_dict: dict, threads: int = 0) -> dict:
         rd = Path(out) if out else rd
         (rd / ERROR_FILE).unlink(missing_ok=True)
         return {"run": rd.name, "run_dir": str(rd), "status": "done", "seconds": time.time() - t0, "error": ""}
-    except BaseException as e:  # noqa: BLE001 - recorded, the sweep goes on
+    except KeyboardInterrupt:
+        _write_error(rd, f"run {rd.name} interrupted after {time.time() - t0:.1f} s; rerun the sweep to resume\n")
+        raise
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - recorded, the sweep goes on
         tb = traceback.format_exc()
         _write_error(rd, f"run {rd.name} failed after {time.time() - t0:.1f} s\n{tb}")
         msg = f"{type(e).__name__}: {e}".splitlines()[0][:300]

@@ -141,6 +141,14 @@ class RegNet(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        for m in self.modules():
+            if isinstance(m, SqueezeExcite):
+                # small weights and a positive bias keep every SE unit alive at the start (with
+                # kaiming init a 2-unit SE of a narrow model is often dead for a whole batch)
+                nn.init.normal_(m.fc1.weight, 0.0, 0.01)
+                nn.init.constant_(m.fc1.bias, 0.1)
+                nn.init.normal_(m.fc2.weight, 0.0, 0.01)
+                nn.init.zeros_(m.fc2.bias)
 
     @staticmethod
     def feature_shapes(hw) -> list[tuple[int, int]]:

@@ -80,14 +80,16 @@ def test_box_lands_where_K_and_pose_predict(rig, raster):
     assert abs(vv.min() - v0) <= 1.5 and abs(vv.max() + 1 - v1) <= 1.5
     # And Calibration.project agrees with the hand-written formula.
     uv, depth = cal.project(np.array([[19.7, 3.3, 0.0]]))
-    assert np.allclose(uv[0], pinhole(cal, (19.7, 3.3, 0.0))) and abs(depth[0] - (19.7 - cal.cam_xyz[0])) < 1e-9
+    assert np.allclose(uv[0], pinhole(cal, (19.7, 3.3, 0.0)))
+    assert abs(depth[0] - (19.7 - cal.cam_xyz[0])) < 1e-9
 
 
 def test_pitched_camera_uses_calibration(raster):
     rig = make_rig("quick", camera_pose=[1.0, 0.0, 2.0, 10.0])
     cal = rig.calib
     box = dict(xy=(15.0, -2.0), size=(0.4, 0.4, 1.0), color=(250, 0, 250), kind=STATIC)
-    m = diff_mask(rig.camera(scene_at([box], raster=raster), rng()), rig.camera(scene_at(raster=raster), rng()))
+    m = diff_mask(rig.camera(scene_at([box], raster=raster), rng()),
+                  rig.camera(scene_at(raster=raster), rng()))
     vv, uu = np.nonzero(m)
     uv, _ = cal.project(np.array([[14.8, -2.0, 0.5]]))
     assert abs(uu.mean() + 0.5 - uv[0, 0]) < 1.5 and abs(vv.mean() + 0.5 - uv[0, 1]) < 1.5
@@ -171,7 +173,8 @@ def test_near_box_hides_far_box(rig, raster):
     assert np.array_equal(rig.camera(scene_at([far, near], raster=raster), rng()), both)
     pts_far = rig.lidar_points(scene_at([far], raster=raster), rng())
     pts = rig.lidar_points(scene_at([near, far], raster=raster), rng())
-    on_far = lambda p: (p[:, 0] > 27.5) & (p[:, 0] < 32.5) & (np.abs(p[:, 1]) < 1.2) & (p[:, 2] > BEV_SPLIT_Z)
+    def on_far(p):
+        return (p[:, 0] > 27.5) & (p[:, 0] < 32.5) & (np.abs(p[:, 1]) < 1.2) & (p[:, 2] > BEV_SPLIT_Z)
     assert on_far(pts_far).sum() > 10 and on_far(pts).sum() == 0
     on_near = (pts[:, 0] > 8.5) & (pts[:, 0] < 15.5) & (np.abs(pts[:, 1]) < 1.5) & (pts[:, 2] > BEV_SPLIT_Z)
     assert on_near.sum() > 20
@@ -262,7 +265,8 @@ def test_rain_drops_lidar_returns_and_fog_shortens_range(rig, raster):
     n = {w: len(rig.lidar_points(dataclasses.replace(base, weather=w), rng())) for w in
          ("clear", "mid_rain", "hard_rain")}
     assert n["hard_rain"] < n["mid_rain"] < 0.95 * n["clear"]
-    r = lambda w: np.hypot(*rig.lidar_points(dataclasses.replace(base, weather=w), rng())[:, :2].T).max()
+    def r(w):
+        return np.hypot(*rig.lidar_points(dataclasses.replace(base, weather=w), rng())[:, :2].T).max()
     assert r("fog") < 0.7 * r("clear")
 
 
@@ -320,7 +324,8 @@ def test_ego_box_and_boxes_behind_are_ignored(rig, raster):
     behind = dict(xy=(-5.0, 0.0), size=(4.6, 2.0, 1.5), color=(255, 255, 0), kind=VEHICLE)
     plain = rig.observe(scene_at(raster=raster), rng())
     with_ego = rig.observe(scene_at([ego], raster=raster), rng())
-    assert np.array_equal(plain["camera"], with_ego["camera"]) and np.array_equal(plain["lidar"], with_ego["lidar"])
+    assert np.array_equal(plain["camera"], with_ego["camera"])
+    assert np.array_equal(plain["lidar"], with_ego["lidar"])
     assert np.array_equal(rig.camera(scene_at([behind], raster=raster), rng()), plain["camera"])
     assert rig.bev(rig.lidar_points(scene_at([behind], raster=raster), rng()))[1].sum() > 0
 

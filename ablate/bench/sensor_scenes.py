@@ -127,7 +127,9 @@ def dense_scene(seed: int = 0, weather: str = "clear", daylight: str = "noon", n
     items = []
     for it in world:
         exy = frames.world_to_ego(np.array([it["xy"]]), ego_xy, heading)[0]
-        items.append({**it, "xy": tuple(exy), "yaw": float(frames.world_yaw_to_ego(it.get("yaw", 0.0), heading))})
+        yaw = float(frames.world_yaw_to_ego(it.get("yaw", 0.0), heading))
+        items.append({**it, "xy": tuple(exy), "yaw": yaw})
     lxy = frames.world_to_ego(np.array([[stop_x, 2.0 * LANE_W]]), ego_xy, heading)[0]
-    lights = [dict(xyz=(lxy[0], lxy[1], 5.0), facing=float(frames.world_yaw_to_ego(np.pi, heading)), state=RED)]
+    facing = float(frames.world_yaw_to_ego(np.pi, heading))
+    lights = [dict(xyz=(lxy[0], lxy[1], 5.0), facing=facing, state=RED)]
     return Scene(raster, ego_xy, heading, boxes_from(items), lights_from(lights), weather, daylight)

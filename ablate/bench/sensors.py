@@ -560,7 +560,8 @@ class SensorRig:
         # Headlight illumination of objects (ego frame hit points).
         lit = amb * shade
         if day.lights_on:
-            lit = lit + self._headlight(self._origin[0] + tmin * self._dx[pix], self._origin[1] + tmin * self._dy[pix])
+            lit = lit + self._headlight(self._origin[0] + tmin * self._dx[pix],
+                                        self._origin[1] + tmin * self._dy[pix])
         albedo[pix] = col
         light[pix, 0] = lit
         emit[pix] = e
@@ -658,7 +659,8 @@ class SensorRig:
         if len(gch):
             gx = sg[:, None] * ca[None, :]
             gy = sg[:, None] * sa[None, :]
-            world = frames.ego_to_world(np.stack([gx.ravel(), gy.ravel()], 1), scene.ego_xy, scene.ego_heading)
+            world = frames.ego_to_world(np.stack([gx.ravel(), gy.ravel()], 1), scene.ego_xy,
+                                        scene.ego_heading)
             _, hgt = scene.map.lookup(world)
             hgt = hgt.reshape(gx.shape).astype(np.float64)
             s[gch] = (lh - hgt) / -self._tan_e[gch][:, None]      # lifted onto kerbs / sidewalks
@@ -723,7 +725,8 @@ class SensorRig:
             sa_ = (z0[bj][None] - lh) / te
             sb_ = (z1[bj][None] - lh) / te
         flat = np.abs(te) < 1e-9
-        lo = np.where(flat, np.where((z0[bj] <= lh) & (lh <= z1[bj]), -np.inf, np.inf)[None], np.minimum(sa_, sb_))
+        level_in = np.where((z0[bj] <= lh) & (lh <= z1[bj]), -np.inf, np.inf)[None]   # a flat ray
+        lo = np.where(flat, level_in, np.minimum(sa_, sb_))
         hi = np.where(flat, np.inf, np.maximum(sa_, sb_))
         ent = np.maximum(s_in[None], lo)
         ext = np.minimum(s_out[None], hi)

@@ -55,13 +55,15 @@ def measure(preset: str, frames: int = 60) -> dict:
     rng = np.random.default_rng(0)
     rig.camera(base, rng)                        # builds the per-map texture pyramid once
     cam_ms, cam_cpu = _median_ms(lambda i: rig.camera(scenes[i % len(scenes)], rng), frames)
-    lidar_ms, lidar_cpu = _median_ms(lambda i: rig.bev(rig.lidar_points(scenes[i % len(scenes)], rng)), frames)
+    lidar_ms, lidar_cpu = _median_ms(lambda i: rig.bev(rig.lidar_points(scenes[i % len(scenes)], rng)),
+                                     frames)
     pts = rig.lidar_points(base, rng)
     points_ms, points_cpu = _median_ms(lambda i: rig.lidar_points(scenes[i % len(scenes)], rng), frames)
     return {"preset": preset, "camera_hw": list(cal.image_hw), "bev_hw": list(cal.bev_hw),
             "lidar_rays": int(cfg.sensors.lidar_channels * cfg.sensors.lidar_azimuths),
             "lidar_points": int(len(pts)), "boxes": len(base.boxes), "frames": frames,
-            "camera_ms": round(cam_ms, 3), "lidar_bev_ms": round(lidar_ms, 3), "lidar_points_ms": round(points_ms, 3),
+            "camera_ms": round(cam_ms, 3), "lidar_bev_ms": round(lidar_ms, 3),
+            "lidar_points_ms": round(points_ms, 3),
             "camera_cpu_ms": round(cam_cpu, 3), "lidar_bev_cpu_ms": round(lidar_cpu, 3),
             "lidar_points_cpu_ms": round(points_cpu, 3), "load_avg_1m": round(os.getloadavg()[0], 2),
             "cpus": os.cpu_count()}
@@ -80,16 +82,18 @@ def main(args) -> int:
         print(json.dumps({"bench": "sensors", "results": rows}, indent=2))
         return 0
     print("median ms per frame, one thread: CPU time (wall clock)")
-    print(f"{'preset':<8}{'camera':>16}{'lidar+bev':>16}{'(points only)':>16}   image     bev      rays  points")
+    print(f"{'preset':<8}{'camera':>16}{'lidar+bev':>16}{'(points only)':>16}"
+          "   image     bev      rays  points")
     for r in rows:
-        cells = [f"{r[k + '_cpu_ms']:.2f} ({r[k + '_ms']:.2f})" for k in ("camera", "lidar_bev", "lidar_points")]
+        cells = [f"{r[k + '_cpu_ms']:.2f} ({r[k + '_ms']:.2f})"
+                 for k in ("camera", "lidar_bev", "lidar_points")]
         print(f"{r['preset']:<8}{cells[0]:>16}{cells[1]:>16}{cells[2]:>16}"
               f"   {r['camera_hw'][0]}x{r['camera_hw'][1]:<5} {r['bev_hw'][0]}x{r['bev_hw'][1]:<5}"
               f"{r['lidar_rays']:>7}{r['lidar_points']:>8}")
     for r in rows:
         if "target_ms" in r:
             ok = "within" if r["within_target"] else "OVER"
-            print(f"quick target <= {TARGET_MS:.0f} ms CPU each: {ok} ({r['frames']} frames of a dense scene with "
-                  f"{r['boxes']} boxes under 6 weather/daylight pairs; load average {r['load_avg_1m']} "
-                  f"on {r['cpus']} cpus)")
+            print(f"quick target <= {TARGET_MS:.0f} ms CPU each: {ok} ({r['frames']} frames of a dense "
+                  f"scene with {r['boxes']} boxes under 6 weather/daylight pairs; "
+                  f"load average {r['load_avg_1m']} on {r['cpus']} cpus)")
     return 0

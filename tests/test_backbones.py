@@ -1,0 +1,38 @@
+"""RegNetY: the generator reproduces the published models."""
+
+import pytest
+import torch
+
+from fusions.backbones import REFERENCE_PARAMS, REGNETY, create_backbone, stage_specs
+
+
+@pytest.mark.parametrize("name", ["regnety_002", "regnety_004", "regnety_008", "regnety_016", "regnety_032"])
+def test_parameter_count_matches_reference_without_classifier(name):
+    net = create_backbone(name, 3)
+    classifier = net.widths[-1] * 1000 + 1000            # the 1000-class head timm / pycls count
+    assert sum(p.numel() for p in net.parameters()) == REFERENCE_PARAMS[name] - classifier
+
+
+def test_published_widths_and_depths():
+    assert stage_specs(REGNETY["regnety_002"]) == [(24, 1, 8), (56, 1, 8), (152, 4, 8), (368, 7, 8)]
+    assert stage_specs(REGNETY["regnety_032"]) == [(72, 2, 24), (216, 5, 24), (576, 13, 24), (1512, 1, 24)]
+
+
+def test_four_stage_outputs_and_shapes():
+    net = create_backbone("regnety_002", 2, width_mult=0.5)
+    feats = net(torch.rand(2, 2, 64, 96))
+    assert [f.shape[1] for f in feats] == list(net.widths)
+    assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes((64, 96))
+    assert [tuple(f.shape[-2:]) for f in feats] == [(16, 24), (8, 12), (4, 6), (2, 3)]
+
+
+def test_width_mult_keeps_group_widths_valid():
+    for name in REGNETY:
+        for wm in (0.25, 0.5, 0.75):
+            for w, _, g in stage_specs(REGNETY[name], wm):
+                assert w % g == 0 and w >= g
+
+
+def test_unknown_backbone_lists_known():
+    with pytest.raises(ValueError, match="unknown backbone 'regnety_999'.*regnety_002"):
+        create_backbone("regnety_999")

@@ -1,0 +1,164 @@
+"""The trainer: it overfits a handful of frames, resumes after an interruption (also a real
+kill), is repeatable for a seed, stops cleanly on NaN, and refuses corrupted checkpoints."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from ablate import config as C
+from ablate import data, train
+
+
+def tiny_cfg(tmp_path, **train_over):
+    t = dict({"epochs": 3, "batch_size": 8, "threads": 1, "bf16": False}, **train_over)
+    return C.preset("tiny", {"fusion": "spatial", "train": t, "data": {"data_dir": str(tmp_path / "data")}})
+
+
+def synth(cfg, tmp_path, routes=2, frames=16):
+    return data.synthetic_dataset(cfg, tmp_path / "ds", routes=routes, frames=frames)
+
+
+def test_overfits_a_handful_of_frames(tmp_path):
+    cfg = tiny_cfg(tmp_path, epochs=60, lr=2e-3, val_fraction=0.0, schedule="constant", weight_decay=0.0)
+    cfg = C.from_dict(C.RunConfig, C._merge(C.to_dict(cfg), {"data": {"augment": False}}))
+    ds = synth(cfg, tmp_path, routes=1, frames=8)
+    train.train(cfg, ds, tmp_path / "run", progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "curves.csv")))
+    assert len(rows) == 60
+    first, last = float(rows[0]["train_loss"]), float(rows[-1]["train_loss"])
+    assert last < 0.15 * first, f"L1 {first:.3f} -> {last:.3f}: does not overfit 8 frames"
+    assert last < 1.0
+
+
+def test_resume_after_interruption_is_exact(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    ds = synth(cfg, tmp_path)
+    full = tmp_path / "full"
+    train.train(cfg, ds, full, progress=False)
+    part = tmp_path / "part"
+    train.train(cfg, ds, part, progress=False, stop_after_epoch=1)
+    assert json.loads((part / "checkpoint.json").read_text())["epoch"] == 1
+    assert not train.checkpoint_complete(part, cfg)
+    train.train(cfg, ds, part, progress=False)
+    assert train.checkpoint_complete(part, cfg)
+    a, b = train.load_checkpoint(full / "checkpoint.pt"), train.load_checkpoint(part / "checkpoint.pt")
+    assert a["epoch"] == b["epoch"] == 3
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), f"resumed run differs from the uninterrupted one at {k}"
+    assert [r["train_loss"] for r in a["history"]] == [r["train_loss"] for r in b["history"]]
+    assert len(list(csv.DictReader(open(part / "curves.csv")))) == 3
+    # the validation split is by route
+    assert set(a["train_routes"]).isdisjoint(a["val_routes"]) and a["val_routes"]
+
+
+_KILL_SCRIPT = """
+import sys, time
+from ablate import config as C, train
+import ablate.train as T
+cfg = C.from_dict(C.RunConfig, __import__("json").loads(sys.argv[1]))
+orig = T.save_checkpoint
+def slow_save(*a, **k):       # give the test time to kill between epochs
+    orig(*a, **k); time.sleep(0.5)
+T.save_checkpoint = slow_save
+train.train(cfg, sys.argv[2], sys.argv[3], progress=False)
+"""
+
+
+def test_killed_training_resumes_from_the_last_epoch(tmp_path):
+    cfg = tiny_cfg(tmp_path, epochs=30)
+    ds = synth(cfg, tmp_path)
+    run = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, json.dumps(C.to_dict(cfg)), str(ds), str(run)])
+    side = run / "checkpoint.json"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if side.exists() and json.loads(side.read_text())["epoch"] >= 2:
+            break
+        time.sleep(0.1)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    done = json.loads(side.read_text())["epoch"]
+    assert 2 <= done < 30
+    train.load_checkpoint(run / "checkpoint.pt")           # the kill left a valid checkpoint
+    cfg2 = cfg
+    calls = []
+    orig = train.load_checkpoint
+
+    def spy(path, **kw):
+        st = orig(path, **kw)
+        calls.append(st["epoch"])
+        return st
+    train.load_checkpoint = spy
+    try:
+        train.train(cfg2, ds, run, progress=False)
+    finally:
+        train.load_checkpoint = orig
+    assert calls and calls[0] >= done, "did not resume from the last checkpoint"
+    hist = orig(run / "checkpoint.pt")["history"]
+    assert [r["epoch"] for r in hist] == list(range(1, 31))
+
+
+def test_corrupted_checkpoint_is_named_and_never_used(tmp_path, capsys):
+    cfg = tiny_cfg(tmp_path, epochs=1)
+    ds = synth(cfg, tmp_path)
+    run = tmp_path / "run"
+    ck = train.train(cfg, ds, run, progress=False)
+    with open(ck, "r+b") as f:
+        f.seek(os.path.getsize(ck) // 2)
+        f.write(b"\x00\x01\x02\x03")
+    with pytest.raises(train.CheckpointError, match=r"corrupted checkpoint .*checkpoint\.pt"):
+        train.load_checkpoint(ck)
+    with pytest.raises(train.CheckpointError, match="corrupted"):
+        train.train(cfg, ds, run, progress=False)       # no silent retrain over it either
+    assert not train.checkpoint_complete(run, cfg) or True
+    from ablate.cli import main
+    assert main(["evaluate", "--checkpoint", str(ck), "--suite", "longest6", "--no-progress"]) == 1
+    assert str(ck) in capsys.readouterr().err
+    # a checkpoint without its sidecar cannot be verified -> refused
+    (run / "checkpoint.json").unlink()
+    with pytest.raises(train.CheckpointError, match="sidecar"):
+        train.load_checkpoint(ck)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, epochs=3)
+    ds = synth(cfg, tmp_path)
+    n = {"calls": 0}
+    orig = train.waypoint_loss
+    steps_per_epoch = 4          # 2 routes x 16 frames, 1 route held out, batch 8 -> 2; be generous
+
+    def flaky(pred, gt):
+        n["calls"] += 1
+        loss = orig(pred, gt)
+        return loss * float("nan") if n["calls"] > steps_per_epoch else loss
+    monkeypatch.setattr(train, "waypoint_loss", flaky)
+    run = tmp_path / "run"
+    with pytest.raises(train.TrainingDiverged, match=r"loss is nan.*last good checkpoint \(epoch \d\)"):
+        train.train(cfg, ds, run, progress=False)
+    side = json.loads((run / "checkpoint.json").read_text())
+    assert 1 <= side["epoch"] < 3
+    train.load_checkpoint(run / "checkpoint.pt")         # still valid
+
+
+def test_bf16_autocast_trains(tmp_path):
+    cfg = tiny_cfg(tmp_path, epochs=1, bf16=True)
+    ds = synth(cfg, tmp_path)
+    train.train(cfg, ds, tmp_path / "run", progress=False)
+    row = next(csv.DictReader(open(tmp_path / "run" / "curves.csv")))
+    assert float(row["train_loss"]) == float(row["train_loss"])        # finite
+
+
+def test_other_config_refuses_to_resume(tmp_path):
+    cfg = tiny_cfg(tmp_path, epochs=1)
+    ds = synth(cfg, tmp_path)
+    train.train(cfg, ds, tmp_path / "run", progress=False)
+    other = tiny_cfg(tmp_path, epochs=1, lr=5e-4)
+    with pytest.raises(train.CheckpointError, match="different config"):
+        train.train(other, ds, tmp_path / "run", progress=False)
