@@ -164,11 +164,12 @@ class Expert:
         objs = env.actors.grid.query(e.position, 60.0)
         taus_v = (0.5, 1.0, 1.5, 2.0, 2.5)
         taus_p = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+        fwd = np.array([math.cos(e.heading), math.sin(e.heading)])
+        owners, allpts, margins = [], [], []
         for o in objs:
             if isinstance(o, Pedestrian) and getattr(o, "hit", False):
                 continue
-            rel = o.position - e.position
-            if rel @ np.array([math.cos(e.heading), math.sin(e.heading)]) < -8.0:
+            if (o.position - e.position) @ fwd < -8.0:
                 continue
             if isinstance(o, TrafficVehicle):
                 pts = [o.position] + self._predict_vehicle(o, taus_v)
@@ -182,8 +183,12 @@ class Expert:
             else:
                 pts = [o.position]
                 margin = 0.4
-            pts = np.asarray(pts)
-            so, lo, k, dist = self._project(pts, P, hd, S)
+            owners.append((o, len(allpts), len(pts), margin))
+            allpts.extend(pts)
+        if allpts:
+            SO, LO, K, DIST = self._project(np.asarray(allpts), P, hd, S)
+        for o, i0_, n_, margin in owners:
+            so, lo, k, dist = SO[i0_:i0_ + n_], LO[i0_:i0_ + n_], K[i0_:i0_ + n_], DIST[i0_:i0_ + n_]
             # lateral half extent of the object seen across the path
             dpsi = o.heading - hd[k]
             ext = np.abs(np.cos(dpsi)) * o.size[1] / 2 + np.abs(np.sin(dpsi)) * o.size[0] / 2
@@ -363,7 +368,8 @@ class Expert:
                 continue
             rel = s_o - ego_s
             if rel < 0:
-                if -rel < 8.0 + max(0.0, x.speed - v_e) * 3.0:
+                # followers that are (nearly) stopped are no threat: they wait for us
+                if x.speed > 1.0 and -rel < 8.0 + max(0.0, x.speed - v_e) * 3.0:
                     return False
             elif rel < s_b - ego_s + 10.0:
                 if rel < 10.0 + max(0.0, v_e - x.speed) * 2.0 or x.speed < 1.0:

@@ -40,27 +40,25 @@ class PointGrid:
 
 
 class DynamicGrid:
-    """Objects with positions, rebuilt each step; `query(xy, r)` returns the objects within r."""
+    """Objects with positions, rebuilt each step; `query(xy, r)` returns the objects within r.
+
+    The actor population is bounded (spawned in a ring around the ego), so a vectorised scan
+    of one position array beats hashing in pure Python here; `cell` is kept for API
+    compatibility. Neighbour search along lanes uses the per-lane buckets of actors.py."""
 
     def __init__(self, cell: float = 16.0):
         self.cell = float(cell)
-        self._b: dict[tuple[int, int], list] = defaultdict(list)
+        self._objs: list = []
+        self._xy = np.zeros((0, 2))
 
     def rebuild(self, objects, positions) -> None:
-        self._b = defaultdict(list)
-        c = self.cell
-        for o, p in zip(objects, positions):
-            self._b[(int(p[0] // c), int(p[1] // c))].append((o, p[0], p[1]))
+        self._objs = list(objects)
+        self._xy = np.asarray(positions, np.float64).reshape(-1, 2) if len(self._objs) else np.zeros((0, 2))
 
     def query(self, xy, radius: float) -> list:
-        c = self.cell
-        r = int(np.ceil(radius / c))
-        ci, cj = int(xy[0] // c), int(xy[1] // c)
-        r2 = radius * radius
-        out = []
-        for di in range(-r, r + 1):
-            for dj in range(-r, r + 1):
-                for o, x, y in self._b.get((ci + di, cj + dj), ()):
-                    if (x - xy[0]) ** 2 + (y - xy[1]) ** 2 <= r2:
-                        out.append(o)
-        return out
+        if not self._objs:
+            return []
+        d = self._xy - np.asarray(xy, np.float64)[None]
+        idx = np.nonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius)[0]
+        objs = self._objs
+        return [objs[i] for i in idx]
