@@ -116,10 +116,13 @@ class ModelAgent:
         self.sim_hz = sim_hz
         self.controller = PIDController(agent_cfg, sim_hz)
         self._box = safety_box_mask(cfg.sensors) if hasattr(cfg, "sensors") else None
+        self.every = max(1, int(getattr(agent_cfg, "model_every", 1)))
         self.reset()
 
     def reset(self, env=None) -> None:
         self.controller.reset()
+        self.steps = 0
+        self.wp = None
         self.stopped_s = 0.0
         self.creep_left_s = 0.0
         self.last = {}
@@ -142,11 +145,22 @@ class ModelAgent:
         lidar = np.asarray(obs["lidar"], np.float32)
         return float(lidar[1][self._box].sum() * LIDAR_MAX) >= 3.0
 
+    def needs_sensors_next(self) -> bool:
+        """Whether the next act() runs the network (the evaluation loop renders sensors only then)."""
+        return self.steps % self.every == 0
+
     def act(self, obs):
         import torch
-        with torch.inference_mode():
-            wp = self.model(self._batch(obs))[0].float().cpu().numpy()
         speed = float(np.asarray(obs["speed"]).reshape(()))
+        if self.steps % self.every == 0 or self.wp is None:
+            with torch.inference_mode():
+                self.wp = self.model(self._batch(obs))[0].float().cpu().numpy()
+        else:
+            # between network runs: the last prediction moved into the current ego frame
+            # (straight-line approximation of the ego motion over one control step)
+            self.wp = self.wp - np.array([speed / self.sim_hz, 0.0], np.float32)
+        self.steps += 1
+        wp = self.wp
         desired = None
         if self.cfg.creep:
             self.stopped_s = self.stopped_s + 1.0 / self.sim_hz if speed < 0.1 else 0.0
@@ -172,6 +186,9 @@ class ExpertAgent:
     """The privileged expert behind the same `reset(env)` / `act(obs)` interface."""
 
     needs_sensors = False
+
+    def needs_sensors_next(self) -> bool:
+        return False
 
     def __init__(self):
         self.expert = None

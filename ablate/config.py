@@ -118,6 +118,7 @@ class AgentConfig:
     creep_after_s: float = opt(20.0, "stopped this long, the creep rule starts (TransFuser: 55 s)")
     creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)")
     creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)")
+    model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)")
 
 
 @dataclass

@@ -54,10 +54,15 @@ class DataError(RuntimeError):
 # ---------------------------------------------------------------------------------------------
 # keys and small io helpers
 # ---------------------------------------------------------------------------------------------
+#: WorldConfig fields that only shape the evaluation suites (the training routes ignore them).
+_EVAL_ONLY_WORLD = ("longest6_routes", "town05_routes", "town05_length_factor")
+
+
 def dataset_spec(cfg) -> dict:
     """The config subset that determines the recorded data."""
     data = {k: v for k, v in C.to_dict(cfg.data).items() if k not in _NON_CONTENT}
-    return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors), "world": C.to_dict(cfg.world),
+    world = {k: v for k, v in C.to_dict(cfg.world).items() if k not in _EVAL_ONLY_WORLD}
+    return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors), "world": world,
             "data": data, "n_waypoints": int(cfg.model.n_waypoints)}
 
 
@@ -92,6 +97,7 @@ def _write_shard(root: Path, name: str, arrays: dict) -> dict:
     """Write one shard atomically; returns its manifest entry."""
     final = root / "shards" / name
     tmp = root / "shards" / f".{name}.tmp{os.getpid()}"
+    final.parent.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     shas = {}
@@ -146,9 +152,29 @@ def _pose(info) -> tuple[float, float, float]:
     return float(p[0]), float(p[1]), float(p[2])
 
 
+def set_sensor_rendering(env, on: bool) -> None:
+    """Render camera/LiDAR only on the steps whose observation is used (collection records at
+    frame_hz, not sim_hz). Uses the env's public toggle if it has one, else its SensorRig slot."""
+    if hasattr(env, "set_sensors"):
+        env.set_sensors(on)
+        return
+    if not hasattr(env, "_ablate_rig"):
+        env._ablate_rig = getattr(env, "rig", None)
+    if env._ablate_rig is not None:
+        env.rig = env._ablate_rig if on else None
+
+
+STUCK_MARGIN_S = 2.0     # frames this long after the last progress of a blocked route are kept
+
+
 def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     """Drive one training route with the expert, write its shards and its marker; returns the
-    marker dict. Deterministic for (route, seed)."""
+    marker dict. Deterministic for (route, seed).
+
+    A frame is written once its T future poses exist (the last T x 0.5 s of a route have no
+    labels and are dropped) and the ego has made progress after it; if the route ends
+    "Failed - Block", the frames of the final standstill (after the last progress +
+    STUCK_MARGIN_S) are dropped, so the data never teaches waiting forever."""
     from ablate.bench.env import DrivingEnv
     from ablate.bench.expert import Expert
 
@@ -167,9 +193,12 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         obs, info = env.reset(seed=seed)
         expert = Expert(env)
         poses = [_pose(info)]
+        progress = [float(info.get("progress_m", 0.0))]
         pending: list[tuple[int, dict]] = []       # (step, frame) awaiting their future labels
+        labelled: list[tuple[int, dict]] = []      # awaiting progress after them
         shards, buf = [], []
         n_steps, status = 0, "Completed"
+        n_dropped = 0
 
         def flush(final: bool):
             nonlocal buf
@@ -183,8 +212,12 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
             while pending and pending[0][0] + wp_step * T < len(P):
                 k, fr = pending.pop(0)
                 fr["waypoints"] = future_waypoints(P, k, wp_step, T)
-                buf.append(fr)
+                labelled.append((k, fr))
+            # progress made after a frame: it is not part of a terminal standstill
+            while labelled and progress[-1] - progress[labelled[0][0]] >= 1.0:
+                buf.append(labelled.pop(0)[1])
 
+        set_sensor_rendering(env, True)
         while True:
             if n_steps % frame_every == 0:
                 pending.append((n_steps, {
@@ -197,9 +230,11 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
                     "route": np.int32(rid),
                 }))
             action = expert.act()
+            set_sensor_rendering(env, (n_steps + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
             poses.append(_pose(info))
+            progress.append(float(info.get("progress_m", progress[-1])))
             label_ready()
             flush(final=False)
             if terminated or truncated:
@@ -207,13 +242,23 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
                 if rec is not None:
                     status = getattr(rec, "status", status)
                 break
+        # the rest: keep unless it is the final standstill of a blocked route
+        P = np.asarray(progress)
+        moved = np.nonzero(np.diff(P) > 1e-3)[0]
+        last_move = (moved[-1] + 1) if len(moved) else 0
+        for k, fr in labelled:
+            if "Block" in status and k > last_move + STUCK_MARGIN_S * sim_hz:
+                n_dropped += 1
+                continue
+            buf.append(fr)
         flush(final=True)     # frames without a full future (the last T*0.5 s) are dropped
     finally:
         env.close()
     marker = {"route": rid, "map_name": route.map_name, "weather": route.weather,
               "daylight": route.daylight, "length_m": float(route.length_m), "status": status,
               "n_steps": n_steps, "n_frames": int(sum(s["n_frames"] for s in shards)),
-              "wall_s": round(time.time() - t0, 2), "shards": shards}
+              "n_dropped_stuck": n_dropped, "wall_s": round(time.time() - t0, 2), "shards": shards}
+    (root / "routes").mkdir(parents=True, exist_ok=True)
     write_json_atomic(root / "routes" / f"r{rid:04d}.json", marker)
     return marker
 
@@ -313,9 +358,10 @@ def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
     return p
 
 
-def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0) -> Path:
+def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1) -> Path:
     """A dataset in the collected format with random sensors and smooth random-curvature
-    labels (no simulator): for trainer tests and speed benchmarks. Returns root."""
+    labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
+    frames (the same `frames` distinct frames, `repeat` times). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -339,9 +385,11 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
             "speed": speed, "waypoints": wp,
             "pose": np.zeros((n, 3), np.float32), "t": np.arange(n, dtype=np.float32) * 0.5,
             "route": np.full(n, r, np.int32)}
+        if repeat > 1:
+            arrays = {k: np.concatenate([v] * repeat) for k, v in arrays.items()}
         shard = _write_shard(root, f"r{r:04d}_000", arrays)
         m = {"route": r, "map_name": "synthetic", "weather": "clear", "daylight": "noon", "length_m": 0.0,
-             "status": "Completed", "n_steps": 0, "n_frames": n, "wall_s": 0.0, "shards": [shard]}
+             "status": "Completed", "n_steps": 0, "n_frames": n * repeat, "wall_s": 0.0, "shards": [shard]}
         write_json_atomic(root / "routes" / f"r{r:04d}.json", m)
         markers.append(m)
     write_manifest(root, cfg, markers)

@@ -20,7 +20,7 @@ import traceback
 from pathlib import Path
 
 from ablate import config as C
-from ablate.data import write_json_atomic
+from ablate.data import set_sensor_rendering, write_json_atomic
 
 EXPERT = "expert"
 
@@ -62,8 +62,11 @@ def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | No
         obs, info = env.reset(seed=int(cfg.seed))
         agent.reset(env)
         steps = 0
+        gate = needs_sensors and hasattr(agent, "needs_sensors_next")
         while True:
             action = agent.act(obs)
+            if gate:
+                set_sensor_rendering(env, agent.needs_sensors_next())
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             if terminated or truncated:

@@ -309,7 +309,7 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
                 bar.close()
                 where = (f"the last good checkpoint (epoch {last_good}) is kept at {ckpt}" if ckpt.exists()
                          else "no checkpoint was written yet")
-                raise TrainingDiverged(f"training diverged: loss is {float(loss)} at epoch {epoch + 1}, "
+                raise TrainingDiverged(f"training diverged: loss is {loss.item()} at epoch {epoch + 1}, "
                                        f"batch {bi + 1}; stopped, {where}. Try a lower train.lr")
             opt.zero_grad(set_to_none=True)
             loss.backward()

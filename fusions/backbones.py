@@ -19,8 +19,8 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 
 @dataclass(frozen=True)
@@ -102,10 +102,10 @@ class YBlock(nn.Module):
 
     def __init__(self, cin: int, cout: int, stride: int, group_w: int, se_ratio: float, b: float):
         super().__init__()
-        wb = int(round(cout * b))
+        wb = round(cout * b)
         self.conv1 = conv_bn(cin, wb, 1)
         self.conv2 = conv_bn(wb, wb, 3, stride, groups=wb // group_w)
-        self.se = SqueezeExcite(wb, int(round(cin * se_ratio)))
+        self.se = SqueezeExcite(wb, round(cin * se_ratio))
         self.conv3 = conv_bn(wb, cout, 1)
         nn.init.zeros_(self.conv3[1].weight)                 # residual branch starts at zero
         self.shortcut = conv_bn(cin, cout, 1, stride) if (cin != cout or stride != 1) else nn.Identity()

@@ -25,7 +25,7 @@ class Calibration:
     bev_y_range: tuple[float, float]   # ego y covered by the grid (min, max), metres
 
     @classmethod
-    def from_sensor_config(cls, s) -> "Calibration":
+    def from_sensor_config(cls, s) -> Calibration:
         """From an ablate.config.SensorConfig (duck-typed: fusions never imports ablate)."""
         x, y, z, pitch = s.camera_pose
         return cls(tuple(s.camera_hw), float(s.camera_hfov_deg), (x, y, z), float(pitch),

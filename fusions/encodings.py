@@ -14,7 +14,7 @@ so the same module serves token fusions, late fusion and geometric fusion.
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 POS_ENCODINGS = ("sinusoidal", "learned", "none")
 

@@ -23,7 +23,7 @@ import dataclasses
 
 import numpy as np
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fusions.encodings import Encoding, to_map, to_tokens
 from fusions.late import SumJoin

@@ -9,7 +9,7 @@ Inputs are scaled by 1/10 m (and 1/10 m/s) inside; outputs are ego-frame metres.
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 SCALE = 10.0   # metres (and m/s) per unit of GRU input
 

@@ -8,7 +8,7 @@ control "encodings without attention". `SumJoin` is the join every fusion here s
 
 from __future__ import annotations
 
-import torch.nn as nn
+from torch import nn
 
 from fusions.encodings import Encoding, to_tokens
 from fusions.registry import Fusion, register

@@ -14,7 +14,7 @@ One forward for every fusion (it never looks at a fusion's name, only at its dec
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
+from torch import nn
 
 from fusions.backbones import RegNet, create_backbone
 from fusions.head import WaypointHead

@@ -35,7 +35,7 @@ from __future__ import annotations
 import importlib
 import importlib.metadata
 
-import torch.nn as nn
+from torch import nn
 
 from fusions.encodings import POS_ENCODINGS, check_pos_enc
 
@@ -72,7 +72,7 @@ class Fusion(nn.Module):
         self.pos_enc = check_pos_enc(self.default_pos_enc if pos_enc is None else pos_enc)
         sensor_enc = self.default_sensor_enc if sensor_enc is None else sensor_enc
         if not isinstance(sensor_enc, bool):
-            raise ValueError(f"sensor_enc must be a bool, got {sensor_enc!r}")
+            raise TypeError(f"sensor_enc must be a bool, got {sensor_enc!r}")
         self.sensor_enc = sensor_enc
         self.n_layers, self.n_heads, self.token_width = n_layers, n_heads, token_width
         self.camera_tokens, self.lidar_tokens = tuple(camera_tokens), tuple(lidar_tokens)
@@ -145,5 +145,16 @@ def fusion_defaults(name: str) -> dict:
             "lidar_input": cls.lidar_input, "camera_input": cls.camera_input}
 
 
-__all__ = ["Fusion", "RegistryError", "register", "unregister", "create_fusion", "list_fusions", "fusion_defaults",
-           "get_fusion", "POS_ENCODINGS", "LIDAR_INPUTS", "BUILTIN"]
+__all__ = [
+    "BUILTIN",
+    "LIDAR_INPUTS",
+    "POS_ENCODINGS",
+    "Fusion",
+    "RegistryError",
+    "create_fusion",
+    "fusion_defaults",
+    "get_fusion",
+    "list_fusions",
+    "register",
+    "unregister",
+]

@@ -16,8 +16,8 @@ dropout is 0); dropout modules are skipped entirely when p = 0.
 from __future__ import annotations
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
+from torch import nn
 
 from fusions.encodings import Encoding, to_map, to_tokens
 from fusions.late import SumJoin

@@ -6,6 +6,14 @@ import torch
 from fusions.backbones import REFERENCE_PARAMS, REGNETY, create_backbone, stage_specs
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.mark.parametrize("name", ["regnety_002", "regnety_004", "regnety_008", "regnety_016", "regnety_032"])
 def test_parameter_count_matches_reference_without_classifier(name):
     net = create_backbone(name, 3)

@@ -14,13 +14,29 @@ from fusions.calibration import Calibration
 from fusions.encodings import POS_ENCODINGS
 from fusions.geometric import HEIGHTS, GeometricFusion
 from fusions.model import build_model
-from fusions.registry import (Fusion, RegistryError, create_fusion, fusion_defaults, get_fusion, list_fusions,
-                              register)
+from fusions.registry import (
+    Fusion,
+    RegistryError,
+    create_fusion,
+    fusion_defaults,
+    get_fusion,
+    list_fusions,
+    register,
+)
 
 CFG = config.preset("tiny")
 CAL = Calibration.from_sensor_config(CFG.sensors)
 FUSIONS = list_fusions()
 B = 4
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny models are fastest on one thread, above all on a shared machine; restored after."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 def make_batch(seed=0, n=B, cal=CAL):
@@ -81,7 +97,7 @@ def test_paper_defaults():
 
 
 def _encoding_params(model):
-    return {n: p for n, p in model.named_parameters() if n.endswith(".pe") or n.endswith(".s")}
+    return {n: p for n, p in model.named_parameters() if n.endswith((".pe", ".s"))}
 
 
 def test_sinusoidal_is_fixed_and_learned_trains():
@@ -217,32 +233,51 @@ def test_geometric_table_orientation():
         assert cells and all(((c % grid[1]) < grid[1] / 2) == left for c in cells)
 
 
+def test_unproject_inverts_project():
+    pts = np.array([[10.0, 2.0, 0.0], [25.0, -6.0, 1.5], [4.0, 1.0, 0.3]])
+    uv, depth = QCAL.project(pts)
+    assert np.allclose(QCAL.unproject(uv, depth), pts)
+
+
 def test_geometric_image_cells_read_bev_cells_on_their_ray():
+    """Every BEV cell an image cell reads is crossed by the ray through that image cell's centre."""
     fusion = _geometric()
+    h, w = QCAL.image_hw
     for stage in fusion.stages:
         proj, img_grid, bev_grid = stage.to_cam, stage.cam_grid, stage.lid_grid
         table = proj.table.view(-1, proj.k)
         n_bev = bev_grid[0] * bev_grid[1]
-        centres = dataclasses.replace(QCAL, bev_hw=bev_grid).bev_cell_centres().reshape(-1, 2)
+        coarse = dataclasses.replace(QCAL, bev_hw=bev_grid)
+        centres = coarse.bev_cell_centres().reshape(-1, 2)
+        half_diag = 0.5 * float(np.hypot(*coarse.bev_res))
         assert (table < n_bev).any()
         for cell, row in enumerate(table.tolist()):
-            for b in (b for b in row if b < n_bev):
-                x, y = centres[b]
-                uv, depth = QCAL.project(np.array([[x, y, 0.0]]))
-                col = uv[0, 0] / QCAL.image_hw[1] * img_grid[1]
-                assert depth[0] > 0 and abs(col - (cell % img_grid[1] + 0.5)) <= 1.5
+            r, c = divmod(cell, img_grid[1])
+            uv = np.array([[(c + 0.5) * w / img_grid[1], (r + 0.5) * h / img_grid[0]]] * 2)
+            a, b = QCAL.unproject(uv, np.array([1.0, 100.0]))[:, :2]    # the ray, on the ground plane
+            d = (b - a) / np.linalg.norm(b - a)
+            for cell_b in (x for x in row if x < n_bev):
+                off = centres[cell_b] - a
+                assert abs(off[0] * d[1] - off[1] * d[0]) <= half_diag + 1e-6     # distance to the ray
+                assert off @ d > -half_diag                                       # and in front
 
 
 # -- overfitting and errors -----------------------------------------------------------------
 def test_tiny_model_overfits_one_batch():
+    """One fixed batch of plausible labels (waypoints on the way to the target point)."""
     model, batch = make_model("spatial"), make_batch(0, n=8)
+    frac = torch.arange(1, CFG.model.n_waypoints + 1).float()[None, :, None] / CFG.model.n_waypoints
+    batch["waypoints"] = batch["target_point"][:, None, :] * frac              # [8,T,2]
+    steps = 100
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = []
-    for _ in range(150):
+    for _ in range(steps):
         opt.zero_grad()
         loss = F.l1_loss(model(batch), batch["waypoints"])
         loss.backward()
         opt.step()
+        sched.step()
         losses.append(loss.item())
     assert losses[-1] <= 0.1 * losses[0], (losses[0], losses[-1])
 

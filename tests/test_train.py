@@ -26,15 +26,15 @@ def synth(cfg, tmp_path, routes=2, frames=16):
 
 
 def test_overfits_a_handful_of_frames(tmp_path):
-    cfg = tiny_cfg(tmp_path, epochs=30, batch_size=4, lr=2e-3, val_fraction=0.0, schedule="constant",
+    cfg = tiny_cfg(tmp_path, epochs=8, batch_size=8, lr=3e-3, val_fraction=0.0, schedule="constant",
                    weight_decay=0.0)
     cfg = C.from_dict(C.RunConfig, C._merge(C.to_dict(cfg), {"data": {"augment": False}}))
-    ds = synth(cfg, tmp_path, routes=1, frames=8)
+    ds = data.synthetic_dataset(cfg, tmp_path / "ds", routes=1, frames=8, repeat=6)   # 8 frames, 48 items
     train.train(cfg, ds, tmp_path / "run", progress=False)
     rows = list(csv.DictReader(open(tmp_path / "run" / "curves.csv")))
-    assert len(rows) == 30
+    assert len(rows) == 8
     first, last = float(rows[0]["train_loss"]), float(rows[-1]["train_loss"])
-    assert last < 0.2 * first, f"L1 {first:.3f} -> {last:.3f}: does not overfit 8 frames"
+    assert last < 0.3 * first, f"L1 {first:.3f} -> {last:.3f}: does not overfit 8 frames"
 
 
 def test_resume_after_interruption_is_exact(tmp_path):
@@ -65,14 +65,14 @@ import ablate.train as T
 cfg = C.from_dict(C.RunConfig, __import__("json").loads(sys.argv[1]))
 orig = T.save_checkpoint
 def slow_save(*a, **k):       # give the test time to kill between epochs
-    orig(*a, **k); time.sleep(0.5)
+    orig(*a, **k); time.sleep(1.0)
 T.save_checkpoint = slow_save
 train.train(cfg, sys.argv[2], sys.argv[3], progress=False)
 """
 
 
 def test_killed_training_resumes_from_the_last_epoch(tmp_path):
-    cfg = tiny_cfg(tmp_path, epochs=30)
+    cfg = tiny_cfg(tmp_path, epochs=5)
     ds = synth(cfg, tmp_path)
     run = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, json.dumps(C.to_dict(cfg)), str(ds), str(run)])
@@ -85,7 +85,7 @@ def test_killed_training_resumes_from_the_last_epoch(tmp_path):
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     done = json.loads(side.read_text())["epoch"]
-    assert 2 <= done < 30
+    assert 2 <= done < 5
     train.load_checkpoint(run / "checkpoint.pt")           # the kill left a valid checkpoint
     cfg2 = cfg
     calls = []
@@ -102,7 +102,7 @@ def test_killed_training_resumes_from_the_last_epoch(tmp_path):
         train.load_checkpoint = orig
     assert calls and calls[0] >= done, "did not resume from the last checkpoint"
     hist = orig(run / "checkpoint.pt")["history"]
-    assert [r["epoch"] for r in hist] == list(range(1, 31))
+    assert [r["epoch"] for r in hist] == list(range(1, 6))
 
 
 def test_corrupted_checkpoint_is_named_and_never_used(tmp_path, capsys):

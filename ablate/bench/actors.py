@@ -267,6 +267,8 @@ class ActorManager:
             if s_route < start_skip or s_route > route.length - end_skip - 40:
                 continue
             group = w.roads[ln.road]
+            if any(not w.lanes[g].succ for g in group):
+                continue            # a lane of this road ends (merge): keep it clear
             town = ln.speed <= TOWN_SPEED + 0.1
             if len(group) >= 2 and rng.random() < 0.45 * min(1.0, self.density * 1.4):
                 target = int(group[rng.integers(len(group))])
@@ -470,7 +472,7 @@ class ActorManager:
                 b.setdefault(lane, []).append((s, ego))
                 # straddling two lanes: traffic in the neighbour lane sees the ego too
                 ln0 = w.lanes[lane]
-                nb = ln0.right if lat > 0.8 else ln0.left if lat < -0.8 else -1
+                nb = ln0.right if lat > 0.5 else ln0.left if lat < -0.5 else -1
                 if nb >= 0:
                     s_nb, _ = w.lanes[nb].lane.local_coordinates(ego.position)
                     b.setdefault(nb, []).append((s_nb, ego))
@@ -581,7 +583,7 @@ class ActorManager:
         s2, o = back
         return s - s2 - v.LENGTH / 2 - (o.size[0] if hasattr(o, "size") else 4.6) / 2, o
 
-    def _traffic_act(self, v: TrafficVehicle, dt: float) -> None:
+    def _traffic_act(self, v: TrafficVehicle, dt: float, ego=None) -> None:
         w = self.world
         v.ensure_plan()
         ln = w.lanes[v.lane_id]
@@ -594,7 +596,7 @@ class ActorManager:
             v.change_lane(v.forced_lane)
             v.forced_lane = None
         elif ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and v.lc_timer > v.LANE_CHANGE_DELAY \
-                and abs(v.lat) < 0.3 and (ln.length - v.s) > 20.0:
+                and abs(v.lat) < 0.3 and (ln.length - v.s) > 20.0 and v.s > 12.0:
             v.lc_timer = 0.0
             mandatory = not ln.succ
             best, best_gain = None, v.LANE_CHANGE_MIN_ACC_GAIN if not mandatory else -1.0
@@ -608,6 +610,11 @@ class ActorManager:
                 gf, fo = self._follower_gap(cand, s_c, v)
                 if gf is not None and gf < 4.0:
                     continue
+                if ego is not None:
+                    # the ego may not be bucketed in that lane yet (straddling, leaving a junction)
+                    se, le = cl.lane.local_coordinates(ego.position)
+                    if abs(le) < 2.8 and -12.0 - 2.0 * max(0.0, ego.speed - v.speed) < se - s_c < 9.0:
+                        continue
                 gc, lvc = self.leader(v, cand, s_c, [])
                 if gc is not None and gc < 5.0:
                     continue
@@ -637,7 +644,7 @@ class ActorManager:
         self.t = t
         self._steps += 1
         for v in self.vehicles:
-            self._traffic_act(v, dt)
+            self._traffic_act(v, dt, ego)
         for v in self.vehicles:
             v.step_motion(dt)
         for p in self.peds:

@@ -97,6 +97,7 @@ class DrivingEnv(gym.Env):
         self.cfg = cfg
         self.dt = 1.0 / float(cfg.world.sim_hz)
         self.use_sensors = bool(sensors)
+        self._render = True
         self._init_seed = seed
         self._seeded = False
         self.world = get_world(route.map_name, route.map_seed)
@@ -277,18 +278,28 @@ class DrivingEnv(gym.Env):
 
     # ------------------------------------------------------------------ observation
     def target_point(self) -> np.ndarray:
-        s = min(self.progress + TARGET_AHEAD_M, self.route.length)
-        k = min(int(np.searchsorted(self.route.s, s)), len(self.route.s) - 1)
-        return world_to_ego(self.route.xy[k][None], self.ego.position, self.ego.heading)[0].astype(np.float32)
+        r = self.route
+        s = min(self.progress + TARGET_AHEAD_M, r.length)
+        p = np.array([[np.interp(s, r.s, r.xy[:, 0]), np.interp(s, r.s, r.xy[:, 1])]])
+        return world_to_ego(p, self.ego.position, self.ego.heading)[0].astype(np.float32)
 
     def _obs(self) -> dict:
         obs = {"target_point": np.clip(self.target_point(), -1e3, 1e3).astype(np.float32),
                "speed": np.array(min(max(self.ego.speed, 0.0), 50.0), np.float32)}
         if self.rig is not None:
-            out = self.rig.observe(self.scene(), self.sensor_rng)
-            obs["camera"] = out["camera"]
-            obs["lidar"] = out["lidar"]
+            if self._render:
+                out = self.rig.observe(self.scene(), self.sensor_rng)
+                obs["camera"] = out["camera"]
+                obs["lidar"] = out["lidar"]
+            else:
+                obs["camera"] = np.zeros(self.observation_space["camera"].shape, np.uint8)
+                obs["lidar"] = np.zeros(self.observation_space["lidar"].shape, np.float32)
         return obs
+
+    def set_sensors(self, on: bool) -> None:
+        """Render camera + LiDAR on the following steps (True) or return zero images (False):
+        lets data collection render only the frames it records. No effect with sensors=False."""
+        self._render = bool(on)
 
     def _info(self) -> dict:
         e = self.ego

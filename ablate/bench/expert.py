@@ -31,7 +31,6 @@ BRAKE_START_M = 25.0     # never starts braking for a red light earlier than thi
 A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
 B_COMF = 2.5             # comfortable deceleration, m/s^2
 YELLOW_B = 3.5           # stops for yellow only if it can with this deceleration
-STOP_BEFORE_M = 1.5      # front bumper stops this far before a stop line
 
 
 def _smooth(x):
@@ -49,6 +48,7 @@ class Expert:
     def reset(self) -> None:
         self.zones = []          # avoidance zones: [s_a, s_b, offset, started]
         self.committed = set()   # stop-line indices where it decided to go on yellow
+        self.committed_changes = set()   # route lane changes already under way
         self._zone_ids = set()
 
     # ---------------------------------------------------------------- helpers
@@ -133,18 +133,33 @@ class Expert:
         self._plan_zones(P0, hd, S, ego_s)
         off = np.zeros(len(S))
         for z in self.zones:
-            s_a, s_b, o, started = z
-            # gate: do not start moving over while the target lane is busy
-            if ego_s > s_a - 25.0 and (not started or abs(ego_lat) < 1.0) and ego_s < s_a:
-                # (re)check the target lane until we have moved over by a metre
-                started = z[3] = self._lane_free(P0, hd, S, ego_s, s_b, o)
+            s_a, s_b, tl, started = z[:4]
+            full = self._lane_offset(P0, tl)
+            o = float(np.interp(s_a, S, full))
+            # gate: (re)check the target lane until we have moved over by a metre
+            if ego_s > s_a - 32.0 and (not started or abs(ego_lat) < 1.0) and ego_s < s_a:
+                now = self._lane_free(P0, hd, S, ego_s, s_b, o)
+                if now and not started:
+                    # ramp over from here if we start late (e.g. after waiting behind it)
+                    r0 = s_a - 26.0 if ego_s < s_a - 26.0 else ego_s - 1.0
+                    z[4:6] = [r0, max(5.0, min(20.0, s_a - 4.0 - r0))]
+                started = z[3] = now
             if not started:
                 continue
-            ramp_in = _smooth((S - (s_a - 18.0)) / 18.0)
-            ramp_out = 1.0 - _smooth((S - s_b) / 18.0)
-            prof = o * np.minimum(ramp_in, ramp_out)
+            ramp_in = _smooth((S - z[4]) / z[5])      # fully over some metres before the obstacle
+            ramp_out = 1.0 - _smooth((S - s_b - 2.0) / 18.0)
+            prof = full * np.minimum(ramp_in, ramp_out)
             off = np.where(np.abs(prof) > np.abs(off), prof, off)
         self.zones = [z for z in self.zones if z[1] + 20.0 > ego_s]
+        # ---- lane changes of the route itself (turn lanes, merges): only into a free gap
+        hold_gap = None
+        hold = self._route_lane_change(P0, hd, S, i0, ego_s, ego_lat)
+        if hold is not None:
+            k_c, lane_a = hold
+            keep = self._lane_offset(P0, lane_a)
+            mask = S >= S[k_c] - 22.0
+            off = np.where(mask & (np.abs(off) < 1e-6), keep, off)
+            hold_gap = float(S[k_c] + 8.0 - ego_s - EgoVehicle.LENGTH / 2)
         P = P0 + off[:, None] * nrm
 
         # ---- speed limit and curvature
@@ -202,7 +217,8 @@ class Expert:
                     continue       # behind us
                 if n == 0:
                     vo = float(getattr(o, "speed", 0.0)) * float(np.cos(dpsi[0])) if isinstance(o, TrafficVehicle) else 0.0
-                    gaps.append((g, max(vo, 0.0)))
+                    # wait well behind static obstacles: room to steer around them from a stop
+                    gaps.append((g - 5.0 if isinstance(o, StaticObstacle) else g, max(vo, 0.0)))
                     break
                 if isinstance(o, Pedestrian):
                     gaps.append((max(g - 1.0, 0.0), 0.0))
@@ -216,6 +232,8 @@ class Expert:
                     gaps.append((max(g, 0.0), 0.0))
                     break
 
+        if hold_gap is not None:
+            gaps.append((max(hold_gap, 0.0), 0.0))
         # ---- lights and junction rules
         stop_gap = self._light_gap(ego_s, v, half_l)
         if stop_gap is not None:
@@ -245,12 +263,44 @@ class Expert:
         steer = delta / EgoVehicle.MAX_STEER
         return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
 
+    def _route_lane_change(self, P0, hd, S, i0, ego_s, ego_lat):
+        """If the route changes lanes within the next 40 m and the target lane is not free,
+        return (path index of the change, lane to stay in); None to go ahead."""
+        env = self.env
+        r, w = env.route, env.world
+        lanes = r.lane[i0:i0 + len(S)]
+        for k in range(1, len(S)):
+            if S[k] > ego_s + 40.0:
+                return None
+            a, b = int(lanes[k - 1]), int(lanes[k])
+            if a == b:
+                continue
+            la, lb = w.lanes[a], w.lanes[b]
+            if la.road != lb.road or la.kind != "road":
+                continue
+            key = (a, b, int(round(S[k])))
+            if key in self.committed_changes or S[k] < ego_s - 5.0:
+                return None
+            # moved over by more than a metre already: committed
+            _, lat_a = la.lane.local_coordinates(env.ego.position)
+            if abs(lat_a) > 1.2:
+                self.committed_changes.add(key)
+                return None
+            if S[k] > ego_s + 28.0:
+                return None
+            lat_b = lb.lane.local_coordinates(env.ego.position)[1]
+            o = float(ego_lat - lat_b)
+            if self._lane_free(P0, hd, S, ego_s, S[k] + 17.0, o):
+                return None
+            return k, a
+        return None
+
     def _light_gap(self, ego_s, v, half_l):
         env = self.env
         w = env.world
         front = ego_s + half_l
         for n, (s_stop, j, arm) in enumerate(env.route.stops):
-            d = s_stop - front - STOP_BEFORE_M + 1.0
+            d = s_stop - front           # distance of the front bumper to the stop line
             if s_stop < front - 0.5:
                 continue
             if d > max(BRAKE_START_M, 45.0):
@@ -261,12 +311,12 @@ class Expert:
                 return None
             if st == YELLOW:
                 if d > v * v / (2 * YELLOW_B) and d <= BRAKE_START_M:
-                    return max(d - 1.0, 0.0)
+                    return max(d, 0.0)
                 if d <= v * v / (2 * YELLOW_B):
                     self.committed.add(n)
                 return None
             if st == RED:
-                return max(d - 1.0, 0.0) if d <= BRAKE_START_M else None
+                return max(d, 0.0) if d <= BRAKE_START_M else None
             # green: wait if the junction holds another approach or the exit has no room
             if d < 12.0:
                 occ = env.actors.junction_occupants.get(j, set())
@@ -277,9 +327,9 @@ class Expert:
                     if ln.kind == "connector":
                         ego_arm = ln.arm
                 if ego_arm is None and any(a != arm for a in occ):
-                    return max(d - 1.0, 0.0)
+                    return max(d, 0.0)
                 if ego_arm is None and self._exit_blocked(s_stop):
-                    return max(d - 1.0, 0.0)
+                    return max(d, 0.0)
                 if J.time_to_change(arm, env.t) < 0.0:
                     return None
             return None
@@ -335,23 +385,28 @@ class Expert:
         rel_c = float(rel_c[0])
         targets = []
         if ob_lane.left >= 0:
-            targets.append(rel_c - LANE_W)
+            targets.append((abs(rel_c - LANE_W), ob_lane.left))
         if ob_lane.right >= 0:
-            targets.append(rel_c + LANE_W)
+            targets.append((abs(rel_c + LANE_W), ob_lane.right))
         if not targets:
             for h in group:
                 self._zone_ids.add(h[1].actor_id)
             return
-        o = min(targets, key=abs)
+        o = min(targets)[1]
         for z in self.zones:
             if z[0] - 8.0 <= s_a <= z[1] + 15.0:      # same obstacle group: extend the zone
                 z[1] = max(z[1], s_b)
                 for h in group:
                     self._zone_ids.add(h[1].actor_id)
                 return
-        self.zones.append([s_a - 3.0, s_b, float(o), False])
+        self.zones.append([s_a - 3.0, s_b, int(o), False, s_a - 29.0, 20.0])
         for h in group:
             self._zone_ids.add(h[1].actor_id)
+
+    def _lane_offset(self, P, lane_idx: int) -> np.ndarray:
+        """Lateral shift (right +) that moves each path point onto the centre of a lane."""
+        lane = self.env.world.lanes[lane_idx].lane
+        return np.clip(np.array([-lane.local_coordinates(p)[1] for p in P]), -2 * LANE_W, 2 * LANE_W)
 
     def _lane_free(self, P, hd, S, ego_s, s_b, o) -> bool:
         """Whether the lane at lateral offset o is free for the whole manoeuvre: nobody
@@ -364,7 +419,7 @@ class Expert:
         pts = np.array([x.position for x in objs])
         so, lo, _, dist = self._project(pts, P, hd, S)
         for x, s_o, l_o, d in zip(objs, so, lo, dist):
-            if abs(l_o - o) > 2.4 or d > 8.0:
+            if abs(l_o - o) > 3.0 or d > 9.0:
                 continue
             rel = s_o - ego_s
             if rel < 0:

@@ -531,6 +531,9 @@ def build_highway_loop(w: World, rng, box, R: float, n_lanes: int, median: float
                 s_c = f * L
                 cuts.append((s_c - 95.0, s_c - 40.0, "decel", "link"))
                 cuts.append((s_c + 40.0, s_c + 110.0, "accel", "link"))
+            is_bridge = bridge_side is not None and side == bridge_side
+            if is_bridge:
+                cuts.append((0.15 * L, 0.85 * L, "bridge", None))
             cuts.sort(key=lambda c: c[0])
             marks = [0.0]
             kinds = []
@@ -545,7 +548,6 @@ def build_highway_loop(w: World, rng, box, R: float, n_lanes: int, median: float
                 kinds.append(("plain", None))
             else:
                 marks[-1] = L
-            is_bridge = bridge_side is not None and side == bridge_side
             pending_exit = None
             service = []
             for (sa, sb), (kind, extra) in zip(zip(marks[:-1], marks[1:]), kinds):
@@ -555,9 +557,8 @@ def build_highway_loop(w: World, rng, box, R: float, n_lanes: int, median: float
                 for k in range(nl):
                     off = median / 2 + (k + 0.5) * LANE_W
                     lane = StraightLane(pa + sa * u + off * r, pa + sb * u + off * r, width=LANE_W)
-                    br = is_bridge and 0.15 * L < sa < 0.85 * L or (is_bridge and 0.15 * L < sb < 0.85 * L)
                     cur.append(w.add_lane(frm, to, lane, "road", k, HIGHWAY_SPEED if k < n_lanes else RAMP_SPEED + 4,
-                                          bridge=bool(br)))
+                                          bridge=kind == "bridge"))
                 _chain(w, prev_lanes, cur[:n_lanes])
                 if kind == "accel":
                     # the acceleration lane ends; its predecessor is the on-ramp
@@ -627,8 +628,9 @@ def build_highway(name: str, seed: int) -> World:
     n = int(rng.integers(2, 4))
     ramps = {("cw", 0): [0.1, 0.55], ("ccw", 0): [0.12, 0.57]}
     build_highway_loop(w, rng, (0.0, 0.0, Lx, Ly), R, n, ramps=ramps, bridge_side=4)
+    w.finalize()
     _bridge_boxes(w)
-    return w.finalize()
+    return w
 
 
 def build_mixed(name: str, seed: int) -> World:
@@ -694,8 +696,9 @@ def build_mixed(name: str, seed: int) -> World:
         w.connect(on, on_lane.idx)
         J.arm_lanes[dn] = (n, n)
     _finish_junctions(w, juncs, rin, rout)
+    w.finalize()
     _bridge_boxes(w)
-    return w.finalize()
+    return w
 
 
 # --------------------------------------------------------------------------- catalogue
@@ -928,9 +931,10 @@ def plan_route(world: World, seed: int, length: float) -> Route:
         A, B = world.lanes[li], world.lanes[lo]
         steps.append(lo)
         L = B.length
-        ss = np.arange(s_from, L, 1.0)
-        if len(ss) == 0:
+        if L - s_from <= 1e-6:
             continue
+        n_pts = max(1, int(round((L - s_from) / 1.0)))
+        ss = s_from + np.arange(n_pts) * ((L - s_from) / n_pts)
         if A.kind == "connector" and A.junction >= 0 and world.junctions[A.junction].signalised:
             stops.append((acc, A.junction, A.arm))
         if li == lo:

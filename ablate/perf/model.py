@@ -1,0 +1,171 @@
+"""`ablate bench model [--preset P] [--json]`: per fusion, parameters, training samples/s (fp32 and
+bf16 autocast), batch-1 inference latency, and each as a ratio to `late`, measured in one run.
+
+Fusions are measured round-robin (every round times each fusion once), so load from other jobs
+hits them alike; figures are medians over rounds. Training = forward, L1 loss, backward, AdamW
+step on a synthetic batch of the preset's sizes. Targets (quick preset, 2 cores): bf16 training
+>= 300 samples/s for every fusion, token fusions >= 50% of late's, batch-1 latency <= 15 ms.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+from ablate import config
+
+TOKEN_FUSIONS = ("transfuser", "latent", "spatial")
+TARGETS = {"train_bf16": 300.0, "token_ratio": 0.5, "latency_ms": 15.0}
+
+
+def add_arguments(p):
+    config.add_config_arguments(p)
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.add_argument("--fusions", default=None, help="comma-separated fusions (default: all registered)")
+    p.add_argument("--batch-size", type=int, default=None, help="training batch (default: train.batch_size)")
+    p.add_argument("--rounds", type=int, default=5, help="round-robin rounds (default: 5)")
+    p.add_argument("--steps", type=int, default=3, help="timed training steps per round (default: 3)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads or all)")
+
+
+def synthetic_batch(calib, n, n_waypoints, seed=0):
+    import torch
+    g = torch.Generator().manual_seed(seed)
+    (h, w), (hb, wb) = calib.image_hw, calib.bev_hw
+    return {"camera": torch.randint(0, 256, (n, 3, h, w), generator=g, dtype=torch.uint8),
+            "lidar": (torch.randint(0, 6, (n, 2, hb, wb), generator=g) / 5).float(),
+            "target_point": torch.randn(n, 2, generator=g) * 10,
+            "speed": torch.rand(n, generator=g) * 10,
+            "waypoints": torch.randn(n, n_waypoints, 2, generator=g) * 5}
+
+
+class Candidate:
+    """One fusion's model, optimiser and timers."""
+
+    def __init__(self, name, cfg, calib, batch):
+        import torch
+
+        from fusions.model import build_model, count_parameters
+        torch.manual_seed(cfg.seed)
+        self.name, self.batch = name, batch
+        self.model = build_model(cfg.model, calib, name)
+        self.params = count_parameters(self.model)
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=1e-4)
+        self.one = {k: v[:1] for k, v in batch.items()}
+        self.times = {"fp32": [], "bf16": [], "latency": [], "latency_bf16": []}
+
+    def train_step(self, bf16):
+        import torch
+        import torch.nn.functional as F
+        self.model.train()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = self.model(self.batch)
+        loss = F.l1_loss(out, self.batch["waypoints"])
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+
+    def infer(self, bf16):
+        import torch
+        self.model.eval()
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            self.model(self.one)
+
+    def time_train(self, bf16, steps):
+        t = time.perf_counter()
+        for _ in range(steps):
+            self.train_step(bf16)
+        self.times["bf16" if bf16 else "fp32"].append((time.perf_counter() - t) / steps)
+
+    def time_latency(self, bf16, calls=10):
+        ts = []
+        for _ in range(calls):
+            t = time.perf_counter()
+            self.infer(bf16)
+            ts.append(time.perf_counter() - t)
+        self.times["latency_bf16" if bf16 else "latency"].append(statistics.median(ts))
+
+    def summary(self, n):
+        med = {k: statistics.median(v) for k, v in self.times.items()}
+        return {"fusion": self.name, "params": self.params,
+                "train_fp32": n / med["fp32"], "train_bf16": n / med["bf16"],
+                "latency_ms": 1e3 * med["latency"], "latency_bf16_ms": 1e3 * med["latency_bf16"]}
+
+
+def run(cfg, fusions, batch_size, rounds, steps, progress=print):
+    from fusions.calibration import Calibration
+    calib = Calibration.from_sensor_config(cfg.sensors)
+    batch = synthetic_batch(calib, batch_size, cfg.model.n_waypoints)
+    cands = [Candidate(f, cfg, calib, batch) for f in fusions]
+    for c in cands:                                  # warm-up: allocator, oneDNN primitive caches
+        for bf16 in (False, True):
+            for _ in range(2):
+                c.train_step(bf16)
+                c.infer(bf16)
+    for r in range(rounds):
+        for c in cands:
+            for bf16 in (False, True):
+                c.time_train(bf16, steps)
+                c.time_latency(bf16)
+        progress(f"round {r + 1}/{rounds} done")
+    rows = [c.summary(batch_size) for c in cands]
+    late = next((r for r in rows if r["fusion"] == "late"), None)
+    for r in rows:
+        for k in ("train_fp32", "train_bf16", "latency_ms"):
+            r[f"{k}_vs_late"] = r[k] / late[k] if late else None
+    return rows
+
+
+def check_targets(rows) -> list[str]:
+    """Human-readable misses of the quick-preset targets (empty = all met)."""
+    miss = []
+    for r in rows:
+        if r["train_bf16"] < TARGETS["train_bf16"]:
+            miss.append(f"{r['fusion']}: bf16 training {r['train_bf16']:.0f} < {TARGETS['train_bf16']:.0f} samples/s")
+        if r["fusion"] in TOKEN_FUSIONS and r["train_bf16_vs_late"] is not None \
+                and r["train_bf16_vs_late"] < TARGETS["token_ratio"]:
+            miss.append(f"{r['fusion']}: bf16 training at {r['train_bf16_vs_late']:.0%} of late's")
+        if r["latency_ms"] > TARGETS["latency_ms"]:
+            miss.append(f"{r['fusion']}: batch-1 latency {r['latency_ms']:.1f} > {TARGETS['latency_ms']:.0f} ms")
+    return miss
+
+
+def format_table(rows) -> str:
+    def ratio(x):
+        return "   -" if x is None else f"{x:4.2f}"
+    header = (f"{'fusion':<12} {'params':>11} {'fp32 /s':>8} {'bf16 /s':>8} {'b1 ms':>6} {'b1 bf16':>7}"
+              f" | {'fp32':>4} {'bf16':>4} {'b1':>4}  (x late)")
+    lines = [header]
+    for r in rows:
+        lines.append(f"{r['fusion']:<12} {r['params']:>11,} {r['train_fp32']:>8.0f} {r['train_bf16']:>8.0f} "
+                     f"{r['latency_ms']:>6.1f} {r['latency_bf16_ms']:>7.1f} | {ratio(r['train_fp32_vs_late'])} "
+                     f"{ratio(r['train_bf16_vs_late'])} {ratio(r['latency_ms_vs_late'])}")
+    return "\n".join(lines)
+
+
+def main(args) -> int:
+    import torch
+
+    from fusions.registry import list_fusions
+    cfg = config.from_args(args)
+    threads = args.threads or cfg.train.threads
+    if threads:
+        torch.set_num_threads(threads)
+    fusions = args.fusions.split(",") if args.fusions else list_fusions()
+    batch_size = args.batch_size or cfg.train.batch_size
+    quiet = args.json
+    rows = run(cfg, fusions, batch_size, args.rounds, args.steps,
+               progress=(lambda *_: None) if quiet else (lambda m: print(m, flush=True)))
+    miss = check_targets(rows) if cfg.preset == "quick" else []
+    meta = {"preset": cfg.preset, "batch_size": batch_size, "threads": torch.get_num_threads(),
+            "rounds": args.rounds, "steps": args.steps, "torch": torch.__version__}
+    if args.json:
+        print(json.dumps({**meta, "results": rows, "target_misses": miss}, indent=2))
+        return 0
+    print(f"bench model: preset {cfg.preset}, batch {batch_size}, {meta['threads']} threads, "
+          f"medians of {args.rounds} rounds x {args.steps} steps")
+    print(format_table(rows))
+    if cfg.preset == "quick":
+        print("targets met" if not miss else "targets missed:\n  " + "\n  ".join(miss))
+    return 0

@@ -1,0 +1,104 @@
+"""`ablate run` end to end at a tiny size in a subprocess (CleanRL-style smoke test), stage
+skipping by config, run names, and clear errors for bad flags."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from ablate import config as C
+from ablate import pipeline
+
+SMALL = ["--preset", "tiny", "--set", "world.train_routes=2", "--set", "world.longest6_routes=2",
+         "--set", "world.route_length_m=60", "--set", "train.threads=1", "--epochs", "1",
+         "--suite", "longest6", "--workers", "1", "--no-progress"]
+
+
+def ablate(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "ablate", *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("run")
+    dirs = ["--results-dir", str(tmp / "results"), "--data-dir", str(tmp / "data")]
+    r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *dirs)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return tmp, dirs, r
+
+
+def test_run_end_to_end_writes_the_run_directory(smoke):
+    tmp, _, r = smoke
+    runs = list((tmp / "results").iterdir())
+    assert len(runs) == 1
+    run = runs[0]
+    assert run.name.startswith("spatial-pe_sinusoidal-se_off-tiny-s0-")     # + hash: routes, epochs differ
+    for f in ("config.json", "checkpoint.pt", "checkpoint.json", "curves.csv", "routes/longest6.jsonl",
+              "metrics.json", "stages.json"):
+        assert (run / f).exists(), f
+    m = json.loads((run / "metrics.json").read_text())
+    assert (m["run"], m["fusion"], m["pos_enc"], m["sensor_enc"], m["seed"], m["preset"]) == \
+        (run.name, "spatial", "sinusoidal", False, 0, "tiny")
+    assert m["git_rev"]
+    s = m["suites"]["longest6"]
+    for k in ("DS", "RC", "IS", "Ped", "Veh", "Stat", "Red", "OR", "Dev", "TO", "Block", "km_driven", "n_routes"):
+        assert k in s
+    assert s["n_routes"] == 2
+    assert set(m["timings"]) >= {"collect_s", "train_s", "evaluate_s"}
+    lines = (run / "routes" / "longest6.jsonl").read_text().splitlines()
+    assert [json.loads(x)["route_id"] for x in lines] == [0, 1]
+    cfg = C.load(run / "config.json")
+    assert cfg.model.sensor_enc == "off" and cfg.model.pos_enc == "sinusoidal"
+    assert "DS" in r.stdout and "longest6" in r.stdout          # the summary table
+
+
+def test_rerun_skips_every_stage(smoke):
+    tmp, dirs, _ = smoke
+    r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *dirs)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for stage in ("collect: done", "train: done", "evaluate longest6: done"):
+        assert stage in r.stderr
+
+
+def test_another_fusion_reuses_the_dataset(smoke):
+    tmp, dirs, _ = smoke
+    r = ablate("run", "--fusion", "late", *SMALL, "--set", "world.longest6_routes=1", *dirs)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "reusing cached dataset" in r.stderr or "collect: done" in r.stderr
+    assert len(list((tmp / "data").iterdir())) == 1
+
+
+def test_run_name_is_readable_and_hashes_only_result_fields():
+    cfg = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}})
+    assert pipeline.run_name(cfg) == "spatial-pe_sinusoidal-se_off-quick-s0"
+    assert pipeline.run_name(C.preset("quick", {"fusion": "transfuser", "seed": 2})) == \
+        "transfuser-pe_learned-se_off-quick-s2"
+    same = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"},
+                              "data": {"workers": 8}, "eval": {"workers": 3}, "train": {"device": "cpu"}})
+    assert pipeline.run_name(same) == pipeline.run_name(cfg)
+    other = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}, "train": {"epochs": 3}})
+    assert pipeline.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-s0-")
+    assert pipeline.run_name(other) != pipeline.run_name(cfg)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--fusion", "nope"], "unknown fusion 'nope' (known: late, geometric, transfuser"),
+    (["--fusion", "camera_only", "--sensor-enc"], "does not apply to fusion 'camera_only'"),
+    (["--pos-enc", "learned", "--no-pos-enc"], "--no-pos-enc contradicts --pos-enc learned"),
+    (["--suite", "longest7"], "unknown suite 'longest7' (known:"),
+    (["--device", "cuda"], "CUDA is not available"),
+    (["--set", "train.epochz=3"], "unknown config key 'train.epochz'"),
+    (["--epochs", "0"], "train.epochs"),
+])
+def test_bad_flags_are_clear_errors(args, needle, tmp_path):
+    r = ablate("run", *args, "--print-name", "--results-dir", str(tmp_path))
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert needle in r.stderr, r.stderr
+    assert not any(tmp_path.iterdir()), "a failed flag check must not start any work"
+
+
+def test_bad_choice_is_rejected_by_argparse():
+    r = ablate("run", "--pos-enc", "fourier", "--print-name")
+    assert r.returncode == 2 and "invalid choice: 'fourier'" in r.stderr

@@ -1,0 +1,154 @@
+"""Maps, raster, lanes, lights, routes and suites of the surrogate benchmark (fast)."""
+
+import numpy as np
+import pytest
+
+from ablate import config as C
+from ablate.bench import scene as SC
+from ablate.bench import world as W
+from ablate.bench.suites import SUITES, get_route, get_suite
+
+
+@pytest.fixture(scope="module")
+def town():
+    return W.get_world("town03", 1)
+
+
+@pytest.mark.parametrize("name", list(W.MAPS))
+def test_maps_build_and_connect(name):
+    w = W.get_world(name, 1)
+    assert len(w.lanes) > 20
+    # the lane graph (successors + lane changes) is connected; lanes end only on purpose
+    # (acceleration lanes and the inner lanes of on-ramp arms), next to a lane that goes on
+    dead = {l.idx for l in w.lanes if not l.succ}
+    assert all(w.lanes[d].left >= 0 or w.lanes[d].right >= 0 for d in dead)
+    def reach(start):
+        seen, todo = {start}, [start]
+        while todo:
+            ln = w.lanes[todo.pop()]
+            for n in ln.succ + [x for x in (ln.left, ln.right) if x >= 0]:
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        return seen
+
+    # towns are one component; a highway loop has one per carriageway (no U-turns); the mixed
+    # map joins the town to the inner carriageway only
+    sizes = [len(reach(l.idx)) for l in w.lanes]
+    assert min(sizes) >= {"town": 0.95, "highway": 0.45, "mixed": 0.15}[w.kind] * len(w.lanes)
+    if w.kind == "mixed":
+        assert max(sizes) > 0.75 * len(w.lanes)
+    if w.kind in ("town", "mixed"):
+        assert any(J.signalised for J in w.junctions)
+        assert w.crosswalks
+    if w.kind in ("highway", "mixed"):
+        assert any(l.kind == "ramp" for l in w.lanes)
+        assert any(l.bridge for l in w.lanes)
+
+
+def test_raster_classes_and_size(town):
+    r = town.raster
+    assert r.res <= 0.3 and r.sem.size <= W.RASTER_MAX_CELLS
+    present = set(np.unique(r.sem).tolist())
+    for cls in (SC.OFFROAD, SC.ROAD, SC.MARK_WHITE, SC.MARK_YELLOW, SC.STOP_LINE, SC.CROSSWALK, SC.SIDEWALK, SC.KERB):
+        assert cls in present, SC.SURFACES[cls]
+    assert r.height[r.sem == SC.SIDEWALK].min() > 0.1
+    assert abs(r.height[r.sem == SC.ROAD]).max() < 1e-6
+    # lane centres are road (or paint), far outside is off-road
+    ln = next(l for l in town.lanes if l.kind == "road")
+    s, p, _ = town.centre[ln.idx]
+    sem, _ = r.lookup(p[5:-5])
+    assert np.isin(sem, [SC.ROAD, SC.MARK_WHITE, SC.MARK_YELLOW, SC.STOP_LINE, SC.CROSSWALK]).all()
+    sem, _ = r.lookup(np.array([[1e5, 1e5]]))
+    assert sem[0] == SC.OFFROAD
+    assert W.get_world("town03", 1).raster is r        # built once, cached
+
+
+def test_bridge_has_a_drop_and_railings():
+    w = W.get_world("town04", 1)
+    ln = next(l for l in w.lanes if l.bridge and l.right == -1)
+    s, p, h = w.centre[ln.idx]
+    mid = p[len(p) // 2]
+    side = mid + 10.0 * np.array([-np.sin(h[len(p) // 2]), np.cos(h[len(p) // 2])])
+    _, hgt = w.raster.lookup(side[None])
+    assert hgt[0] < -1.0
+    assert any(kind == "static" and size[0] > 50 for (_, _, size, _, kind, _) in w.fixed_boxes)
+
+
+def test_pathlane_coordinates_roundtrip():
+    pts = W.bezier([0, 0], [1, 0], [10, 10], [0, 1])
+    lane = W.PathLane(pts)
+    for s in (0.5, 4.0, lane.length / 2, lane.length - 1.0):
+        for lat in (-1.0, 0.0, 1.2):
+            s2, lat2 = lane.local_coordinates(lane.position(s, lat))
+            assert abs(s2 - s) < 0.15 and abs(lat2 - lat) < 0.15
+
+
+def test_locate_uses_the_index(town):
+    for ln in town.lanes[::7]:
+        s, p, h = town.centre[ln.idx]
+        k = len(s) // 2
+        lane, s_loc, lat, dist = town.locate(p[k], h[k])
+        assert lane == ln.idx or town.lanes[lane].road == ln.road or dist < 0.5
+        assert abs(lat) < 0.6
+    assert town.locate(np.array([1e5, 1e5])) is None
+
+
+def test_light_phases_cycle_and_are_conflict_free(town):
+    J = next(j for j in town.junctions if j.signalised)
+    n = len(J.arms)
+    seen = {a: set() for a in range(n)}
+    for t in np.arange(0.0, J.cycle * n * 2, 0.5):
+        st = [J.state(a, t) for a in range(n)]
+        assert sum(s != SC.RED for s in st) <= 1            # one approach at a time
+        for a, s in enumerate(st):
+            seen[a].add(s)
+    for a in range(n):
+        assert seen[a] == {SC.GREEN, SC.YELLOW, SC.RED}
+    # green -> yellow -> red order for one approach
+    ts = np.arange(0.0, J.cycle * n, 0.1)
+    states = [J.state(0, t) for t in ts]
+    changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    for a, b in zip(changes, changes[1:]):
+        assert (a, b) in {(SC.GREEN, SC.YELLOW), (SC.YELLOW, SC.RED), (SC.RED, SC.GREEN)}
+
+
+def test_routes_are_deterministic_and_long_enough(town):
+    r1 = W.plan_route(town, 5, 300.0)
+    r2 = W.plan_route(town, 5, 300.0)
+    assert np.allclose(r1.xy, r2.xy) and r1.stops == r2.stops
+    assert 299.0 <= r1.length <= 302.0
+    assert np.all(np.diff(r1.s) > 0.5) and np.all(np.diff(r1.s) < 2.1)
+    r3 = W.plan_route(town, 6, 300.0)
+    assert not (len(r3.xy) == len(r1.xy) and np.allclose(r3.xy, r1.xy))
+
+
+def test_suites_deterministic_versioned_and_disjoint():
+    for preset in ("tiny", "quick"):
+        cfg = C.preset(preset)
+        l6 = get_suite("longest6", cfg.world)
+        assert l6 == get_suite("longest6", cfg.world)
+        assert len(l6) == cfg.world.longest6_routes
+        assert len({s.map_name for s in l6}) == 6
+        t5 = get_suite("town05long", cfg.world)
+        assert len(t5) == cfg.world.town05_routes and {s.map_name for s in t5} == {"town05"}
+        assert all(s.length_m == cfg.world.route_length_m * cfg.world.town05_length_factor for s in t5)
+        tr = get_suite("train", cfg.world)
+        ev_seeds = {s.route_seed for s in l6 + t5} | {s.traffic_seed for s in l6 + t5}
+        assert not ev_seeds & ({s.route_seed for s in tr} | {s.traffic_seed for s in tr})
+    l6 = get_suite("longest6", C.preset("quick").world)
+    assert len({(s.weather, s.daylight) for s in l6}) == 36
+    for m in {s.map_name for s in l6}:
+        mine = [s for s in l6 if s.map_name == m]
+        assert {s.weather for s in mine} == set(SC.WEATHERS) and {s.daylight for s in mine} == set(SC.DAYLIGHTS)
+
+
+def test_unknown_suite_route_and_version():
+    cfg = C.preset("tiny")
+    with pytest.raises(KeyError, match="known: " + ", ".join(SUITES)):
+        get_suite("nope", cfg.world)
+    with pytest.raises(IndexError):
+        get_route("longest6", 999, cfg.world)
+    bad = C.preset("tiny", {"world": {"suite_version": "v0"}})
+    with pytest.raises(KeyError, match="version"):
+        get_suite("longest6", bad.world)
