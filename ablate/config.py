@@ -100,7 +100,7 @@ class TrainConfig:
 @dataclass
 class AgentConfig:
     creep: bool = opt(True, "TransFuser's stuck/creep rule: after a long stop, creep forward")
-    max_speed: float = opt(12.0, "speed cap of the controller, m/s")
+    max_speed: float = opt(20.0, "speed cap of the controller, m/s (highway limit: 18)")
     turn_kp: float = opt(2.0, "turn PID P gain (error: aim-point bearing / 90 deg; output: fraction of max steer)")
     turn_ki: float = opt(0.3, "turn PID I gain (integral = mean of the last turn_n errors)")
     turn_kd: float = opt(0.5, "turn PID D gain (per control step difference)")

@@ -280,6 +280,9 @@ def config_from_args(args):
     msgs = inapplicable_flags(cfg.fusion, args.pos_enc is not None or args.no_pos_enc, args.sensor_enc is not None)
     if msgs:
         raise C.ConfigError("; ".join(msgs))
+    from ablate.evaluate import check_suite
+    for suite in cfg.eval.suites:
+        check_suite(suite, cfg)
     if cfg.train.epochs < 1:
         raise C.ConfigError(f"config key 'train.epochs': must be >= 1, got {cfg.train.epochs}")
     if cfg.train.device == "cuda":

@@ -243,6 +243,9 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
     seed_everything(int(cfg.seed))
     model = build_model(cfg) if model is None else model
     model.to(device)
+    if device.type == "cpu":
+        # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
+        model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
 

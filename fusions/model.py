@@ -1,6 +1,8 @@
 """DrivingModel = camera RegNetY + LiDAR RegNetY + a registered fusion + the waypoint head.
 
-One forward for every fusion (it never looks at a fusion's name, only at its declared inputs):
+One forward for every fusion (it never looks at a fusion's name, only at its declared inputs).
+Feature maps are channels_last (NHWC) throughout: ~1.3x faster on CPU, and tokens flattened from
+an NHWC map are contiguous without a copy.
 
     camera uint8 [B,3,H,W] -> /255, ImageNet mean/std   --stem--stage0..3--+
     lidar  float [B,2,Hb,Wb] (or the coordinate image) --stem--stage0..3--+-- exchange(s) after
@@ -51,17 +53,18 @@ class DrivingModel(nn.Module):
         cam = batch["camera"]                                    # uint8 [B,3,H,W]
         if tuple(cam.shape[-2:]) != self.image_hw:
             raise ValueError(f"camera is {tuple(cam.shape[-2:])}, the model was built for {self.image_hw}")
-        return (cam.float() - self.mean) / self.std              # float [B,3,H,W]
+        cam = cam.contiguous(memory_format=torch.channels_last).float()
+        return (cam - self.mean) / self.std                      # float [B,3,H,W], channels_last
 
     def _lidar(self, batch, n):
         if self.lidar_backbone is None:
             return None
         if self.lidar_input == "latent":
-            return self.coords.expand(n, -1, -1, -1)              # [B,2,Hb,Wb], ignores the sensor
+            return self.coords.expand(n, -1, -1, -1).contiguous(memory_format=torch.channels_last)
         lidar = batch["lidar"]                                   # float [B,2,Hb,Wb]
         if tuple(lidar.shape[-2:]) != self.bev_hw:
             raise ValueError(f"lidar is {tuple(lidar.shape[-2:])}, the model was built for {self.bev_hw}")
-        return lidar.float()
+        return lidar.float().contiguous(memory_format=torch.channels_last)   # [B,2,Hb,Wb]
 
     # -- forward --------------------------------------------------------------------------
     @staticmethod
@@ -120,7 +123,8 @@ def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
         camera_tokens=tuple(model_cfg.camera_tokens), lidar_tokens=tuple(model_cfg.lidar_tokens),
         dropout=model_cfg.dropout, out_dim=512)
     head = WaypointHead(512, model_cfg.n_waypoints, model_cfg.use_speed)
-    return DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw)
+    model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw)
+    return model.to(memory_format=torch.channels_last)     # oneDNN convs and BN are fastest NHWC
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -9,8 +9,8 @@ each map and add back (residual). TransFuser's tokens have the stage's own width
 (pool and 1x1 conv commute, as do a 1x1 conv and bilinear upsampling, so projections run on
 tokens). Defaults: learned positional encoding, no sensor encoding.
 
-CPU notes: attention is `F.scaled_dot_product_attention` (fused, no materialised [T, T] when
-dropout is 0); dropout modules are skipped entirely when p = 0.
+CPU notes: attention is `F.scaled_dot_product_attention` in fp32 and explicit matmuls in bf16
+(see `attention`); dropout modules are skipped entirely when p = 0.
 """
 
 from __future__ import annotations
@@ -50,6 +50,19 @@ def maybe_dropout(p: float) -> nn.Module:
     return nn.Dropout(p) if p > 0 else nn.Identity()
 
 
+def attention(q, k, v, dropout_p: float = 0.0):
+    """softmax(q k^T / sqrt(hs)) v. fp32: the fused F.scaled_dot_product_attention. bf16: explicit
+    matmuls, because on CPU the fused bf16 kernel's backward is ~10x slower at our sizes
+    (B=64, 4 heads, 32 tokens: 22 ms vs 1.7 ms per call, measured; see docs/models.md)."""
+    if q.dtype == torch.float32:
+        return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
+    a = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5       # [B,nh,T,T]
+    a = a.softmax(-1)
+    if dropout_p > 0:
+        a = F.dropout(a, dropout_p)
+    return a @ v
+
+
 class SelfAttention(nn.Module):
     def __init__(self, c: int, n_heads: int, dropout: float):
         super().__init__()
@@ -64,7 +77,7 @@ class SelfAttention(nn.Module):
         B, T, C = x.shape
         q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
         p = self.dropout if self.training else 0.0            # q,k,v: [B,nh,T,hs]
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=p)
+        y = attention(q, k, v, p)                             # [B,nh,T,hs]
         y = y.transpose(1, 2).reshape(B, T, C)                # [B,T,C]
         return self.resid_drop(self.proj(y))
 

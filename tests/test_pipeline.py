@@ -102,3 +102,38 @@ def test_bad_flags_are_clear_errors(args, needle, tmp_path):
 def test_bad_choice_is_rejected_by_argparse():
     r = ablate("run", "--pos-enc", "fourier", "--print-name")
     assert r.returncode == 2 and "invalid choice: 'fourier'" in r.stderr
+
+
+def test_evaluate_run_is_deterministic_and_parallel(smoke):
+    tmp, _, _ = smoke
+    run = next((tmp / "results").glob("spatial-*"))
+    before = json.loads((run / "metrics.json").read_text())["suites"]["longest6"]
+    lines = (run / "routes" / "longest6.jsonl").read_text()
+    r = ablate("evaluate", "--run", str(run), "--suite", "longest6", "--workers", "2", "--no-progress",
+               "--out", str(tmp / "again"))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "DS" in r.stdout
+    again = json.loads((tmp / "again" / "metrics.json").read_text())["suites"]["longest6"]
+    for k in ("DS", "RC", "IS", "km_driven", "n_routes"):
+        assert again[k] == before[k], k
+    assert (tmp / "again" / "routes" / "longest6.jsonl").read_text() == lines
+
+
+def test_a_crashing_route_is_recorded_and_the_rest_continue():
+    from ablate import evaluate as ev
+    from ablate.bench.suites import get_suite
+    cfg = C.preset("tiny", {"world": {"route_length_m": 40.0}})
+    route = get_suite("longest6", cfg.world)[0]
+
+    class Boom:
+        def reset(self, env=None):
+            self.n = 0
+
+        def act(self, obs):
+            self.n += 1
+            if self.n > 3:
+                raise RuntimeError("model exploded")
+            return [0.5, 0.0]
+    rec = ev.run_route(cfg, route, Boom(), needs_sensors=False)
+    assert rec.status.startswith("Failed - Agent error: RuntimeError: model exploded")
+    assert rec.completion == 0.0 and rec.route_id == route.index

@@ -264,35 +264,45 @@ class Expert:
         return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
 
     def _route_lane_change(self, P0, hd, S, i0, ego_s, ego_lat):
-        """If the route changes lanes within the next 40 m and the target lane is not free,
-        return (path index of the change, lane to stay in); None to go ahead."""
+        """If the route wants the ego in another lane of the road it is on (within 40 m) and
+        that lane is not free, return (path index to hold until, lane to stay in); else None."""
         env = self.env
         r, w = env.route, env.world
+        el = env.actors.ego_lane
+        if el is None:
+            return None
+        la = w.lanes[el[0]]
+        if la.kind != "road":
+            return None
         lanes = r.lane[i0:i0 + len(S)]
-        for k in range(1, len(S)):
+        for k in range(len(S)):
             if S[k] > ego_s + 40.0:
                 return None
-            a, b = int(lanes[k - 1]), int(lanes[k])
-            if a == b:
+            if S[k] < ego_s - 2.0:
                 continue
-            la, lb = w.lanes[a], w.lanes[b]
-            if la.road != lb.road or la.kind != "road":
+            b = int(lanes[k])
+            if b == la.idx:
                 continue
-            key = (a, b, int(round(S[k])))
-            if key in self.committed_changes or S[k] < ego_s - 5.0:
+            lb = w.lanes[b]
+            if lb.road != la.road:
                 return None
-            # moved over by more than a metre already: committed
+            key = (la.idx, b)
+            if key in self.committed_changes:
+                return None
             _, lat_a = la.lane.local_coordinates(env.ego.position)
             if abs(lat_a) > 1.2:
                 self.committed_changes.add(key)
                 return None
-            if S[k] > ego_s + 28.0:
+            k_sw = k
+            while k_sw + 1 < len(S) and int(lanes[k_sw]) == la.idx:
+                k_sw += 1
+            if S[k_sw] > ego_s + 28.0:
                 return None
             lat_b = lb.lane.local_coordinates(env.ego.position)[1]
             o = float(ego_lat - lat_b)
-            if self._lane_free(P0, hd, S, ego_s, S[k] + 17.0, o):
+            if self._lane_free(P0, hd, S, ego_s, S[k_sw] + 17.0, o):
                 return None
-            return k, a
+            return k_sw, la.idx
         return None
 
     def _light_gap(self, ego_s, v, half_l):

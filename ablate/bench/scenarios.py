@@ -33,6 +33,7 @@ class Event:
         self.env, self.s_trigger = env, float(s_trigger)
         self.fired = False
         self.done = False
+        self.executed = False     # the adversarial manoeuvre actually happened
 
     def update(self, actors, ego, t):  # pragma: no cover - overridden
         raise NotImplementedError
@@ -52,27 +53,45 @@ class CutIn(Event):
         if not self.fired:
             if env.progress < self.s_trigger:
                 return
-            self.fired = True
+            if env.progress > self.s_trigger + 80.0:
+                self.fired = self.done = True     # no chance on this stretch
+                return
             el = actors.ego_lane
             if el is None or ego.speed < 4.0:
-                self.done = True
-                return
+                return                            # try again a bit further on
             ln = env.world.lanes[el[0]]
-            side = ln.left if ln.left >= 0 else ln.right
-            if side < 0 or ln.kind != "road" or ln.length - el[1] < 50.0:
-                self.done = True
+            if ln.kind != "road" or ln.length - el[1] < 80.0:
                 return
-            adj = env.world.lanes[side]
-            s = el[1] * adj.length / max(ln.length, 1e-6) - 9.0
-            if s < 0 or not actors._free(side, s, 12.0):
-                self.done = True
-                return
-            v = TrafficVehicle(env.world, side, s, ego.speed + 3.0, actors.rng, actors.new_id())
-            v.factor = min(1.25, (ego.speed + 3.5) / max(adj.speed, 1.0))
+            fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+            # an existing car in an adjacent lane 5-35 m behind becomes the cut-in car ...
+            v = None
+            for side in (ln.left, ln.right):
+                if side < 0:
+                    continue
+                for s2, o in actors.buckets.get(side, ()):
+                    if isinstance(o, TrafficVehicle) and -35.0 < float((o.position - ego.position) @ fwd) < -5.0:
+                        v = o
+            if v is None:
+                # ... or one appears 25 m behind in the adjacent lane
+                side = ln.left if ln.left >= 0 else ln.right
+                if side < 0:
+                    return
+                adj = env.world.lanes[side]
+                s = el[1] * adj.length / max(ln.length, 1e-6) - 25.0
+                if s < 0 or not actors._free(side, s, 12.0):
+                    return
+                v = TrafficVehicle(env.world, side, s, ego.speed + 4.0, actors.rng, actors.new_id())
+                v.ensure_plan()
+                gap, _ = actors.leader(v, v.lane_id, v.s, v.plan)
+                if gap is not None and gap < 45.0:
+                    return             # its lane is not clear enough to overtake: later
+                actors.vehicles.append(v)
+            adj = env.world.lanes[v.lane_id]
+            v.factor = min(1.4, (ego.speed + 4.5) / max(adj.speed, 1.0))
+            v.speed = max(v.speed, ego.speed + 2.0)
             v.lc_timer = -1e9          # no MOBIL: it cuts in on purpose
-            v.ensure_plan()
-            actors.vehicles.append(v)
-            self.car, self.target = v, el[0]
+            self.fired = True
+            self.car, self.target, self.t0 = v, el[0], t
             return
         if self.done:
             return
@@ -83,12 +102,18 @@ class CutIn(Event):
         el = actors.ego_lane
         if el is None:
             return
-        # once its rear is ~6 m ahead of the ego's front: change into the ego's lane
-        tgt = env.world.lanes[self.target]
-        s_v, _ = tgt.lane.local_coordinates(v.position)
-        if s_v - el[1] > 6.0 + v.LENGTH:
-            v.forced_lane = self.target
-            v.lc_timer = 0.0
+        # once its rear is ~6 m ahead of the ego's front: change into the ego's lane (if that
+        # lane is still next to it; otherwise the event is over)
+        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        ahead = float((v.position - ego.position) @ fwd)
+        if ahead > 5.0 + (v.LENGTH + ego.LENGTH) / 2:
+            own = env.world.lanes[v.lane_id]
+            if el[0] in (own.left, own.right) and own.kind == "road" and own.length - v.s > 25.0:
+                v.forced_lane = el[0]
+                v.lc_timer = 0.0
+                self.executed = True
+            self.done = True
+        elif ahead < -30.0 or t - self.t0 > 20.0:
             self.done = True
 
 
@@ -100,10 +125,11 @@ class HardBrake(Event):
         if not self.fired:
             if env.progress < self.s_trigger:
                 return
-            self.fired = True
+            if env.progress > self.s_trigger + 80.0:
+                self.fired = self.done = True
+                return
             el = actors.ego_lane
-            if el is None:
-                self.done = True
+            if el is None or ego.speed < 3.0:
                 return
             lead = None
             for s2, o in actors.buckets.get(el[0], ()):
@@ -111,17 +137,16 @@ class HardBrake(Event):
                     lead = o
                     break
             if lead is None:
-                ln, _ = _route_lane_at(env, env.progress + 22.0)
-                if ln.kind != "road":
-                    self.done = True
+                ln, k = _route_lane_at(env, env.progress + 22.0)
+                if ln.kind != "road" or ln.idx != el[0]:
                     return
-                s, _ = ln.lane.local_coordinates(env.route.xy[min(env.idx + 22, len(env.route.s) - 1)])
-                if not (0 <= s <= ln.length - 5) or not actors._free(ln.idx, s, 15.0):
-                    self.done = True
+                s, _ = ln.lane.local_coordinates(env.route.xy[k])
+                if not (0 <= s <= ln.length - 30) or not actors._free(ln.idx, s, 15.0):
                     return
                 lead = TrafficVehicle(env.world, ln.idx, s, ego.speed, actors.rng, actors.new_id())
                 lead.ensure_plan()
                 actors.vehicles.append(lead)
+            self.fired = True
             self.car = lead
             self.t_brake = t + 3.0
             return
@@ -130,6 +155,7 @@ class HardBrake(Event):
         if t >= self.t_brake:
             if self.car in actors.vehicles:
                 self.car.forced_brake = (t + 2.5, 6.0)
+                self.executed = True
             self.done = True
 
 
@@ -151,6 +177,8 @@ class RedRunner(Event):
                 self.fired = self.done = True
             return
         self.fired = self.done = True
+        if J.time_to_change(arm, t) < 0:
+            return
         v_e = max(ego.speed, 5.0)
         t_e = max(1.0, (s_stop - env.progress - 2.3) / v_e)
         w = env.world
@@ -164,22 +192,30 @@ class RedRunner(Event):
         if not cands:
             return
         ln = cands[int(actors.rng.integers(len(cands)))]
+        straight = [c for c in ln.succ if w.lanes[c].turn == "S"]
+        plan = ([straight[0]] + list(w.lanes[straight[0]].succ[:1])) if straight else []
+        queue = [(s2, o) for s2, o in actors.buckets.get(ln.idx, ()) if isinstance(o, TrafficVehicle)]
+        if queue:
+            # the first car waiting at the red line jumps it
+            s2, car = queue[-1]
+            if ln.length - s2 > 15.0:
+                return
+            car.runner, car.plan, car.lc_timer = True, plan, -1e9
+            car.ensure_plan()
+            self.executed = True
+            return
         v_r = 10.0
         d = v_r * t_e - 4.0
         s = ln.length - d
         if s < 5.0:
             return
-        for s2, _ in actors.buckets.get(ln.idx, ()):
-            if s2 > s - 10.0:
-                return          # queue or car in the way: skip
-        straight = [c for c in ln.succ if w.lanes[c].turn == "S"]
         car = TrafficVehicle(w, ln.idx, s, v_r, actors.rng, actors.new_id(), runner=True)
         car.factor = v_r / max(ln.speed, 1.0)
-        if straight:
-            car.plan = [straight[0]] + list(w.lanes[straight[0]].succ[:1])
+        car.plan = plan
         car.ensure_plan()
         car.lc_timer = -1e9
         actors.vehicles.append(car)
+        self.executed = True
 
 
 class OccludedPed(Event):
@@ -209,6 +245,7 @@ class OccludedPed(Event):
             self.fired = self.done = True
             self.ped.walking = True
             self.ped.wait = 0.0
+            self.executed = True
 
 
 def attach_scenarios(env) -> list:
@@ -251,9 +288,13 @@ def attach_scenarios(env) -> list:
             events.append(OccludedPed(env, s_route - 40.0, ln, s_l, s_route))
             used.append(s_route)
         elif kind == "cut_in":
-            cands = [float(r.s[k]) for k in range(0, len(r.s), 10)
-                     if (lambda ln: ln.kind == "road" and (ln.left >= 0 or ln.right >= 0))(w.lanes[int(r.lane[k])])
-                     and free_at(float(r.s[k]))]
+            cands = []
+            for k in range(0, len(r.s), 5):
+                ln = w.lanes[int(r.lane[k])]
+                if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and free_at(float(r.s[k])):
+                    s_l = ln.lane.local_coordinates(r.xy[k])[0]
+                    if 5.0 < s_l < ln.length - 100.0:
+                        cands.append(float(r.s[k]))
             if not cands:
                 continue
             s = cands[int(rng.integers(len(cands)))]
