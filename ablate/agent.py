@@ -90,6 +90,13 @@ class PIDController:
         angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
         if speed < 0.01:
             angle = 0.0          # standing still: do not wind up the integral
+        if a.aim_target and target_point is not None:
+            # TransFuser (CVPR 2021) / AIM rule: steer at the route's target point when it asks
+            # for less steering than the predicted aim point (removes outlier predictions)
+            tp = np.asarray(target_point, np.float64).reshape(2)
+            angle_target = math.degrees(math.atan2(tp[1], max(tp[0], 1e-3))) / 90.0
+            if abs(angle_target) < abs(angle) and speed >= 0.01:
+                angle = angle_target
         steer = float(np.clip(self.turn.step(angle), -1.0, 1.0))   # fraction of the max wheel angle
 
         delta = float(np.clip(desired_speed - speed, -a.clip_delta, a.clip_delta))

@@ -79,6 +79,9 @@ class DataConfig:
     augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels")
     aug_yaw_deg: float = opt(5.0, "max yaw of the augmentation, degrees (bounded so the camera shift fits)")
     aug_prob: float = opt(0.9, "probability a training frame is augmented (TransFuser: 0.9)")
+    perturb_every_s: float = opt(0.0, "mean seconds between steering perturbations of the expert (0 = off)")
+    perturb_steer: float = opt(0.3, "size of a perturbation: added steering, fraction of the max angle")
+    perturb_s: float = opt(0.8, "duration of a perturbation, seconds")
     data_dir: str = opt("data", "root of the cached datasets (one directory per data config)")
 
 
@@ -119,6 +122,7 @@ class AgentConfig:
     creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)")
     creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)")
     model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)")
+    aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point when it needs less steering")
 
 
 @dataclass

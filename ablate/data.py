@@ -198,7 +198,14 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         labelled: list[tuple[int, dict]] = []      # awaiting progress after them
         shards, buf = [], []
         n_steps, status = 0, "Completed"
-        n_dropped = 0
+        n_dropped = n_perturbed = 0
+        # steering perturbations (off unless data.perturb_every_s > 0): the expert recovers
+        # from them; frames whose label window contains a perturbation are not recorded
+        every = float(cfg.data.perturb_every_s)
+        prng = np.random.default_rng([int(seed), 4242])
+        bursts: list[tuple[int, int]] = []
+        next_burst = 3.0 + prng.exponential(every) if every > 0 else float("inf")
+        burst_end, burst_off = -1, 0.0
 
         def flush(final: bool):
             nonlocal buf
@@ -207,10 +214,18 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
                 arrays = {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}
                 shards.append(_write_shard(root, f"r{rid:04d}_{len(shards):03d}", arrays))
 
+        def perturbed(k: int) -> bool:
+            """Whether frame k's input or label window [k, k + T*wp_step] meets a perturbation."""
+            return any(k < b and k + wp_step * T > a for a, b in bursts)
+
         def label_ready():
+            nonlocal n_perturbed
             P = np.asarray(poses, np.float64)
             while pending and pending[0][0] + wp_step * T < len(P):
                 k, fr = pending.pop(0)
+                if perturbed(k):
+                    n_perturbed += 1
+                    continue
                 fr["waypoints"] = future_waypoints(P, k, wp_step, T)
                 labelled.append((k, fr))
             # progress made after a frame: it is not part of a terminal standstill
@@ -229,7 +244,15 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
                     "t": np.float32(n_steps / sim_hz),
                     "route": np.int32(rid),
                 }))
-            action = expert.act()
+            action = np.array(expert.act(), np.float32)
+            t_now = n_steps / sim_hz
+            if t_now >= next_burst and float(np.asarray(obs["speed"])) > 2.0:
+                burst_end = n_steps + max(1, int(round(cfg.data.perturb_s * sim_hz)))
+                burst_off = float(prng.choice([-1.0, 1.0]) * prng.uniform(0.5, 1.0) * cfg.data.perturb_steer)
+                bursts.append((n_steps, burst_end))
+                next_burst = burst_end / sim_hz + prng.exponential(every)
+            if n_steps < burst_end:
+                action[1] = float(np.clip(action[1] + burst_off, -1.0, 1.0))
             set_sensor_rendering(env, (n_steps + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
@@ -257,7 +280,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     marker = {"route": rid, "map_name": route.map_name, "weather": route.weather,
               "daylight": route.daylight, "length_m": float(route.length_m), "status": status,
               "n_steps": n_steps, "n_frames": int(sum(s["n_frames"] for s in shards)),
-              "n_dropped_stuck": n_dropped, "wall_s": round(time.time() - t0, 2), "shards": shards}
+              "n_dropped_stuck": n_dropped, "n_perturbations": len(bursts), "n_dropped_perturbed": n_perturbed,
+              "wall_s": round(time.time() - t0, 2), "shards": shards}
     (root / "routes").mkdir(parents=True, exist_ok=True)
     write_json_atomic(root / "routes" / f"r{rid:04d}.json", marker)
     return marker

@@ -119,22 +119,45 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     out_dir = Path(out_dir)
     (out_dir / "routes").mkdir(parents=True, exist_ok=True)
     specs = list(get_suite(suite, cfg.world)) if routes is None else list(routes)
-    workers = int(cfg.eval.workers if workers is None else workers)
-    workers = max(1, min(workers, len(specs)))
     records: dict = {}
-    bar = tqdm(total=len(specs), desc=f"evaluate {suite}", unit="route", disable=not progress,
-               dynamic_ncols=True)
+    # resume: routes finished by an interrupted evaluation of the same agent and config
+    key = eval_key(cfg, agent_spec, suite)
+    partial = out_dir / "routes" / f".{suite}.partial.jsonl"
+    if partial.exists():
+        lines = partial.read_text().splitlines()
+        if lines and json.loads(lines[0]).get("key") == key:
+            for line in lines[1:]:
+                try:
+                    rec = RouteRecord.from_dict(json.loads(line))
+                except (ValueError, KeyError):
+                    continue          # a half-written last line
+                records[rec.route_id] = rec
+        else:
+            partial.unlink()
+    if not partial.exists():
+        partial.write_text(json.dumps({"key": key}) + "\n")
+    todo = [r for r in specs if r.index not in records]
+    workers = int(cfg.eval.workers if workers is None else workers)
+    workers = max(1, min(workers, max(len(todo), 1)))
+    bar = tqdm(total=len(specs), initial=len(records), desc=f"evaluate {suite}", unit="route",
+               disable=not progress, dynamic_ncols=True)
     t0 = time.time()
+    plog = open(partial, "a")
 
     def note(rec: RouteRecord):
         from ablate.bench.scoring import score_route
         records[rec.route_id] = rec
+        plog.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
+        plog.flush()
         m = aggregate(records.values())
         bar.update(1)
         bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
 
+    specs_all, specs = specs, todo
     try:
-        if workers == 1:
+        if not specs:
+            pass
+        elif workers == 1:
             import torch
             n_threads = torch.get_num_threads()
             torch.set_num_threads(1)
@@ -151,7 +174,8 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
                     note(RouteRecord.from_dict(d))
     finally:
         bar.close()
-    ordered = [records[r.index] for r in specs if r.index in records]
+        plog.close()
+    ordered = [records[r.index] for r in specs_all if r.index in records]
     tmp = out_dir / "routes" / f".{suite}.jsonl.tmp{os.getpid()}"
     with open(tmp, "w") as f:
         for rec in ordered:
@@ -161,7 +185,22 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
     merge_metrics(out_dir, {"suites": {suite: metrics}})
+    partial.unlink(missing_ok=True)
     return metrics
+
+
+def eval_key(cfg, agent_spec, suite: str) -> str:
+    """What determines a suite's result: the agent (checkpoint sha256 or "expert"), the suite,
+    the agent/world config and the seed."""
+    import hashlib
+    if str(agent_spec) == EXPERT:
+        who = EXPERT
+    else:
+        from ablate.train import read_sidecar
+        who = read_sidecar(Path(agent_spec)).get("sha256", "")
+    spec = {"agent_spec": who, "suite": suite, "agent": C.to_dict(cfg.agent), "world": C.to_dict(cfg.world),
+            "seed": cfg.seed}
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def merge_metrics(out_dir, update: dict) -> dict:

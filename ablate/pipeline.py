@@ -135,12 +135,6 @@ def _mark(run_dir: Path, stage: str, key: str, seconds: float) -> None:
     write_json_atomic(run_dir / "stages.json", st)
 
 
-def eval_key(cfg, ckpt_sha: str, suite: str) -> str:
-    spec = {"ckpt": ckpt_sha, "suite": suite, "agent": C.to_dict(cfg.agent), "world": C.to_dict(cfg.world),
-            "seed": cfg.seed}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
-
-
 def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -> Path:
     """collect -> train -> evaluate one run; returns its run directory. Idempotent."""
     from ablate import data, evaluate as ev, train as tr
@@ -192,7 +186,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     results = {}
     eval_s = 0.0
     for s in suites:
-        key = eval_key(cfg, sha, s)
+        key = ev.eval_key(cfg, ckpt, s)
         st = f"evaluate:{s}"
         metrics_p = run_dir / "metrics.json"
         cur = json.loads(metrics_p.read_text()) if metrics_p.exists() else {}

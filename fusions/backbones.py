@@ -81,15 +81,18 @@ def stage_specs(p: RegNetParams, width_mult: float = 1.0) -> list[tuple[int, int
 
 
 class SqueezeExcite(nn.Module):
+    """Channel gate from the global mean. The two 1x1 convs act on a [B, C] vector, so they are
+    nn.Linear (same parameters; ~50x cheaper on CPU than oneDNN 1x1 convs on 1x1 maps)."""
+
     def __init__(self, width: int, rd: int):
         super().__init__()
-        self.fc1 = nn.Conv2d(width, rd, 1)
-        self.fc2 = nn.Conv2d(rd, width, 1)
+        self.fc1 = nn.Linear(width, rd)
+        self.fc2 = nn.Linear(rd, width)
 
     def forward(self, x):                                     # x: [B,C,H,W]
-        s = x.mean((2, 3), keepdim=True)                      # [B,C,1,1]
+        s = x.mean((2, 3))                                    # [B,C]
         s = torch.sigmoid(self.fc2(F.relu(self.fc1(s))))
-        return x * s
+        return x * s[:, :, None, None]
 
 
 def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1) -> nn.Sequential:

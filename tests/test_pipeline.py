@@ -137,3 +137,25 @@ def test_a_crashing_route_is_recorded_and_the_rest_continue():
     rec = ev.run_route(cfg, route, Boom(), needs_sensors=False)
     assert rec.status.startswith("Failed - Agent error: RuntimeError: model exploded")
     assert rec.completion == 0.0 and rec.route_id == route.index
+
+
+def test_interrupted_evaluation_resumes_finished_routes(tmp_path):
+    from ablate import evaluate as ev
+    from ablate.bench.suites import get_suite
+    cfg = C.preset("tiny", {"world": {"longest6_routes": 2, "route_length_m": 40.0}})
+    routes = get_suite("longest6", cfg.world)
+    first = ev.evaluate(cfg, "expert", "longest6", tmp_path / "a", workers=1, progress=False)
+    recs = (tmp_path / "a" / "routes" / "longest6.jsonl").read_text().splitlines()
+    # an interrupted run left route 0 in the partial log (marked, to see it is reused)
+    out = tmp_path / "b" / "routes"
+    out.mkdir(parents=True)
+    r0 = json.loads(recs[0])
+    r0["status"] = "Completed (from the partial log)"
+    (out / ".longest6.partial.jsonl").write_text(
+        json.dumps({"key": ev.eval_key(cfg, "expert", "longest6")}) + "\n" + json.dumps(r0) + "\n")
+    ev.evaluate(cfg, "expert", "longest6", tmp_path / "b", workers=1, progress=False)
+    got = [json.loads(x) for x in (out / "longest6.jsonl").read_text().splitlines()]
+    assert got[0]["status"] == "Completed (from the partial log)"
+    assert got[1] == json.loads(recs[1])
+    assert not (out / ".longest6.partial.jsonl").exists()
+    assert len(routes) == 2 and first["n_routes"] == 2

@@ -238,6 +238,8 @@ class ActorManager:
         self.ego_lane = None
         self.scenario_hooks = []
         self.junction_occupants: dict[int, set] = {}
+        self._ego = None
+        self._near_ego = set()
 
     def new_id(self) -> int:
         self.next_id += 1
@@ -485,6 +487,8 @@ class ActorManager:
         self.junction_occupants = occ
         objs = self.vehicles + self.peds + self.statics
         self.grid.rebuild(objs, [o.position for o in objs])
+        self._ego = ego
+        self._near_ego = {id(o) for o in self.grid.query(ego.position, 25.0) if isinstance(o, TrafficVehicle)}
         self.crossing_peds = [p for p in self.peds if p.walking and p.crossing]
         self._cp_xy = np.array([p.position for p in self.crossing_peds]) if self.crossing_peds else None
         movers = self.vehicles + [ego]
@@ -559,6 +563,17 @@ class ActorManager:
                         best_gap, best_v = end_gap, 0.0
                     break
             dist += ln.length
+        # the ego, wherever it is (on a diverging connector, straddling lanes, off its lane)
+        ego = self._ego
+        if ego is not None and id(v) in self._near_ego:
+            for n, lid in enumerate(lanes[:2]):
+                ln = w.lanes[lid]
+                se, le = ln.lane.local_coordinates(ego.position)
+                if abs(le) < (v.WIDTH + ego.WIDTH) / 2 + 0.4 and -1.0 < se < ln.length + 2.0:
+                    gap = (se - s if n == 0 else w.lanes[lane].length - s + se) - half - ego.LENGTH / 2
+                    if gap > -half and (best_gap is None or gap < best_gap):
+                        best_gap, best_v = max(gap, 0.0), float(ego.speed)
+                    break
         # pedestrians in the path (current lane and next)
         near_peds = []
         if self._cp_xy is not None:
@@ -636,7 +651,7 @@ class ActorManager:
                 v.forced_brake = None
         if v.crashed:
             a = -8.0
-        v.accel = float(np.clip(a, -8.0, 3.0))
+        v.accel = float(min(3.0, max(-8.0, a)))
 
     def step(self, ego, t: float) -> None:
         """Advance every actor by one dt (the ego is stepped by the env)."""

@@ -142,7 +142,7 @@ class Expert:
                 if now and not started:
                     # ramp over from here if we start late (e.g. after waiting behind it)
                     r0 = s_a - 26.0 if ego_s < s_a - 26.0 else ego_s - 1.0
-                    z[4:6] = [r0, max(5.0, min(20.0, s_a - 4.0 - r0))]
+                    z[4:6] = [r0, max(10.0, min(20.0, s_a - 4.0 - r0))]
                 started = z[3] = now
             if not started:
                 continue
@@ -232,6 +232,26 @@ class Expert:
                     gaps.append((max(g, 0.0), 0.0))
                     break
 
+        # anything right in front of the bumper along the current heading (sharp manoeuvres,
+        # swinging out from behind a stopped car): never sweep into it
+        swinging = any(z[3] and z[4] - 2.0 < ego_s < z[1] + 20.0 for z in self.zones)
+        if objs and swinging:
+            c, s_ = math.cos(e.heading), math.sin(e.heading)
+            reach = max(4.0, 1.2 * v)
+            for o in objs:
+                if not isinstance(o, (TrafficVehicle, StaticObstacle)):
+                    continue
+                rx, ry = o.position[0] - e.position[0], o.position[1] - e.position[1]
+                fx, fy = c * rx + s_ * ry, -s_ * rx + c * ry
+                if fx <= 0.0 or fx > half_l + reach + 3.0:
+                    continue
+                dpsi = o.heading - e.heading
+                ext_y = abs(math.cos(dpsi)) * o.size[1] / 2 + abs(math.sin(dpsi)) * o.size[0] / 2
+                ext_x = abs(math.cos(dpsi)) * o.size[0] / 2 + abs(math.sin(dpsi)) * o.size[1] / 2
+                if abs(fy) < EgoVehicle.WIDTH / 2 + ext_y + 0.25:
+                    g = fx - half_l - ext_x
+                    if 0.0 <= g < reach:
+                        gaps.append((g, 0.0))
         if hold_gap is not None:
             gaps.append((max(hold_gap, 0.0), 0.0))
         # ---- lights and junction rules

@@ -19,6 +19,7 @@ Routes (`plan_route`) are dense polylines over the lane graph.
 
 from __future__ import annotations
 
+import bisect
 import functools
 import zlib
 from dataclasses import dataclass, field
@@ -74,6 +75,7 @@ class PathLane(AbstractLane):
         self.pts, self.seglen = pts, ln
         self.u = seg / ln[:, None]
         self.s0 = np.concatenate([[0.0], np.cumsum(ln)[:-1]])
+        self._s0l = self.s0.tolist()
         self.length = float(ln.sum())
         self.hd = np.arctan2(seg[:, 1], seg[:, 0])
         self.width, self.speed_limit = width, speed_limit
@@ -81,7 +83,7 @@ class PathLane(AbstractLane):
         self.forbidden, self.priority = forbidden, priority
 
     def _seg(self, s: float) -> int:
-        return int(min(max(np.searchsorted(self.s0, s, "right") - 1, 0), len(self.s0) - 1))
+        return min(max(bisect.bisect_right(self._s0l, s) - 1, 0), len(self._s0l) - 1)
 
     def position(self, longitudinal: float, lateral: float) -> np.ndarray:
         i = self._seg(longitudinal)
@@ -704,12 +706,12 @@ def build_mixed(name: str, seed: int) -> World:
 # --------------------------------------------------------------------------- catalogue
 MAPS = {
     # name: (builder, kwargs)
-    "town01": (build_town, {"lanes": "one", "bend_prob": 0.35, "size": (3, 3)}),
+    "town01": (build_town, {"lanes": "one", "bend_prob": 0.35, "size": (4, 3)}),
     "town02": (build_town, {"lanes": "mixed", "bend_prob": 0.5, "size": (3, 3)}),
-    "town03": (build_town, {"lanes": "two", "bend_prob": 0.2, "size": (3, 3)}),
+    "town03": (build_town, {"lanes": "two", "bend_prob": 0.2, "size": (3, 4)}),
     "town04": (build_highway, {}),
     "town05": (build_mixed, {}),
-    "town06": (build_town, {"lanes": "mixed", "bend_prob": 0.3, "size": (4, 3)}),
+    "town06": (build_town, {"lanes": "mixed", "bend_prob": 0.3, "size": (4, 4)}),
 }
 
 
