@@ -105,6 +105,44 @@ class Expert:
             out.append(pos)
         return out
 
+    def _steer(self, P, S, ego_s, v) -> float:
+        """Pure pursuit on the (offset) path -> normalised steering command."""
+        e = self.env.ego
+        Ld = float(np.clip(2.5 + 0.45 * v, 3.5, 11.0))
+        k = min(int(np.searchsorted(S, ego_s + Ld)), len(S) - 1)
+        p = P[k]
+        c, s_ = math.cos(e.heading), math.sin(e.heading)
+        rx, ry = p[0] - e.position[0], p[1] - e.position[1]
+        dx, dy = c * rx + s_ * ry, -s_ * rx + c * ry
+        L2 = max(dx * dx + dy * dy, 1.0)
+        kap = 2.0 * dy / L2
+        beta = math.asin(float(np.clip(kap * EgoVehicle.LENGTH / 2, -0.99, 0.99)))
+        delta = math.atan(2.0 * math.tan(beta))
+        return delta / EgoVehicle.MAX_STEER
+
+    def _swept_gap(self, objs, steer, reach: float):
+        """Distance along the ego's arc (current steering) to the first pose whose footprint
+        overlaps one of objs; None if the arc is clear for `reach` metres."""
+        from ablate.bench.env import obb_overlap  # noqa: PLC0415 (env imports this module)
+        if not objs:
+            return None
+        e = self.env.ego
+        delta = float(np.clip(steer, -1.0, 1.0)) * EgoVehicle.MAX_STEER
+        beta = math.atan(0.5 * math.tan(delta))
+        x, y, h = float(e.position[0]), float(e.position[1]), float(e.heading)
+        step = 0.5
+        size = (EgoVehicle.LENGTH + 0.3, EgoVehicle.WIDTH + 0.3)
+        # already touching something: moving on is the way out, not a reason to stop
+        objs = [o for o in objs if not obb_overlap((x, y), h, size, o.position, o.heading, o.size[:2])]
+        for n in range(1, int(reach / step) + 1):
+            x += step * math.cos(h + beta)
+            y += step * math.sin(h + beta)
+            h += step * math.sin(beta) / (EgoVehicle.LENGTH / 2)
+            for o in objs:
+                if obb_overlap((x, y), h, size, o.position, o.heading, o.size[:2]):
+                    return max(0.0, (n - 1) * step - 0.3)
+        return None
+
     def _remaining_walk(self, p: Pedestrian):
         out = []
         pos = p.position
@@ -232,26 +270,16 @@ class Expert:
                     gaps.append((max(g, 0.0), 0.0))
                     break
 
-        # anything right in front of the bumper along the current heading (sharp manoeuvres,
-        # swinging out from behind a stopped car): never sweep into it
+        # while swinging around an obstacle: sweep the ego's footprint along the arc of the
+        # steering it is about to apply and stop short of anything it would touch
         swinging = any(z[3] and z[4] - 2.0 < ego_s < z[1] + 20.0 for z in self.zones)
+        steer = self._steer(P, S, ego_s, v)
         if objs and swinging:
-            c, s_ = math.cos(e.heading), math.sin(e.heading)
-            reach = max(4.0, 1.2 * v)
-            for o in objs:
-                if not isinstance(o, (TrafficVehicle, StaticObstacle)):
-                    continue
-                rx, ry = o.position[0] - e.position[0], o.position[1] - e.position[1]
-                fx, fy = c * rx + s_ * ry, -s_ * rx + c * ry
-                if fx <= 0.0 or fx > half_l + reach + 3.0:
-                    continue
-                dpsi = o.heading - e.heading
-                ext_y = abs(math.cos(dpsi)) * o.size[1] / 2 + abs(math.sin(dpsi)) * o.size[0] / 2
-                ext_x = abs(math.cos(dpsi)) * o.size[0] / 2 + abs(math.sin(dpsi)) * o.size[1] / 2
-                if abs(fy) < EgoVehicle.WIDTH / 2 + ext_y + 0.25:
-                    g = fx - half_l - ext_x
-                    if 0.0 <= g < reach:
-                        gaps.append((g, 0.0))
+            near = [o for o in objs if isinstance(o, (TrafficVehicle, StaticObstacle))
+                    and (o.position[0] - e.position[0]) ** 2 + (o.position[1] - e.position[1]) ** 2 < 144.0]
+            g = self._swept_gap(near, steer, max(4.0, 1.2 * v))
+            if g is not None:
+                gaps.append((g, 0.0))
         if hold_gap is not None:
             gaps.append((max(hold_gap, 0.0), 0.0))
         # ---- lights and junction rules
@@ -268,19 +296,6 @@ class Expert:
             acc = -2.0          # hold still
         a_cmd = acc / EgoVehicle.MAX_ACCEL if acc >= 0 else acc / EgoVehicle.MAX_BRAKE
 
-        # ---- steering: pure pursuit on the (offset) path
-        Ld = float(np.clip(2.5 + 0.45 * v, 3.5, 11.0))
-        tgt_s = ego_s + Ld
-        k = min(int(np.searchsorted(S, tgt_s)), len(S) - 1)
-        p = P[k]
-        c, s_ = math.cos(e.heading), math.sin(e.heading)
-        rx, ry = p[0] - e.position[0], p[1] - e.position[1]
-        dx, dy = c * rx + s_ * ry, -s_ * rx + c * ry
-        L2 = max(dx * dx + dy * dy, 1.0)
-        kap = 2.0 * dy / L2
-        beta = math.asin(float(np.clip(kap * EgoVehicle.LENGTH / 2, -0.99, 0.99)))
-        delta = math.atan(2.0 * math.tan(beta))
-        steer = delta / EgoVehicle.MAX_STEER
         return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
 
     def _route_lane_change(self, P0, hd, S, i0, ego_s, ego_lat):
