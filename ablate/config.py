@@ -31,8 +31,9 @@ def opt(default, help: str):
 class ModelConfig:
     camera_backbone: str = opt("regnety_002", "RegNetY configuration of the camera branch")
     lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch")
-    width_mult: float = opt(1.0, "multiplier on backbone stage widths (1.0 = the published model)")
-    n_layers: int = opt(2, "transformer layers per fusion stage (TransFuser: 4)")
+    width_mult: float = opt(0.375, "multiplier on backbone stage widths (1.0 = the published model; "
+                                   "0.375 meets the CPU speed targets, docs/models.md)")
+    n_layers: int = opt(1, "transformer layers per fusion stage (TransFuser: 4)")
     n_heads: int = opt(4, "attention heads (TransFuser: 4)")
     token_width: int = opt(0, "token channels c of the 1x1 conv; 0 = the stage's own width")
     camera_tokens: list = opt([2, 8], "token grid (h, w) of the camera at the last stage (TransFuser: 5x22)")
@@ -94,7 +95,7 @@ class TrainConfig:
     val_fraction: float = opt(0.1, "fraction of routes held out for validation")
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
     device: str = opt("cpu", "cpu | cuda")
-    threads: int = opt(0, "torch intra-op threads; 0 = all cores")
+    threads: int = opt(0, "torch intra-op threads; 0 = the cores idle at the start of each epoch")
     loader_workers: int = opt(0, "DataLoader worker processes")
     schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the epochs)")
     grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping")
@@ -118,7 +119,7 @@ class AgentConfig:
     brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s (TransFuser: 0.4)")
     brake_ratio: float = opt(1.1, "speed / desired speed above which the brake rule brakes (TransFuser: 1.1)")
     brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)")
-    creep_after_s: float = opt(20.0, "stopped this long, the creep rule starts (TransFuser: 55 s)")
+    creep_after_s: float = opt(40.0, "stopped this long, the creep rule starts (TransFuser: 55 s; Block: 90 s)")
     creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)")
     creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)")
     model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)")
@@ -147,18 +148,20 @@ class RunConfig:
 
 
 _PRESET_OVERRIDES = {
-    "quick": {},
+    "quick": {
+        "train": {"epochs": 4},
+    },
     "tiny": {
         "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25},
         "sensors": {"camera_hw": [32, 128], "bev_hw": [32, 32], "lidar_channels": 16, "lidar_azimuths": 180},
         "world": {"route_length_m": 120.0, "longest6_routes": 6, "town05_routes": 2,
                   "town05_length_factor": 1.0, "train_routes": 4, "density": 0.5},
         "data": {"shard_frames": 32, "workers": 1},
-        "train": {"epochs": 2, "batch_size": 8},
+        "train": {"epochs": 2, "batch_size": 8, "bf16": False},
         "eval": {"workers": 1},
     },
     "paper": {
-        "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4,
+        "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4, "width_mult": 1.0,
                   "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
         "sensors": {"camera_hw": [160, 704], "camera_hfov_deg": 132.0, "bev_hw": [256, 256],
                     "lidar_channels": 64, "lidar_azimuths": 512},

@@ -165,6 +165,30 @@ def autocast_ctx(cfg, device):
     return contextlib.nullcontext()
 
 
+def _cpu_times():
+    with open("/proc/stat") as f:
+        vals = [float(x) for x in f.readline().split()[1:]]
+    return vals[3] + (vals[4] if len(vals) > 4 else 0.0), sum(vals)     # idle + iowait, total
+
+
+def auto_threads(sample_s: float = 0.5) -> int:
+    """Intra-op threads for `train.threads = 0`: the number of cores idle right now (>= 1).
+
+    On a shared machine OpenMP threads that find their core busy spin and stall each other:
+    measured on the quick model with 2 cores contended by other jobs, 2 threads trained at
+    1-5 samples/s and 1 thread at 15-18. So the trainer re-measures the idle cores (from
+    /proc/stat) at every epoch and uses only those."""
+    n = os.cpu_count() or 1
+    try:
+        i0, t0 = _cpu_times()
+        time.sleep(sample_s)
+        i1, t1 = _cpu_times()
+    except (OSError, ValueError, IndexError):
+        return n
+    idle = (i1 - i0) / max(t1 - t0, 1e-9) * n
+    return int(max(1, min(n, math.floor(idle + 0.25))))
+
+
 def waypoint_loss(pred, gt):
     """Eq. 2: sum over waypoints of the L1 distance, mean over the batch."""
     return (pred.float() - gt.float()).abs().sum(dim=(1, 2)).mean()
@@ -185,7 +209,7 @@ def lr_factor(schedule: str, step: int, total: int, epoch: int, epochs: int) -> 
 
 
 def write_curves(path: Path, history: list[dict]) -> None:
-    cols = ["epoch", "train_loss", "val_loss", "lr", "samples_per_s", "epoch_s"]
+    cols = ["epoch", "train_loss", "val_loss", "lr", "samples_per_s", "epoch_s", "threads"]
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, cols, extrasaction="ignore")
@@ -235,7 +259,7 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt = run_dir / CKPT
     device = resolve_device(cfg.train.device)
-    if cfg.train.threads > 0:
+    if cfg.train.threads > 0 and device.type == "cpu":
         torch.set_num_threads(int(cfg.train.threads))
     thash = train_hash(cfg)
     epochs = int(cfg.train.epochs)
@@ -291,6 +315,8 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
         if stop_after_epoch is not None and epoch >= stop_after_epoch:
             break
         train_ds.set_epoch(epoch)
+        if cfg.train.threads == 0 and device.type == "cpu":
+            torch.set_num_threads(auto_threads())
         g = torch.Generator().manual_seed(int(cfg.seed) * 100003 + epoch)
         order = torch.randperm(len(train_ds), generator=g).tolist()
         loader = DataLoader(train_ds, sampler=order, drop_last=drop_last, **loader_kw)
@@ -329,7 +355,8 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
         val = evaluate_loss(model, val_loader, cfg, device) if val_loader is not None else float("nan")
         row = {"epoch": epoch + 1, "train_loss": round(tot / max(n, 1), 6),
                "val_loss": round(val, 6) if math.isfinite(val) else "", "lr": lr,
-               "samples_per_s": round(n / max(dt, 1e-6), 2), "epoch_s": round(dt, 2)}
+               "samples_per_s": round(n / max(dt, 1e-6), 2), "epoch_s": round(dt, 2),
+               "threads": torch.get_num_threads()}
         history.append(row)
         state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": epochs, "fusion": cfg.fusion,
                  "train_hash": thash, "config": C.to_dict(cfg), "model": model.state_dict(),

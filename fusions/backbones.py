@@ -95,8 +95,22 @@ class SqueezeExcite(nn.Module):
         return x * s[:, :, None, None]
 
 
+class Conv2d(nn.Conv2d):
+    """nn.Conv2d that runs a 1x1, stride-1 conv on a small channels_last map as a matmul on its
+    NHWC view (no copies): on CPU ~2x faster than oneDNN's conv backward at <= 64 pixels."""
+
+    SMALL = 64
+
+    def forward(self, x):
+        if self.kernel_size == (1, 1) and self.stride == (1, 1) and x.shape[-2] * x.shape[-1] <= self.SMALL \
+                and x.is_contiguous(memory_format=torch.channels_last) and self.groups == 1:
+            y = F.linear(x.permute(0, 2, 3, 1), self.weight.flatten(1), self.bias)   # [B,H,W,Cout]
+            return y.permute(0, 3, 1, 2)                                            # [B,Cout,H,W]
+        return super().forward(x)
+
+
 def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
+    return nn.Sequential(Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
                          nn.BatchNorm2d(cout))
 
 

@@ -25,10 +25,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from fusions.encodings import Encoding, to_map, to_tokens
+from fusions.encodings import Encoding
 from fusions.late import SumJoin
 from fusions.registry import Fusion, register
-from fusions.transfuser import clip_grid, pool, upsample
+from fusions.transfuser import Resample, clip_grid
 
 HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0)   # metres above ground sampled in each BEV cell's column
 K = len(HEIGHTS)
@@ -86,8 +86,10 @@ def mlp(c: int) -> nn.Sequential:
 class Projection(nn.Module):
     """Gather source tokens through an index table, sum the K points, encode, MLP, to width."""
 
-    def __init__(self, table: np.ndarray, n_src: int, c: int, c_out: int, dst_grid, pos_enc, sensor_enc):
+    def __init__(self, table: np.ndarray, n_src: int, c: int, c_out: int, dst_hw, dst_grid, pos_enc,
+                 sensor_enc):
         super().__init__()
+        self.up = Resample(dst_hw, dst_grid, "up")
         table = np.where(table < 0, n_src, table)                     # -1 -> the zero pad slot
         self.register_buffer("table", torch.as_tensor(table.reshape(-1)), persistent=False)
         self.k, self.dst_grid = table.shape[1], dst_grid
@@ -99,24 +101,25 @@ class Projection(nn.Module):
         src = torch.cat([src, src.new_zeros(src.shape[0], 1, src.shape[2])], 1)   # [B,Ns+1,c]
         g = src[:, self.table].unflatten(1, (-1, self.k)).sum(2)  # [B,Nd,c]
         y = self.out(self.mlp(self.enc(g)))                       # [B,Nd,C]
-        return dst + upsample(to_map(y, self.dst_grid), dst.shape[-2:])
+        return dst + self.up(y)
 
 
 class GeometricStage(nn.Module):
-    def __init__(self, calib, c_cam, c_lid, cam_grid, lid_grid, width, pos_enc, sensor_enc):
+    def __init__(self, calib, c_cam, c_lid, cam_hw, lid_hw, cam_grid, lid_grid, width, pos_enc, sensor_enc):
         super().__init__()
         self.cam_grid, self.lid_grid = cam_grid, lid_grid
+        self.cam_pool, self.lid_pool = Resample(cam_hw, cam_grid, "pool"), Resample(lid_hw, lid_grid, "pool")
         self.cam_in, self.lid_in = nn.Linear(c_cam, width), nn.Linear(c_lid, width)
         n_cam, n_lid = cam_grid[0] * cam_grid[1], lid_grid[0] * lid_grid[1]
         # each BEV cell reads the image cells its column projects to, and vice versa
         self.to_lid = Projection(bev_to_image_table(calib, lid_grid, cam_grid), n_cam, width, c_lid,
-                                 lid_grid, pos_enc, sensor_enc)
+                                 lid_hw, lid_grid, pos_enc, sensor_enc)
         self.to_cam = Projection(image_to_bev_table(calib, cam_grid, lid_grid), n_lid, width, c_cam,
-                                 cam_grid, pos_enc, sensor_enc)
+                                 cam_hw, cam_grid, pos_enc, sensor_enc)
 
     def forward(self, cam, lid):                              # cam [B,Cc,H,W], lid [B,Cl,Hb,Wb]
-        tc = self.cam_in(to_tokens(pool(cam, self.cam_grid)))  # [B,Nc,c]
-        tl = self.lid_in(to_tokens(pool(lid, self.lid_grid)))  # [B,Nl,c]
+        tc = self.cam_in(self.cam_pool(cam))                   # [B,Nc,c]
+        tl = self.lid_in(self.lid_pool(lid))                   # [B,Nl,c]
         return self.to_cam(tl, cam), self.to_lid(tc, lid)
 
 
@@ -130,7 +133,7 @@ class GeometricFusion(Fusion):
         for s in range(4):
             c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
             stages.append(GeometricStage(
-                self.calibration, c_cam, c_lid, clip_grid(self.camera_tokens, self.cam_shapes[s]),
+                self.calibration, c_cam, c_lid, self.cam_shapes[s], self.lidar_shapes[s], clip_grid(self.camera_tokens, self.cam_shapes[s]),
                 clip_grid(self.lidar_tokens, self.lidar_shapes[s]), self.token_width or c_cam,
                 self.pos_enc, self.sensor_enc))
         self.stages = nn.ModuleList(stages)

@@ -53,8 +53,8 @@ class DrivingModel(nn.Module):
         cam = batch["camera"]                                    # uint8 [B,3,H,W]
         if tuple(cam.shape[-2:]) != self.image_hw:
             raise ValueError(f"camera is {tuple(cam.shape[-2:])}, the model was built for {self.image_hw}")
-        cam = cam.contiguous(memory_format=torch.channels_last).float()
-        return (cam - self.mean) / self.std                      # float [B,3,H,W], channels_last
+        cam = cam.float().sub_(self.mean).div_(self.std)        # float [B,3,H,W]; NCHW is 3x
+        return cam.contiguous(memory_format=torch.channels_last)  # faster here, then NHWC
 
     def _lidar(self, batch, n):
         if self.lidar_backbone is None:

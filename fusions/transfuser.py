@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from fusions.encodings import Encoding, to_map, to_tokens
+from fusions.encodings import Encoding
 from fusions.late import SumJoin
 from fusions.registry import Fusion, register
 
@@ -29,21 +29,54 @@ def clip_grid(tokens, shape) -> tuple[int, int]:
     return min(int(tokens[0]), shape[0]), min(int(tokens[1]), shape[1])
 
 
-def pool(x, grid):
-    """[B,C,H,W] -> [B,C,gh,gw] average pool (plain avg_pool2d when the grid divides the map)."""
-    h, w = x.shape[-2:]
-    if (h, w) == tuple(grid):
-        return x
-    if h % grid[0] == 0 and w % grid[1] == 0:
-        return F.avg_pool2d(x, (h // grid[0], w // grid[1]))
-    return F.adaptive_avg_pool2d(x, grid)
+def _axis_matrix(n_in: int, n_out: int, kind: str) -> torch.Tensor:
+    """[n_out, n_in] matrix of 1-D adaptive average pooling or bilinear (align_corners=False)
+    resampling, read off by applying the torch op to the identity basis."""
+    eye = torch.eye(n_in)[None, None]                          # [1,1,n_in,n_in]: row i = e_i
+    if kind == "pool":
+        m = F.adaptive_avg_pool2d(eye, (n_in, n_out))
+    else:
+        m = F.interpolate(eye, size=(n_in, n_out), mode="bilinear", align_corners=False)
+    return m[0, 0].T.contiguous()
 
 
-def upsample(x, shape):
-    """[B,C,gh,gw] -> [B,C,H,W] bilinear (TransFuser's F.interpolate, align_corners=False)."""
-    if tuple(x.shape[-2:]) == tuple(shape):
-        return x
-    return F.interpolate(x, size=tuple(shape), mode="bilinear", align_corners=False)
+class Resample(nn.Module):
+    """Separable resampling of an NHWC map as two small matmuls: exactly TransFuser's
+    adaptive_avg_pool2d (pool) or F.interpolate(bilinear) (upsample), but on CPU much faster
+    in backward than the native kernels at our sizes (bilinear backward was 15% of a fusion).
+
+    pool:     [B, C, H, W] map  -> [B, gh*gw, C] tokens
+    upsample: [B, gh*gw, C] tokens -> [B, C, H, W] map (channels_last strides)
+    """
+
+    def __init__(self, map_hw, grid, kind: str):
+        super().__init__()
+        self.map_hw, self.grid, self.kind = tuple(map_hw), tuple(grid), kind
+        (h, w), (gh, gw) = self.map_hw, self.grid
+        args = ((h, gh), (w, gw)) if kind == "pool" else ((gh, h), (gw, w))
+        self.register_buffer("mh", _axis_matrix(*args[0], "pool" if kind == "pool" else "up"), persistent=False)
+        self.register_buffer("mw", _axis_matrix(*args[1], "pool" if kind == "pool" else "up"), persistent=False)
+        self.identity = self.map_hw == self.grid
+
+    def forward(self, x):
+        return self._pool(x) if self.kind == "pool" else self._upsample(x)
+
+    def _pool(self, x):                                       # x: [B,C,H,W]
+        x = x.permute(0, 2, 3, 1)                             # [B,H,W,C] (a view if channels_last)
+        B, H, _, C = x.shape
+        if not self.identity:
+            x = self.mw.to(x.dtype) @ x                       # [B,H,gw,C]
+            x = (self.mh.to(x.dtype) @ x.reshape(B, H, -1)).view(B, self.grid[0], self.grid[1], C)
+        return x.reshape(B, -1, C)                            # [B,gh*gw,C]
+
+    def _upsample(self, t):                                   # t: [B,gh*gw,C]
+        B, _, C = t.shape
+        (gh, gw), H = self.grid, self.map_hw[0]
+        x = t.reshape(B, gh, gw, C)
+        if not self.identity:
+            x = (self.mh.to(x.dtype) @ x.reshape(B, gh, -1)).view(B, H, gw, C)   # [B,H,gw,C]
+            x = self.mw.to(x.dtype) @ x                                         # [B,H,W,C]
+        return x.permute(0, 3, 1, 2)                          # [B,C,H,W]
 
 
 def maybe_dropout(p: float) -> nn.Module:
@@ -124,10 +157,11 @@ def linear_or_identity(cin: int, cout: int, force: bool) -> nn.Module:
 class TokenStage(nn.Module):
     """One stage: pool -> tokens (+ encodings) -> transformer over both sensors -> residual add."""
 
-    def __init__(self, c_cam, c_lid, cam_grid, lid_grid, width, project, pos_enc, sensor_enc,
-                 n_layers, n_heads, dropout):
+    def __init__(self, c_cam, c_lid, cam_hw, lid_hw, cam_grid, lid_grid, width, project, pos_enc,
+                 sensor_enc, n_layers, n_heads, dropout):
         super().__init__()
-        self.cam_grid, self.lid_grid = cam_grid, lid_grid
+        self.cam_pool, self.cam_up = Resample(cam_hw, cam_grid, "pool"), Resample(cam_hw, cam_grid, "up")
+        self.lid_pool, self.lid_up = Resample(lid_hw, lid_grid, "pool"), Resample(lid_hw, lid_grid, "up")
         self.cam_in, self.cam_out = linear_or_identity(c_cam, width, project), linear_or_identity(width, c_cam, project)
         self.lid_in, self.lid_out = linear_or_identity(c_lid, width, project), linear_or_identity(width, c_lid, project)
         self.cam_enc = Encoding(width, cam_grid, pos_enc, sensor_enc)
@@ -136,12 +170,12 @@ class TokenStage(nn.Module):
         self.n_cam = cam_grid[0] * cam_grid[1]
 
     def forward(self, cam, lid):                              # cam [B,Cc,H,W], lid [B,Cl,Hb,Wb]
-        tc = self.cam_enc(self.cam_in(to_tokens(pool(cam, self.cam_grid))))   # [B,Nc,c]
-        tl = self.lid_enc(self.lid_in(to_tokens(pool(lid, self.lid_grid))))   # [B,Nl,c]
-        x = self.transformer(torch.cat([tc, tl], 1))                         # [B,Nc+Nl,c]
-        yc = to_map(self.cam_out(x[:, :self.n_cam]), self.cam_grid)          # [B,Cc,gh,gw]
-        yl = to_map(self.lid_out(x[:, self.n_cam:]), self.lid_grid)          # [B,Cl,gh',gw']
-        return cam + upsample(yc, cam.shape[-2:]), lid + upsample(yl, lid.shape[-2:])
+        tc = self.cam_enc(self.cam_in(self.cam_pool(cam)))     # [B,Nc,c]
+        tl = self.lid_enc(self.lid_in(self.lid_pool(lid)))     # [B,Nl,c]
+        x = self.transformer(torch.cat([tc, tl], 1))          # [B,Nc+Nl,c]
+        yc = self.cam_up(self.cam_out(x[:, :self.n_cam]))      # [B,Cc,H,W]
+        yl = self.lid_up(self.lid_out(x[:, self.n_cam:]))      # [B,Cl,Hb,Wb]
+        return cam + yc, lid + yl
 
 
 class TokenFusion(Fusion):
@@ -156,7 +190,8 @@ class TokenFusion(Fusion):
             c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
             width = self.token_width or c_cam
             stages.append(TokenStage(
-                c_cam, c_lid, clip_grid(self.camera_tokens, self.cam_shapes[s]),
+                c_cam, c_lid, self.cam_shapes[s], self.lidar_shapes[s],
+                clip_grid(self.camera_tokens, self.cam_shapes[s]),
                 clip_grid(self.lidar_tokens, self.lidar_shapes[s]), width, self.always_project,
                 self.pos_enc, self.sensor_enc, self.n_layers, self.n_heads, self.dropout))
         self.stages = nn.ModuleList(stages)

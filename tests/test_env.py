@@ -268,3 +268,25 @@ def test_town05long_routes_are_longer():
     env = E.DrivingEnv(t5[0], cfg, sensors=False)
     env.reset()
     assert env.route.length >= cfg.world.route_length_m * cfg.world.town05_length_factor - 1.0
+
+
+def test_adversarial_events_are_planned_deterministically():
+    a, b = make(2), make(2)
+    a.reset()
+    b.reset()
+    ka = [(type(e).__name__, round(e.s_trigger, 3)) for e in a.scenarios]
+    kb = [(type(e).__name__, round(e.s_trigger, 3)) for e in b.scenarios]
+    assert ka == kb and len(ka) >= 1
+    assert all(0.0 < s < a.route.length for _, s in ka)
+
+
+def test_actor_population_is_bounded_around_the_ego():
+    env = make(4)                                   # the mixed map
+    env.reset()
+    for _ in range(100):
+        _, _, term, _, _ = env.step(np.array([0.3, 0.0], np.float32))
+        if term:
+            break
+        assert len(env.actors.vehicles) <= env.actors.MAX_VEHICLES + 4
+        far = [v for v in env.actors.vehicles if np.hypot(*(v.position - env.ego.position)) > 130.0]
+        assert not far

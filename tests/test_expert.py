@@ -1,6 +1,7 @@
 """The privileged expert: completes routes, obeys lights, yields, avoids statics (tiny preset)."""
 
 import numpy as np
+from test_env import clear, place_on_route
 
 from ablate import config as C
 from ablate.bench import env as E
@@ -9,8 +10,6 @@ from ablate.bench.actors import Pedestrian
 from ablate.bench.scene import GREEN, RED
 from ablate.bench.scoring import aggregate, score_route
 from ablate.bench.suites import get_route, get_suite
-
-from test_env import clear, place_on_route
 
 CFG = C.preset("tiny")
 
@@ -41,7 +40,7 @@ def test_expert_stops_for_red_and_brakes_late_enough():
     s_stop, j, arm = env.route.stops[0]
     J = env.world.junctions[j]
     # red for long enough to arrive and wait
-    t0 = next(t for t in np.arange(0, 400, 0.5) if all(J.state(arm, t + d) == RED for d in range(0, 14)))
+    t0 = next(t for t in np.arange(0, 400, 0.5) if all(J.state(arm, t + d) == RED for d in range(14)))
     env.t = float(t0)
     place_on_route(env, s_stop - 45.0, speed=8.0)
     ex = X.Expert(env)
@@ -62,7 +61,7 @@ def test_expert_goes_on_green():
     env = _env(0)
     s_stop, j, arm = env.route.stops[0]
     J = env.world.junctions[j]
-    env.t = float(next(t for t in np.arange(0, 400, 0.5) if all(J.state(arm, t + d) == GREEN for d in range(0, 8))))
+    env.t = float(next(t for t in np.arange(0, 400, 0.5) if all(J.state(arm, t + d) == GREEN for d in range(8))))
     place_on_route(env, s_stop - 20.0, speed=8.0)
     ex = X.Expert(env)
     for _ in range(40):

@@ -96,10 +96,6 @@ def test_paper_defaults():
     assert fusion_defaults("lidar_only")["camera_input"] == "none"
 
 
-def _encoding_params(model):
-    return {n: p for n, p in model.named_parameters() if n.endswith((".pe", ".s"))}
-
-
 def test_sinusoidal_is_fixed_and_learned_trains():
     sin, lea = make_model("spatial", "sinusoidal"), make_model("spatial", "learned")
     assert not any(n.endswith(".pe") for n, _ in sin.named_parameters())

@@ -92,10 +92,11 @@ def test_run_name_is_readable_and_hashes_only_result_fields():
     (["--set", "train.epochz=3"], "unknown config key 'train.epochz'"),
     (["--epochs", "0"], "train.epochs"),
 ])
-def test_bad_flags_are_clear_errors(args, needle, tmp_path):
-    r = ablate("run", *args, "--print-name", "--results-dir", str(tmp_path))
-    assert r.returncode == 2, r.stdout + r.stderr
-    assert needle in r.stderr, r.stderr
+def test_bad_flags_are_clear_errors(args, needle, tmp_path, capsys):
+    from ablate.cli import main
+    assert main(["run", *args, "--results-dir", str(tmp_path)]) == 2      # in-process: fast
+    err = capsys.readouterr().err
+    assert needle in err, err
     assert not any(tmp_path.iterdir()), "a failed flag check must not start any work"
 
 

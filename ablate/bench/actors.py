@@ -58,8 +58,7 @@ class EgoVehicle(Vehicle):
 
     def step(self, dt: float) -> None:
         super().step(dt)
-        if self.speed < 0.0:
-            self.speed = 0.0
+        self.speed = max(self.speed, 0.0)
 
 
 class Actor:
@@ -240,6 +239,7 @@ class ActorManager:
         self.junction_occupants: dict[int, set] = {}
         self._ego = None
         self._near_ego = set()
+        self._ego_stopped = 0.0
 
     def new_id(self) -> int:
         self.next_id += 1
@@ -257,7 +257,6 @@ class ActorManager:
         lane of multi-lane roads, parked cars at the kerb of one-lane town roads."""
         w, rng = self.world, self.rng
         seen = set()
-        s_acc = 0.0
         lane_s = {}
         for i in range(len(route.s)):
             lane_s.setdefault(int(route.lane[i]), float(route.s[i]))
@@ -437,9 +436,16 @@ class ActorManager:
         return Pedestrian([a, b, b + (b - a) / np.linalg.norm(b - a)], self.rng.uniform(1.1, 1.5), self.new_id(),
                           self.rng, wait=self.rng.uniform(0.0, 5.0), role="jaywalk")
 
+    GRIDLOCK_S = 45.0       # ego and a nearby vehicle both stopped this long: the vehicle leaves
+
     def _despawn(self, ego_xy) -> None:
         ex, ey = ego_xy
         R2 = (self.SPAWN_R + 15.0) ** 2
+        if self._ego_stopped > self.GRIDLOCK_S:
+            # gridlock breaker (our traffic cannot negotiate every standoff, e.g. two cars
+            # waiting for each other beside a blocked lane): long-stopped cars near the ego go
+            self.vehicles = [v for v in self.vehicles if v.stopped_s <= self.GRIDLOCK_S
+                             or (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 > 30.0 ** 2]
         self.vehicles = [v for v in self.vehicles
                          if (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 < R2
                          and not (v.stopped_s > 45.0 and (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 > 50 ** 2)
@@ -658,6 +664,7 @@ class ActorManager:
         dt = self.dt
         self.t = t
         self._steps += 1
+        self._ego_stopped = self._ego_stopped + dt if ego.speed < 0.2 else 0.0
         for v in self.vehicles:
             self._traffic_act(v, dt, ego)
         for v in self.vehicles:

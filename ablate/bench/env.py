@@ -32,10 +32,10 @@ from gymnasium import spaces
 
 from ablate.bench.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
 from ablate.bench.frames import world_to_ego, world_yaw_to_ego
-from ablate.bench.scene import KINDS, PEDESTRIAN, POLE, RED, STATIC, VEHICLE, Boxes, LightHeads, Scene
+from ablate.bench.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
 from ablate.bench.scoring import EventLog, RouteRecord
 from ablate.bench.suites import RouteSpec, get_route
-from ablate.bench.world import get_world, plan_route, stable_seed
+from ablate.bench.world import get_world, plan_route
 
 TARGET_AHEAD_M = 20.0       # target point: this far ahead of the progress point along the route
 DEV_M = 12.0                # route deviation: farther than this from the route ends it (Dev)
@@ -107,12 +107,12 @@ class DrivingEnv(gym.Env):
         self.rig = None
         if self.use_sensors:
             try:
-                from ablate.bench.sensors import SensorRig  # noqa: PLC0415 (lazy: optional module)
+                from ablate.bench.sensors import SensorRig
             except ImportError as e:  # pragma: no cover - depends on the sensors issue
                 raise RuntimeError("DrivingEnv(sensors=True) needs ablate/bench/sensors.py (SensorRig); "
                                    "it is missing or fails to import — use sensors=False for "
                                    f"vector-only observations ({e})") from e
-            from fusions.calibration import Calibration  # noqa: PLC0415
+            from fusions.calibration import Calibration
             self.calibration = Calibration.from_sensor_config(cfg.sensors)
             self.rig = SensorRig(cfg.sensors, self.calibration)
             H, W = cfg.sensors.camera_hw
@@ -152,7 +152,7 @@ class DrivingEnv(gym.Env):
         self.ego = EgoVehicle(p0.copy(), float(r.heading[0]), float(min(r.speed[0], 4.0)))
         self.actors = ActorManager(self.world, self.rng, self.cfg.world.density, self.dt)
         self.actors.place_statics(r)
-        from ablate.bench.scenarios import attach_scenarios  # noqa: PLC0415
+        from ablate.bench.scenarios import attach_scenarios
         self.scenarios = attach_scenarios(self)
         self.actors.populate(self.ego)
         self.t = 0.0
@@ -349,7 +349,7 @@ class DrivingEnv(gym.Env):
 
 def make_env(suite: str, route: int = 0, preset: str = "quick", sensors: bool = True, seed: int | None = None,
              overrides: dict | None = None) -> DrivingEnv:
-    from ablate import config as C  # noqa: PLC0415
+    from ablate import config as C
     cfg = C.preset(preset, overrides)
     return DrivingEnv(get_route(suite, route, cfg.world), cfg, sensors=sensors, seed=seed)
 

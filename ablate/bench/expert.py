@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from ablate.bench.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
-from ablate.bench.scene import GREEN, RED, YELLOW
+from ablate.bench.scene import RED, YELLOW
 from ablate.bench.world import LANE_W
 
 BRAKE_START_M = 25.0     # never starts braking for a red light earlier than this before the line
@@ -123,7 +123,7 @@ class Expert:
     def _swept_gap(self, objs, steer, reach: float):
         """Distance along the ego's arc (current steering) to the first pose whose footprint
         overlaps one of objs; None if the arc is clear for `reach` metres."""
-        from ablate.bench.env import obb_overlap  # noqa: PLC0415 (env imports this module)
+        from ablate.bench.env import obb_overlap
         if not objs:
             return None
         e = self.env.ego
@@ -158,7 +158,6 @@ class Expert:
     def act(self, obs=None) -> np.ndarray:
         env = self.env
         e = env.ego
-        w = env.world
         v = float(e.speed)
         r, i0, i1 = self._path(max(70.0, v * 7.0))
         P0, hd, S = r.xy[i0:i1], r.heading[i0:i1], r.s[i0:i1]
@@ -218,7 +217,7 @@ class Expert:
         taus_v = (0.5, 1.0, 1.5, 2.0, 2.5)
         taus_p = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
         fwd = np.array([math.cos(e.heading), math.sin(e.heading)])
-        owners, allpts, margins = [], [], []
+        owners, allpts = [], []
         for o in objs:
             if isinstance(o, Pedestrian) and getattr(o, "hit", False):
                 continue
@@ -277,7 +276,16 @@ class Expert:
         if objs and swinging:
             near = [o for o in objs if isinstance(o, (TrafficVehicle, StaticObstacle))
                     and (o.position[0] - e.position[0]) ** 2 + (o.position[1] - e.position[1]) ** 2 < 144.0]
-            g = self._swept_gap(near, steer, max(4.0, 1.2 * v))
+            reach = max(4.0, 1.2 * v)
+            g = self._swept_gap(near, steer, reach)
+            if g is not None and g < 1.5 and v < 2.0:
+                # stuck close behind something: try a tighter lock towards the free lane
+                side = float(np.sign(np.interp(ego_s + 5.0, S, off)))
+                for alt in (side * 0.7, side * 1.0):
+                    g_alt = self._swept_gap(near, alt, reach)
+                    if side != 0.0 and (g_alt is None or g_alt > 2.5):
+                        steer, g = alt, g_alt
+                        break
             if g is not None:
                 gaps.append((g, 0.0))
         if hold_gap is not None:
@@ -480,7 +488,7 @@ class Expert:
 # --------------------------------------------------------------------------- suites
 def drive_route(spec, cfg, seed: int | None = None, max_steps: int | None = None):
     """Drive one route with the expert (sensors off); returns its RouteRecord."""
-    from ablate.bench.env import DrivingEnv  # noqa: PLC0415
+    from ablate.bench.env import DrivingEnv
     env = DrivingEnv(spec, cfg, sensors=False, seed=seed if seed is not None else cfg.seed)
     env.reset()
     ex = Expert(env)
@@ -499,11 +507,11 @@ def _drive_one(args):
 
 def drive_suite(suite_name: str, cfg, workers: int = 1) -> list:
     """Expert RouteRecords over a suite, in route order (process pool when workers > 1)."""
-    from ablate.bench.suites import get_suite  # noqa: PLC0415
+    from ablate.bench.suites import get_suite
     specs = get_suite(suite_name, cfg.world)
     if workers <= 1:
         return [drive_route(s, cfg) for s in specs]
-    import multiprocessing as mp  # noqa: PLC0415
+    import multiprocessing as mp
     ctx = mp.get_context("fork")
     with ctx.Pool(workers) as pool:
         return pool.map(_drive_one, [(s, cfg) for s in specs], chunksize=1)

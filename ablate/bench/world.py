@@ -28,8 +28,20 @@ import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.road.road import RoadNetwork
 
-from ablate.bench.scene import (CROSSWALK, KERB, MARK_WHITE, MARK_YELLOW, OFFROAD, ROAD, SIDEWALK,
-                                STOP_LINE, GREEN, RED, YELLOW, MapRaster)
+from ablate.bench.scene import (
+    CROSSWALK,
+    GREEN,
+    KERB,
+    MARK_WHITE,
+    MARK_YELLOW,
+    OFFROAD,
+    RED,
+    ROAD,
+    SIDEWALK,
+    STOP_LINE,
+    YELLOW,
+    MapRaster,
+)
 from ablate.bench.spatial_index import PointGrid
 
 LANE_W = 3.5            # lane width, m
@@ -229,7 +241,7 @@ class World:
             self.lanes[a].succ.append(b)
             self.lanes[b].pred.append(a)
 
-    def finalize(self) -> "World":
+    def finalize(self) -> World:
         # same-direction neighbours within a road
         roads: dict = {}
         for ln in self.lanes:
@@ -307,7 +319,6 @@ class World:
 def _make_junction_lanes(w: World, J: Junction, roads_in: dict, roads_out: dict, corner: bool) -> None:
     """Connectors of a junction: roads_in[arm] = list of lane idxs (pos order) arriving at the
     stop line of that arm; roads_out[arm] = lanes leaving along that arm."""
-    C = J.centre
     for ai, a in enumerate(J.arms):
         ua = DIRS[a]
         d_in = -ua
@@ -377,7 +388,6 @@ def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_c
 
     def street(A, B, dirname, n, bend):
         JA, JB = juncs[A], juncs[B]
-        u = DIRS[dirname]
         for (P, Q, JP, JQ, dn, sign) in ((A, B, JA, JB, dirname, 1.0), (B, A, JB, JA, OPP[dirname], -1.0)):
             uu = DIRS[dn]
             r = right_of(uu)
@@ -496,7 +506,7 @@ def build_highway_loop(w: World, rng, box, R: float, n_lanes: int, median: float
         node = 0
         side_counter = 0
 
-        def nn():
+        def nn(cw=cw):
             nonlocal node
             node += 1
             return f"H{cw}{node - 1}", f"H{cw}{node}"

@@ -22,8 +22,8 @@ def add_arguments(p) -> None:
 
 
 def bench_stock(steps: int) -> dict:
-    import gymnasium as gym  # noqa: PLC0415
-    import highway_env  # noqa: PLC0415
+    import gymnasium as gym
+    import highway_env
 
     gym.register_envs(highway_env)
     env = gym.make("highway-fast-v0")
@@ -42,11 +42,11 @@ def bench_stock(steps: int) -> dict:
 
 
 def bench_ours(preset: str, routes, steps: int, sensors: bool) -> dict:
-    from ablate import config as C  # noqa: PLC0415
-    from ablate.bench.env import DrivingEnv  # noqa: PLC0415
-    from ablate.bench.expert import Expert  # noqa: PLC0415
-    from ablate.bench.suites import get_suite  # noqa: PLC0415
-    from ablate.bench.world import get_world  # noqa: PLC0415
+    from ablate import config as C
+    from ablate.bench.env import DrivingEnv
+    from ablate.bench.expert import Expert
+    from ablate.bench.suites import get_suite
+    from ablate.bench.world import get_world
 
     cfg = C.preset(preset)
     specs = get_suite("longest6", cfg.world)
@@ -54,7 +54,7 @@ def bench_ours(preset: str, routes, steps: int, sensors: bool) -> dict:
     tot_steps, tot_wall, tot_sim = 0, 0.0, 0.0
     for i in routes:
         spec = specs[i]
-        get_world(spec.map_name, spec.map_seed).raster          # build outside the timing
+        _ = get_world(spec.map_name, spec.map_seed).raster      # build outside the timing
         env = DrivingEnv(spec, cfg, sensors=sensors)
         env.reset()
         ex = Expert(env)
