@@ -480,10 +480,15 @@ class ActorManager:
                 b.setdefault(lane, []).append((s, ego))
                 # straddling two lanes: traffic in the neighbour lane sees the ego too
                 ln0 = w.lanes[lane]
-                nb = ln0.right if lat > 0.5 else ln0.left if lat < -0.5 else -1
-                if nb >= 0:
-                    s_nb, _ = w.lanes[nb].lane.local_coordinates(ego.position)
-                    b.setdefault(nb, []).append((s_nb, ego))
+                nbs = [ln0.right if lat > 0.5 else ln0.left if lat < -0.5 else -1]
+                # courtesy: the ego waits behind an obstacle blocking its lane -> traffic in the
+                # neighbour lanes lets it in (stops behind it) instead of streaming past forever
+                if ego.speed < 0.5 and any(s < s2 < s + 20.0 for s2, _ in self.static_buckets.get(lane, ())):
+                    nbs += [ln0.left, ln0.right]
+                for nb in set(nbs):
+                    if nb >= 0:
+                        s_nb, _ = w.lanes[nb].lane.local_coordinates(ego.position)
+                        b.setdefault(nb, []).append((s_nb, ego))
                 ln = w.lanes[lane]
                 if ln.kind == "connector" and ln.junction >= 0:
                     occ.setdefault(ln.junction, set()).add(ln.arm)

@@ -191,11 +191,12 @@ class Expert:
         # ---- lane changes of the route itself (turn lanes, merges): only into a free gap
         hold_gap = None
         hold = self._route_lane_change(P0, hd, S, i0, ego_s, ego_lat)
-        if hold is not None:
+        if hold is not None and not any(z[3] and z[2] != hold[1] for z in self.zones):
+            # (an avoidance zone into another lane has its own gating and wins)
             k_c, lane_a = hold
             keep = self._lane_offset(P0, lane_a)
             mask = S >= S[k_c] - 22.0
-            off = np.where(mask & (np.abs(off) < 1e-6), keep, off)
+            off = np.where(mask, keep, off)
             hold_gap = float(S[k_c] + 8.0 - ego_s - EgoVehicle.LENGTH / 2)
         P = P0 + off[:, None] * nrm
 
