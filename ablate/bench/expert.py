@@ -48,8 +48,8 @@ class Expert:
     def reset(self) -> None:
         self.zones = []          # avoidance zones: [s_a, s_b, offset, started]
         self.committed = set()   # stop-line indices where it decided to go on yellow
-        self.committed_changes = set()   # route lane changes already under way
-        self._zone_ids = set()
+        self.committed_changes = {}   # route lane changes under way -> route s of the commitment
+        self._zone_ids = {}      # static id -> route s where its zone ends (long routes pass twice)
 
     # ---------------------------------------------------------------- helpers
     def _path(self, ahead: float):
@@ -331,11 +331,11 @@ class Expert:
             if lb.road != la.road:
                 return None
             key = (la.idx, b)
-            if key in self.committed_changes:
+            if ego_s < self.committed_changes.get(key, -1e9) + 60.0:
                 return None
             _, lat_a = la.lane.local_coordinates(env.ego.position)
             if abs(lat_a) > 1.2:
-                self.committed_changes.add(key)
+                self.committed_changes[key] = ego_s
                 return None
             k_sw = k
             while k_sw + 1 < len(S) and int(lanes[k_sw]) == la.idx:
@@ -411,7 +411,7 @@ class Expert:
     def _plan_zones(self, P, hd, S, ego_s):
         env = self.env
         w = env.world
-        sts = [o for o in env.actors.statics if o.blocking and o.actor_id not in self._zone_ids]
+        sts = [o for o in env.actors.statics if o.blocking and self._zone_ids.get(o.actor_id, -1e9) + 25.0 < ego_s]
         if not sts:
             return
         pts = np.array([o.position for o in sts])
@@ -444,18 +444,18 @@ class Expert:
             targets.append((abs(rel_c + LANE_W), ob_lane.right))
         if not targets:
             for h in group:
-                self._zone_ids.add(h[1].actor_id)
+                self._zone_ids[h[1].actor_id] = s_b
             return
         o = min(targets)[1]
         for z in self.zones:
             if z[0] - 8.0 <= s_a <= z[1] + 15.0:      # same obstacle group: extend the zone
                 z[1] = max(z[1], s_b)
                 for h in group:
-                    self._zone_ids.add(h[1].actor_id)
+                    self._zone_ids[h[1].actor_id] = s_b
                 return
         self.zones.append([s_a - 3.0, s_b, int(o), False, s_a - 29.0, 20.0])
         for h in group:
-            self._zone_ids.add(h[1].actor_id)
+            self._zone_ids[h[1].actor_id] = s_b
 
     def _lane_offset(self, P, lane_idx: int) -> np.ndarray:
         """Lateral shift (right +) that moves each path point onto the centre of a lane."""
