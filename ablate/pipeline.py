@@ -168,6 +168,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     # -- train ----------------------------------------------------------------------------
     thash = tr.train_hash(cfg)
     if stages.get("train", {}).get("key") == thash and tr.checkpoint_complete(run_dir, cfg):
+        tr.verify_checkpoint(run_dir / tr.CKPT)       # a corrupted one is named, never reused
         log(f"[{name}] train: done ({run_dir / tr.CKPT})")
         timings["train_s"] = stages["train"]["s"]
     else:

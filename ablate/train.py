@@ -84,9 +84,9 @@ def read_sidecar(path: Path) -> dict:
         raise CheckpointError(f"corrupted checkpoint sidecar {side}: {e}") from e
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """Verify the sha256 against the sidecar, then torch.load(weights_only=True)."""
-    import torch
+def verify_checkpoint(path) -> dict:
+    """Raise CheckpointError (naming the file) unless its sha256 matches its sidecar; returns
+    the sidecar."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"no checkpoint at {path}")
@@ -96,6 +96,14 @@ def load_checkpoint(path, map_location="cpu") -> dict:
         raise CheckpointError(f"corrupted checkpoint {path}: sha256 {got[:12]}... does not match its sidecar "
                               f"({str(side.get('sha256'))[:12]}...); delete {path.name} and "
                               f"{path.with_suffix('.json').name} to retrain, it will not be used")
+    return side
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """Verify the sha256 against the sidecar, then torch.load(weights_only=True)."""
+    import torch
+    path = Path(path)
+    verify_checkpoint(path)
     try:
         with open(path, "rb") as f:
             state = torch.load(io.BytesIO(f.read()), map_location=map_location, weights_only=True)
@@ -303,8 +311,7 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
         if start_epoch >= epochs:
             write_curves(run_dir / CURVES, history)
             return ckpt
-        if progress:
-            print(f"ablate train: resuming {ckpt} from epoch {start_epoch}/{epochs}", file=sys.stderr)
+        print(f"ablate train: resuming {ckpt} after epoch {start_epoch}/{epochs}", file=sys.stderr, flush=True)
 
     loader_kw = dict(batch_size=bs, num_workers=int(cfg.train.loader_workers),
                      persistent_workers=False, pin_memory=device.type == "cuda")

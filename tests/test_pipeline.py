@@ -160,3 +160,18 @@ def test_interrupted_evaluation_resumes_finished_routes(tmp_path):
     assert got[1] == json.loads(recs[1])
     assert not (out / ".longest6.partial.jsonl").exists()
     assert len(routes) == 2 and first["n_routes"] == 2
+
+
+def test_rerun_with_a_corrupted_checkpoint_names_it(smoke):
+    import shutil
+    tmp, dirs, _ = smoke
+    copy = tmp / "results_copy"
+    shutil.copytree(tmp / "results", copy)
+    ck = next(copy.glob("spatial-*")) / "checkpoint.pt"
+    with open(ck, "r+b") as f:
+        f.seek(ck.stat().st_size // 2)
+        f.write(b"\x00\x01\x02\x03")
+    r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, "--results-dir", str(copy),
+               "--data-dir", str(tmp / "data"))
+    assert r.returncode == 1
+    assert f"corrupted checkpoint {ck}" in r.stderr
