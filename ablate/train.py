@@ -333,6 +333,9 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
         bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{epochs}", unit="batch",
                    disable=not progress, dynamic_ncols=True, leave=False)
         lr = cfg.train.lr
+        recent: list[float] = []
+        best = float("inf")
+        t_last = time.time()
         for bi, batch in enumerate(bar):
             lr = cfg.train.lr * lr_factor(cfg.train.schedule, step, total_steps, epoch, epochs)
             for group in opt.param_groups:
@@ -354,6 +357,17 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
             opt.step()
             step += 1
             k = len(b["speed"])
+            if cfg.train.threads == 0 and device.type == "cpu" and torch.get_num_threads() > 1:
+                # another job took a core mid-epoch: spinning OpenMP threads stall (10x); drop to 1
+                now = time.time()
+                recent.append(now - t_last)
+                t_last = now
+                if len(recent) == 5:
+                    avg = sum(recent) / 5
+                    best = min(best, avg)
+                    recent.clear()
+                    if avg > 2.5 * best:
+                        torch.set_num_threads(1)
             tot += loss.item() * k
             n += k
             bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
