@@ -27,7 +27,7 @@ from torch import nn
 
 from fusions.encodings import Encoding
 from fusions.late import SumJoin
-from fusions.registry import Fusion, register
+from fusions.registry import StagedFusion, register
 from fusions.transfuser import Resample, clip_grid
 
 HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0)   # metres above ground sampled in each BEV cell's column
@@ -124,7 +124,7 @@ class GeometricStage(nn.Module):
 
 
 @register("geometric")
-class GeometricFusion(Fusion):
+class GeometricFusion(StagedFusion):
     def __init__(self, **kw):
         super().__init__(**kw)
         if self.calibration is None:
@@ -138,9 +138,3 @@ class GeometricFusion(Fusion):
                 self.pos_enc, self.sensor_enc))
         self.stages = nn.ModuleList(stages)
         self.joiner = SumJoin(self.cam_channels[-1], self.lidar_channels[-1], self.out_dim)
-
-    def exchange(self, stage, cam, lidar):
-        return self.stages[stage](cam, lidar)
-
-    def join(self, cam, lidar):                               # -> [B,512]
-        return self.joiner(cam, lidar)

@@ -85,6 +85,17 @@ class Fusion(nn.Module):
         raise NotImplementedError
 
 
+class StagedFusion(Fusion):
+    """A fusion built from one exchange module per stage (`self.stages`, a ModuleList of 4
+    modules mapping (cam, lidar) -> (cam, lidar)) and a `self.joiner` module for `join`."""
+
+    def exchange(self, stage: int, cam, lidar):
+        return self.stages[stage](cam, lidar)
+
+    def join(self, cam, lidar):                               # -> [B,512]
+        return self.joiner(cam, lidar)
+
+
 def register(name: str):
     """Class decorator: `@register("name")` adds a Fusion subclass under `name`."""
     def deco(cls):
@@ -151,6 +162,7 @@ __all__ = [
     "POS_ENCODINGS",
     "Fusion",
     "RegistryError",
+    "StagedFusion",
     "create_fusion",
     "fusion_defaults",
     "get_fusion",

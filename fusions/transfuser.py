@@ -21,7 +21,7 @@ from torch import nn
 
 from fusions.encodings import Encoding
 from fusions.late import SumJoin
-from fusions.registry import Fusion, register
+from fusions.registry import StagedFusion, register
 
 
 def clip_grid(tokens, shape) -> tuple[int, int]:
@@ -178,7 +178,7 @@ class TokenStage(nn.Module):
         return cam + yc, lid + yl
 
 
-class TokenFusion(Fusion):
+class TokenFusion(StagedFusion):
     """Multi-scale token fusion; subclasses pick the encodings and whether tokens are projected."""
 
     always_project = False
@@ -196,12 +196,6 @@ class TokenFusion(Fusion):
                 self.pos_enc, self.sensor_enc, self.n_layers, self.n_heads, self.dropout))
         self.stages = nn.ModuleList(stages)
         self.joiner = SumJoin(self.cam_channels[-1], self.lidar_channels[-1], self.out_dim)
-
-    def exchange(self, stage, cam, lidar):
-        return self.stages[stage](cam, lidar)
-
-    def join(self, cam, lidar):                               # -> [B,512]
-        return self.joiner(cam, lidar)
 
 
 @register("transfuser")
