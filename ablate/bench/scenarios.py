@@ -38,6 +38,16 @@ class Event:
     def update(self, actors, ego, t):  # pragma: no cover - overridden
         raise NotImplementedError
 
+    def in_trigger_window(self, window_m: float = 80.0) -> bool:
+        """True while the ego is within `window_m` past the trigger point; past it the
+        event gives up (no chance on this stretch) and is marked done."""
+        if self.env.progress < self.s_trigger:
+            return False
+        if self.env.progress > self.s_trigger + window_m:
+            self.fired = self.done = True
+            return False
+        return True
+
 
 def _route_lane_at(env, s: float):
     r = env.route
@@ -51,10 +61,7 @@ class CutIn(Event):
     def update(self, actors, ego, t):
         env = self.env
         if not self.fired:
-            if env.progress < self.s_trigger:
-                return
-            if env.progress > self.s_trigger + 80.0:
-                self.fired = self.done = True     # no chance on this stretch
+            if not self.in_trigger_window():
                 return
             el = actors.ego_lane
             if el is None or ego.speed < 4.0:
@@ -123,10 +130,7 @@ class HardBrake(Event):
     def update(self, actors, ego, t):
         env = self.env
         if not self.fired:
-            if env.progress < self.s_trigger:
-                return
-            if env.progress > self.s_trigger + 80.0:
-                self.fired = self.done = True
+            if not self.in_trigger_window():
                 return
             el = actors.ego_lane
             if el is None or ego.speed < 3.0:
