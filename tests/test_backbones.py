@@ -5,13 +5,7 @@ import torch
 
 from fusions.backbones import REFERENCE_PARAMS, REGNETY, create_backbone, stage_specs
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("name", ["regnety_002", "regnety_004", "regnety_008", "regnety_016", "regnety_032"])
