@@ -41,8 +41,8 @@ class DrivingModel(nn.Module):
         self.fusion, self.head = fusion, head
         self.image_hw, self.bev_hw = tuple(image_hw), tuple(bev_hw)
         self.lidar_input = fusion.lidar_input
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255, persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255, persistent=False)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN) * 255, persistent=False)   # [3]
+        self.register_buffer("std", torch.tensor(IMAGENET_STD) * 255, persistent=False)     # [3]
         if self.lidar_input == "latent":
             self.register_buffer("coords", coordinate_image(bev_hw), persistent=False)
 
@@ -53,8 +53,10 @@ class DrivingModel(nn.Module):
         cam = batch["camera"]                                    # uint8 [B,3,H,W]
         if tuple(cam.shape[-2:]) != self.image_hw:
             raise ValueError(f"camera is {tuple(cam.shape[-2:])}, the model was built for {self.image_hw}")
-        cam = cam.float().sub_(self.mean).div_(self.std)        # float [B,3,H,W]; NCHW is 3x
-        return cam.contiguous(memory_format=torch.channels_last)  # faster here, then NHWC
+        # normalise on the NHWC view: one pass that writes channels_last directly (a separate
+        # NCHW->NHWC copy of a 3-channel image is slow and scales badly with threads)
+        hwc = cam.permute(0, 2, 3, 1).float()                    # float [B,H,W,3]
+        return hwc.sub_(self.mean).div_(self.std).permute(0, 3, 1, 2)   # [B,3,H,W] channels_last
 
     def _lidar(self, batch, n):
         if self.lidar_backbone is None:
