@@ -316,3 +316,14 @@ def test_bad_config_type_names_the_key():
         config.preset("tiny", {"model": {"n_layers": "two"}})
     with pytest.raises(config.ConfigError, match="model.nope"):
         config.preset("tiny", {"model": {"nope": 1}})
+
+
+def test_camera_is_normalised_into_channels_last():
+    from fusions.model import IMAGENET_MEAN, IMAGENET_STD
+    model = make_model("late")
+    cam = make_batch()["camera"]
+    x = model._camera({"camera": cam})
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1) * 255
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) * 255
+    assert x.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(x, (cam.float() - mean) / std)
