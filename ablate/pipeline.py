@@ -28,6 +28,8 @@ from ablate.data import write_json_atomic
 #: (section, field) pairs that never change a run's results (left out of its name hash).
 NON_RESULT = {("", "results_dir"), ("data", "workers"), ("data", "data_dir"), ("eval", "workers"),
               ("eval", "suites"), ("train", "device"), ("train", "threads"), ("train", "loader_workers")}
+#: Committed output directories: changes there are results, not code.
+OUTPUT_DIRS = ("results", "paper_tables")
 NAME_FIELDS = {("", "fusion"), ("", "seed"), ("", "preset"), ("model", "pos_enc"), ("model", "sensor_enc")}
 
 
@@ -111,7 +113,9 @@ def git_revision() -> str:
     try:
         rev = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
                              text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+        # edits to the committed outputs (results/, paper_tables/) do not make the code dirty
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                *(f":(exclude){d}" for d in OUTPUT_DIRS)], cwd=root,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
