@@ -6,3 +6,4 @@ python -m ablate table results -o paper_tables/table1_longest6.tex
 python -m ablate table results --format markdown -o paper_tables/table1_longest6.md
 python -m ablate table results --suite town05long -o paper_tables/table2_town05long.tex
 python -m ablate plot results --out-dir paper_tables
+python -m ablate plot results --suite town05long --kind scores --out-dir paper_tables
