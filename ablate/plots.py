@@ -30,13 +30,18 @@ NAMES = {"Ped": "Pedestrian\ncollisions", "Veh": "Vehicle\ncollisions", "Stat": 
          "OR": "Off-route"}
 
 
-def save(fig, out_base) -> list[Path]:
+def save(fig, out_base, header: str | None = None) -> list[Path]:
+    """PNG and PDF of fig; `header` (command and git revision) goes into each file's metadata."""
     out_base = Path(out_base)
     out_base.parent.mkdir(parents=True, exist_ok=True)
     paths = []
     for ext in (".png", ".pdf"):
         p = out_base.with_suffix(ext)
-        fig.savefig(p, dpi=150, bbox_inches="tight", metadata=None if ext == ".png" else {"CreationDate": None})
+        if ext == ".png":
+            meta = {"Description": header} if header else None
+        else:                                 # no creation date: reruns give identical files
+            meta = {"CreationDate": None, "Subject": header}
+        fig.savefig(p, dpi=150, bbox_inches="tight", metadata=meta)
         paths.append(p)
     plt.close(fig)
     return paths
@@ -58,7 +63,7 @@ def _stats(res: R.Results, suite, methods, metrics):
     return mean, std
 
 
-def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=None) -> list[Path]:
+def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=None, header=None) -> list[Path]:
     """Grouped bars: infractions per km per category per method, std over seeds."""
     methods = list(methods or res.methods(suite))
     mean, std = _stats(res, suite, methods, R.RATES)
@@ -90,7 +95,7 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
     fig.suptitle(f"{suite}: infractions per km (mean ± std over {'seeds' if n > 1 else 'one seed'})",
                  fontsize=11)
     fig.tight_layout(rect=(0, 0.06 + 0.04 * ((len(methods) - 1) // 5), 1, 1))
-    return save(fig, out_base)
+    return save(fig, out_base, header)
 
 
 def _intervals(res: R.Results, suite, m, k, confidence, n_resamples):
@@ -102,7 +107,7 @@ def _intervals(res: R.Results, suite, m, k, confidence, n_resamples):
 
 
 def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None, confidence=0.95,
-                n_resamples=1000) -> list[Path]:
+                n_resamples=1000, header=None) -> list[Path]:
     """DS, RC, IS per method (horizontal bars) with bootstrap confidence intervals."""
     methods = list(methods or res.methods(suite))
     mean, _ = _stats(res, suite, methods, R.SCORES)
@@ -130,10 +135,10 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     axes[0].set_yticks(y, [R.method_label(m, labels) for m in methods], fontsize=9)
     fig.suptitle(f"{suite}: scores with {int(confidence * 100)}% bootstrap CIs", fontsize=11)
     fig.tight_layout()
-    return save(fig, out_base)
+    return save(fig, out_base, header)
 
 
-def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None) -> list[Path]:
+def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None, header=None) -> list[Path]:
     """Heatmap of a method's DS by weather (rows) x daylight (columns)."""
     g = res.routes[(res.routes["suite"] == suite) & (res.routes["method"] == method)] if len(res.routes) else None
     if g is None or g.empty:
@@ -158,7 +163,7 @@ def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None)
     fig.colorbar(im, ax=ax, label="driving score")
     ax.set_title(f"{R.method_label(method, labels)} on {suite}: DS by weather x daylight", fontsize=10)
     fig.tight_layout()
-    return save(fig, out_base)
+    return save(fig, out_base, header)
 
 
 def add_arguments(parser) -> None:
@@ -173,8 +178,19 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-resamples", type=int, default=1000)
 
 
+def _argv(args) -> list[str]:
+    """The `ablate plot` command line of a parsed namespace, for the files' metadata."""
+    argv = ["plot", *map(str, args.sources), "--kind", args.kind, "--suite", args.suite,
+            "--out-dir", str(args.out_dir)]
+    if args.kind in ("all", "weather"):
+        argv += ["--method", args.method]
+    if args.rows:
+        argv += ["--rows", args.rows]
+    return argv + [a for lab in args.label for a in ("--label", lab)]
+
+
 def main(args) -> int:
-    from ablate.tables import parse_labels  # noqa: PLC0415
+    from ablate.tables import header_line, parse_labels  # noqa: PLC0415
     try:
         res = R.load_sources(args.sources, suite=args.suite)
         if res.runs.empty or args.suite not in set(res.runs["suite"]):
@@ -182,17 +198,20 @@ def main(args) -> int:
         labels = parse_labels(args.label)
         methods = [R.canonical_method(x.strip()) for x in args.rows.split(";")] if args.rows else None
         out = Path(args.out_dir)
+        header = header_line(_argv(args))
         written = []
         if args.kind in ("all", "infractions"):
-            written += plot_infractions(res, args.suite, out / f"infractions_{args.suite}", methods, labels)
+            written += plot_infractions(res, args.suite, out / f"infractions_{args.suite}", methods, labels,
+                                         header=header)
         if args.kind in ("all", "scores"):
             written += plot_scores(res, args.suite, out / f"scores_{args.suite}", methods, labels,
-                                   n_resamples=args.n_resamples)
+                                   n_resamples=args.n_resamples, header=header)
         if args.kind in ("all", "weather"):
             m = R.canonical_method(args.method)
             try:
                 safe = m.replace(",", "_").replace("=", "-")
-                written += plot_weather(res, args.suite, m, out / f"weather_{args.suite}_{safe}", labels)
+                written += plot_weather(res, args.suite, m, out / f"weather_{args.suite}_{safe}", labels,
+                                         header=header)
             except ValueError as e:
                 if args.kind == "weather":
                     raise
