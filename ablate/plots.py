@@ -178,17 +178,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-resamples", type=int, default=1000)
 
 
-def _argv(args) -> list[str]:
-    """The `ablate plot` command line of a parsed namespace, for the files' metadata."""
-    argv = ["plot", *map(str, args.sources), "--kind", args.kind, "--suite", args.suite,
-            "--out-dir", str(args.out_dir)]
-    if args.kind in ("all", "weather"):
-        argv += ["--method", args.method]
-    if args.rows:
-        argv += ["--rows", args.rows]
-    return argv + [a for lab in args.label for a in ("--label", lab)]
-
-
 def main(args) -> int:
     from ablate.tables import header_line, parse_labels  # noqa: PLC0415
     try:
@@ -198,7 +187,7 @@ def main(args) -> int:
         labels = parse_labels(args.label)
         methods = [R.canonical_method(x.strip()) for x in args.rows.split(";")] if args.rows else None
         out = Path(args.out_dir)
-        header = header_line(_argv(args))
+        header = header_line(args._argv)
         written = []
         if args.kind in ("all", "infractions"):
             written += plot_infractions(res, args.suite, out / f"infractions_{args.suite}", methods, labels,
