@@ -84,8 +84,3 @@ class Encoding(nn.Module):
 def to_tokens(x):
     """[B, C, h, w] map -> [B, h*w, C] tokens (row-major)."""
     return x.flatten(2).transpose(1, 2)
-
-
-def to_map(t, hw):
-    """[B, h*w, C] tokens -> [B, C, h, w] map."""
-    return t.transpose(1, 2).reshape(t.shape[0], t.shape[2], *hw)

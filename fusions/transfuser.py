@@ -54,8 +54,8 @@ class Resample(nn.Module):
         self.map_hw, self.grid, self.kind = tuple(map_hw), tuple(grid), kind
         (h, w), (gh, gw) = self.map_hw, self.grid
         args = ((h, gh), (w, gw)) if kind == "pool" else ((gh, h), (gw, w))
-        self.register_buffer("mh", _axis_matrix(*args[0], "pool" if kind == "pool" else "up"), persistent=False)
-        self.register_buffer("mw", _axis_matrix(*args[1], "pool" if kind == "pool" else "up"), persistent=False)
+        self.register_buffer("mh", _axis_matrix(*args[0], kind), persistent=False)
+        self.register_buffer("mw", _axis_matrix(*args[1], kind), persistent=False)
         self.identity = self.map_hw == self.grid
 
     def forward(self, x):
