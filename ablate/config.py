@@ -33,10 +33,12 @@ class ModelConfig:
     lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch")
     width_mult: float = opt(0.375, "multiplier on backbone stage widths (1.0 = the published model; "
                                    "0.375 meets the CPU speed targets, docs/models.md)")
+    stem: str = opt("patch4", "backbone stem: patch4 (4x4 conv, stride 4; fast on CPU) | regnet (3x3 conv, "
+                              "stride 2, the published one); docs/models.md")
     n_layers: int = opt(1, "transformer layers per fusion stage (TransFuser: 4)")
     n_heads: int = opt(4, "attention heads (TransFuser: 4)")
     token_width: int = opt(0, "token channels c of the 1x1 conv; 0 = the stage's own width")
-    camera_tokens: list = opt([2, 8], "token grid (h, w) of the camera at the last stage (TransFuser: 5x22)")
+    camera_tokens: list = opt([2, 6], "token grid (h, w) of the camera at the last stage (TransFuser: 5x22)")
     lidar_tokens: list = opt([4, 4], "token grid (h, w) of the LiDAR at the last stage (TransFuser: 8x8)")
     dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)")
     n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder")
@@ -47,7 +49,7 @@ class ModelConfig:
 
 @dataclass
 class SensorConfig:
-    camera_hw: list = opt([64, 256], "camera image size (H, W) in pixels (TransFuser: 160x704)")
+    camera_hw: list = opt([48, 192], "camera image size (H, W) in pixels (TransFuser: 160x704)")
     camera_hfov_deg: float = opt(100.0, "camera horizontal field of view in degrees")
     camera_pose: list = opt([1.3, 0.0, 2.3, 0.0], "camera pose in the ego frame: x, y, z (m), pitch down (deg)")
     bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)")
@@ -162,6 +164,7 @@ _PRESET_OVERRIDES = {
     },
     "paper": {
         "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4, "width_mult": 1.0,
+                  "stem": "regnet",
                   "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
         "sensors": {"camera_hw": [160, 704], "camera_hfov_deg": 132.0, "bev_hw": [256, 256],
                     "lidar_channels": 64, "lidar_azimuths": 512},

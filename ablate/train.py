@@ -254,6 +254,13 @@ def evaluate_loss(model, loader, cfg, device) -> float:
 # ---------------------------------------------------------------------------------------------
 # the trainer
 # ---------------------------------------------------------------------------------------------
+
+def make_optimizer(params, lr: float, weight_decay: float, device):
+    """AdamW; the fused kernel on CPU / CUDA (one op for all tensors instead of ~10 per tensor)."""
+    import torch
+    fused = torch.device(device).type in ("cpu", "cuda")
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
+
 def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_after_epoch: int | None = None) -> Path:
     """Train (or resume training) `cfg` on the dataset; returns the checkpoint path.
 
@@ -279,7 +286,7 @@ def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_aft
         # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
         model.to(memory_format=torch.channels_last)
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    opt = make_optimizer(params, cfg.train.lr, cfg.train.weight_decay, device)
 
     manifest = load_manifest(dataset_dir)
     train_routes, val_routes = split_routes(manifest, cfg.train.val_fraction)

@@ -7,6 +7,11 @@ snapped to w0 * wm ** round(log(u_j / w0) / log(wm)) and quantised to a multiple
 equal widths form the stages. The Y variant adds squeeze-excitation (ratio 0.25 of the block's
 *input* width) after the grouped 3x3 conv. Stem: 3x3 conv, stride 2, 32 channels, BN, ReLU.
 
+`stem="patch4"` swaps that stem for a 4x4 conv with stride 4 and keeps the first stage at its
+input resolution. The stage outputs keep their strides (4, 8, 16, 32). Nothing then runs at
+stride 2, where the narrow CPU kernels are slowest (docs/models.md). The quick and tiny
+presets use it; "regnet" is the published stem.
+
 `create_backbone(name, in_channels)` returns a module whose forward gives the four stage outputs
 (strides 4, 8, 16, 32); `model.py` also drives `stem` and `stages` one by one to interleave the
 fusion. Without the classifier the parameter counts equal timm / pycls (see tests/test_backbones.py).
@@ -109,8 +114,12 @@ class Conv2d(nn.Conv2d):
         return super().forward(x)
 
 
-def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1) -> nn.Sequential:
-    return nn.Sequential(Conv2d(cin, cout, k, stride, k // 2, groups=groups, bias=False),
+STEMS = ("regnet", "patch4")
+
+
+def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1, pad: int | None = None) -> nn.Sequential:
+    pad = k // 2 if pad is None else pad
+    return nn.Sequential(Conv2d(cin, cout, k, stride, pad, groups=groups, bias=False),
                          nn.BatchNorm2d(cout))
 
 
@@ -135,19 +144,22 @@ class YBlock(nn.Module):
 
 
 class RegNet(nn.Module):
-    """stem (stride 2) + 4 stages (each starts with a stride-2 block)."""
+    """stem + 4 stages. regnet: 3x3/2 stem, every stage starts with a stride-2 block.
+    patch4: 4x4/4 stem, the first stage keeps its resolution."""
 
-    def __init__(self, p: RegNetParams, in_channels: int = 3, width_mult: float = 1.0):
+    def __init__(self, p: RegNetParams, in_channels: int = 3, width_mult: float = 1.0, stem: str = "regnet"):
         super().__init__()
-        self.params = p
+        self.params, self.stem_kind = p, stem
         specs = stage_specs(p, width_mult)
         assert len(specs) == 4, f"expected 4 stages, got {specs}"
         stem_w = max(8, _quantize(p.stem_w * width_mult, 8))
-        self.stem = nn.Sequential(conv_bn(in_channels, stem_w, 3, 2), nn.ReLU(inplace=True))
+        stem_conv = conv_bn(in_channels, stem_w, 4, 4, pad=0) if stem == "patch4" else conv_bn(in_channels, stem_w, 3, 2)
+        self.stem = nn.Sequential(stem_conv, nn.ReLU(inplace=True))
         self.widths = tuple(w for w, _, _ in specs)
         stages, cin = [], stem_w
-        for w, d, g in specs:
-            blocks = [YBlock(cin if i == 0 else w, w, 2 if i == 0 else 1, g, p.se_ratio, p.bottleneck)
+        for s, (w, d, g) in enumerate(specs):
+            first_stride = 1 if (s == 0 and stem == "patch4") else 2
+            blocks = [YBlock(cin if i == 0 else w, w, first_stride if i == 0 else 1, g, p.se_ratio, p.bottleneck)
                       for i in range(d)]
             stages.append(nn.Sequential(*blocks))
             cin = w
@@ -168,17 +180,22 @@ class RegNet(nn.Module):
                 nn.init.zeros_(m.fc2.bias)
 
     @staticmethod
-    def feature_shapes(hw) -> list[tuple[int, int]]:
-        """Spatial sizes of the 4 stage outputs for an input of size hw (each conv: ceil(x/2))."""
-        h, w = (math.ceil(hw[0] / 2), math.ceil(hw[1] / 2))
-        shapes = []
-        for _ in range(4):
+    def feature_shapes(hw, stem: str = "regnet") -> list[tuple[int, int]]:
+        """Spatial sizes of the 4 stage outputs for an input of size hw (3x3/2 conv: ceil(x/2),
+        4x4/4 conv: floor(x/4))."""
+        if stem == "patch4":
+            h, w = hw[0] // 4, hw[1] // 4
+            shapes = [(h, w)]
+        else:
+            h, w = (math.ceil(hw[0] / 2), math.ceil(hw[1] / 2))
+            shapes = []
+        while len(shapes) < 4:
             h, w = math.ceil(h / 2), math.ceil(w / 2)
             shapes.append((h, w))
         return shapes
 
     def forward(self, x) -> list[torch.Tensor]:               # x: [B,in,H,W]
-        x = self.stem(x)                                      # [B,stem,H/2,W/2]
+        x = self.stem(x)                                      # [B,stem,H/2,W/2] (patch4: H/4,W/4)
         feats = []
         for stage in self.stages:
             x = stage(x)
@@ -190,10 +207,12 @@ def list_backbones() -> list[str]:
     return list(REGNETY)
 
 
-def create_backbone(name: str, in_channels: int = 3, width_mult: float = 1.0) -> RegNet:
+def create_backbone(name: str, in_channels: int = 3, width_mult: float = 1.0, stem: str = "regnet") -> RegNet:
     """A RegNetY by name ('regnety_002' ... 'regnety_032') with `in_channels` input channels."""
     if name not in REGNETY:
         raise ValueError(f"unknown backbone '{name}' (known: {', '.join(REGNETY)})")
+    if stem not in STEMS:
+        raise ValueError(f"unknown stem '{stem}' (known: {', '.join(STEMS)})")
     if not (isinstance(width_mult, (int, float)) and width_mult > 0):
         raise ValueError(f"width_mult must be a positive number, got {width_mult!r}")
-    return RegNet(REGNETY[name], in_channels, float(width_mult))
+    return RegNet(REGNETY[name], in_channels, float(width_mult), stem)

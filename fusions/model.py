@@ -114,14 +114,14 @@ def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
     """The driving model of `fusion_name` with the backbones and sizes of `model_cfg` / `calibration`."""
     cls = get_fusion(fusion_name)
     pos_enc, sensor_enc = resolve_encodings(model_cfg, cls)
-    wm = model_cfg.width_mult
-    cam_bb = create_backbone(model_cfg.camera_backbone, 3, wm) if cls.camera_input != "none" else None
-    lid_bb = create_backbone(model_cfg.lidar_backbone, 2, wm) if cls.lidar_input != "none" else None
+    wm, stem = model_cfg.width_mult, model_cfg.stem
+    cam_bb = create_backbone(model_cfg.camera_backbone, 3, wm, stem) if cls.camera_input != "none" else None
+    lid_bb = create_backbone(model_cfg.lidar_backbone, 2, wm, stem) if cls.lidar_input != "none" else None
     fusion = cls(
         cam_channels=cam_bb.widths if cam_bb else (0,) * 4,
         lidar_channels=lid_bb.widths if lid_bb else (0,) * 4,
-        cam_shapes=RegNet.feature_shapes(calibration.image_hw),
-        lidar_shapes=RegNet.feature_shapes(calibration.bev_hw),
+        cam_shapes=RegNet.feature_shapes(calibration.image_hw, stem),
+        lidar_shapes=RegNet.feature_shapes(calibration.bev_hw, stem),
         calibration=calibration, pos_enc=pos_enc, sensor_enc=sensor_enc,
         n_layers=model_cfg.n_layers, n_heads=model_cfg.n_heads, token_width=model_cfg.token_width,
         camera_tokens=tuple(model_cfg.camera_tokens), lidar_tokens=tuple(model_cfg.lidar_tokens),

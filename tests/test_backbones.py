@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fusions.backbones import REFERENCE_PARAMS, REGNETY, create_backbone, stage_specs
+from fusions.backbones import REFERENCE_PARAMS, REGNETY, STEMS, create_backbone, stage_specs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -20,12 +20,34 @@ def test_published_widths_and_depths():
     assert stage_specs(REGNETY["regnety_032"]) == [(72, 2, 24), (216, 5, 24), (576, 13, 24), (1512, 1, 24)]
 
 
-def test_four_stage_outputs_and_shapes():
-    net = create_backbone("regnety_002", 2, width_mult=0.5)
+@pytest.mark.parametrize("stem", STEMS)
+def test_four_stage_outputs_and_shapes(stem):
+    net = create_backbone("regnety_002", 2, width_mult=0.5, stem=stem)
     feats = net(torch.rand(2, 2, 64, 96))
     assert [f.shape[1] for f in feats] == list(net.widths)
-    assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes((64, 96))
+    assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes((64, 96), stem)
     assert [tuple(f.shape[-2:]) for f in feats] == [(16, 24), (8, 12), (4, 6), (2, 3)]
+
+
+@pytest.mark.parametrize("hw", [(48, 192), (50, 70), (33, 129)])
+def test_feature_shapes_match_forward_for_odd_sizes(hw):
+    for stem in STEMS:
+        net = create_backbone("regnety_002", 3, width_mult=0.25, stem=stem).eval()
+        feats = net(torch.rand(1, 3, *hw))
+        assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes(hw, stem), stem
+
+
+def test_patch4_stem_has_nothing_at_stride_2():
+    net = create_backbone("regnety_002", 3, width_mult=0.375, stem="patch4")
+    sizes = []
+    net.stem.register_forward_hook(lambda m, i, o: sizes.append(o.shape[-2:]))
+    net(torch.rand(1, 3, 48, 192))
+    assert tuple(sizes[0]) == (12, 48)                   # stride 4 straight from the stem
+
+
+def test_unknown_stem_lists_known():
+    with pytest.raises(ValueError, match="unknown stem 'conv7'.*regnet.*patch4"):
+        create_backbone("regnety_002", stem="conv7")
 
 
 def test_width_mult_keeps_group_widths_valid():

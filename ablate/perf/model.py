@@ -46,12 +46,13 @@ class Candidate:
     def __init__(self, name, cfg, calib, batch):
         import torch
 
+        from ablate.train import make_optimizer
         from fusions.model import build_model, count_parameters
         torch.manual_seed(cfg.seed)
         self.name, self.batch = name, batch
         self.model = build_model(cfg.model, calib, name)
         self.params = count_parameters(self.model)
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=1e-4)
+        self.opt = make_optimizer(self.model.parameters(), 1e-4, 1e-2, "cpu")
         self.one = {k: v[:1] for k, v in batch.items()}
         self.times = {"fp32": [], "bf16": [], "latency": [], "latency_bf16": []}
 
