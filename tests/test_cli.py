@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -19,3 +20,24 @@ def test_python_dash_m_entry_point():
 def test_bad_set_value_is_a_clear_error(capsys):
     assert main(["config", "--set", "train.epochs=lots"]) == 2
     assert "train.epochs" in capsys.readouterr().err
+
+
+def test_bench_model_tiny_json(capsys):
+    assert main(["bench", "model", "--preset", "tiny", "--fusions", "late,spatial", "--rounds", "1",
+                 "--steps", "1", "--threads", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = {r["fusion"]: r for r in out["results"]}
+    assert set(rows) == {"late", "spatial"} and rows["late"]["train_bf16_vs_late"] == 1.0
+    assert all(r["train_bf16"] > 0 and r["latency_ms"] > 0 for r in rows.values())
+
+
+def test_bench_model_vary_measures_each_value_side_by_side(capsys):
+    assert main(["bench", "model", "--preset", "tiny", "--fusions", "late", "--rounds", "1", "--steps", "1",
+                 "--threads", "1", "--vary", "model.stem=regnet,patch4"]) == 0
+    out = capsys.readouterr().out
+    assert "[model.stem=regnet]" in out and "[model.stem=patch4]" in out
+
+
+def test_bench_model_bad_vary_names_the_flag(capsys):
+    assert main(["bench", "model", "--preset", "tiny", "--vary", "model.stem"]) == 2
+    assert "--vary" in capsys.readouterr().err

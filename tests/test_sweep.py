@@ -9,6 +9,7 @@ import pytest
 
 from ablate import config as C
 from ablate import sweep as S
+from ablate.train import train_hash
 
 
 def fake_runner(cfg):
@@ -29,7 +30,7 @@ def fake_runner(cfg):
         raise RuntimeError("interrupted mid-run")
     suites = {s: {"DS": 10.0 * (cfg.seed + 1), "RC": 50.0, "IS": 0.5} for s in cfg.eval.suites}
     (rd / "metrics.json").write_text(json.dumps({"run": rd.name, "fusion": cfg.fusion, "seed": cfg.seed,
-                                                 "suites": suites}))
+                                                 "train_hash": train_hash(cfg), "suites": suites}))
     return rd
 
 
@@ -139,3 +140,12 @@ def test_ray_backend_local_instance(tmp_path):
     st = {(r["fusion"], r["seed"]): r["status"] for r in rows}
     assert st == {("late", 0): "done", ("late", 1): "done", ("geometric", 0): "failed", ("geometric", 1): "failed"}
     assert (S.run_dir(cfgs[2]) / S.ERROR_FILE).exists()
+
+
+def test_a_run_trained_under_another_config_is_not_finished(tmp_path):
+    cfg = C.preset("tiny", {"fusion": "late", "results_dir": str(tmp_path)})
+    fake_runner(cfg)
+    assert S.is_finished(cfg)
+    m = json.loads((S.run_dir(cfg) / "metrics.json").read_text())
+    (S.run_dir(cfg) / "metrics.json").write_text(json.dumps({**m, "train_hash": "an-old-model"}))
+    assert not S.is_finished(cfg)

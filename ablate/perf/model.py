@@ -5,6 +5,10 @@ Fusions are measured round-robin (every round times each fusion once), so load f
 hits them alike; figures are medians over rounds. Training = forward, L1 loss, backward, AdamW
 step on a synthetic batch of the preset's sizes. Targets (quick preset, 2 cores): bf16 training
 >= 300 samples/s for every fusion, token fusions >= 50% of late's, batch-1 latency <= 15 ms.
+
+`--vary KEY=V1,V2` measures every fusion under each value of one config field in the same
+round-robin, so a change (e.g. `--vary model.stem=regnet,patch4`) is compared side by side;
+ratios are then to `late` of the same value.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ def add_arguments(p):
     p.add_argument("--rounds", type=int, default=5, help="round-robin rounds (default: 5)")
     p.add_argument("--steps", type=int, default=3, help="timed training steps per round (default: 3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads or all)")
+    p.add_argument("--vary", default=None, metavar="KEY=V1,V2",
+                   help="measure each value of one config field side by side, e.g. model.stem=regnet,patch4")
 
 
 def synthetic_batch(calib, n, n_waypoints, seed=0):
@@ -94,11 +100,16 @@ class Candidate:
                 "latency_ms": 1e3 * med["latency"], "latency_bf16_ms": 1e3 * med["latency_bf16"]}
 
 
-def run(cfg, fusions, batch_size, rounds, steps, progress=print):
+def run(cfgs, fusions, batch_size, rounds, steps, progress=print):
+    """cfgs: {variant label: RunConfig} ({None: cfg} for a plain run); one row per variant x fusion."""
     from fusions.calibration import Calibration
-    calib = Calibration.from_sensor_config(cfg.sensors)
-    batch = synthetic_batch(calib, batch_size, cfg.model.n_waypoints)
-    cands = [Candidate(f, cfg, calib, batch) for f in fusions]
+    cands = []
+    for label, cfg in cfgs.items():
+        calib = Calibration.from_sensor_config(cfg.sensors)
+        batch = synthetic_batch(calib, batch_size, cfg.model.n_waypoints)
+        for f in fusions:
+            cands.append(Candidate(f, cfg, calib, batch))
+            cands[-1].variant = label
     for c in cands:                                  # warm-up: allocator, oneDNN primitive caches
         for bf16 in (False, True):
             for _ in range(2):
@@ -110,9 +121,9 @@ def run(cfg, fusions, batch_size, rounds, steps, progress=print):
                 c.time_train(bf16, steps)
                 c.time_latency(bf16)
         progress(f"round {r + 1}/{rounds} done")
-    rows = [c.summary(batch_size) for c in cands]
-    late = next((r for r in rows if r["fusion"] == "late"), None)
+    rows = [{"variant": c.variant, **c.summary(batch_size)} for c in cands]
     for r in rows:
+        late = next((x for x in rows if x["fusion"] == "late" and x["variant"] == r["variant"]), None)
         for k in ("train_fp32", "train_bf16", "latency_ms"):
             r[f"{k}_vs_late"] = r[k] / late[k] if late else None
     return rows
@@ -137,12 +148,28 @@ def format_table(rows) -> str:
         return "   -" if x is None else f"{x:4.2f}"
     header = (f"{'fusion':<12} {'params':>11} {'fp32 /s':>8} {'bf16 /s':>8} {'b1 ms':>6} {'b1 bf16':>7}"
               f" | {'fp32':>4} {'bf16':>4} {'b1':>4}  (x late)")
-    lines = [header]
+    lines, variant = [header], None
     for r in rows:
+        if r.get("variant") not in (None, variant):
+            variant = r["variant"]
+            lines.append(f"[{variant}]")
         lines.append(f"{r['fusion']:<12} {r['params']:>11,} {r['train_fp32']:>8.0f} {r['train_bf16']:>8.0f} "
                      f"{r['latency_ms']:>6.1f} {r['latency_bf16_ms']:>7.1f} | {ratio(r['train_fp32_vs_late'])} "
                      f"{ratio(r['train_bf16_vs_late'])} {ratio(r['latency_ms_vs_late'])}")
     return "\n".join(lines)
+
+
+def variant_configs(args) -> dict:
+    """{"KEY=V": RunConfig} for each value of --vary KEY=V1,V2 (on top of --preset/--config/--set)."""
+    from ablate.sweep import parse_values
+    key, sep, raw = args.vary.partition("=")
+    if not (sep and key and raw.strip()):
+        raise config.ConfigError(f"--vary expects KEY=V1,V2, got '{args.vary}'")
+    cfgs = {}
+    for v in parse_values(raw):
+        text = v if isinstance(v, str) else json.dumps(v)
+        cfgs[f"{key}={text}"] = config.from_args(args, **config.parse_set([f"{key}={json.dumps(v)}"]))
+    return cfgs
 
 
 def main(args) -> int:
@@ -156,9 +183,10 @@ def main(args) -> int:
     fusions = args.fusions.split(",") if args.fusions else list_fusions()
     batch_size = args.batch_size or cfg.train.batch_size
     quiet = args.json
-    rows = run(cfg, fusions, batch_size, args.rounds, args.steps,
+    cfgs = variant_configs(args) if args.vary else {None: cfg}
+    rows = run(cfgs, fusions, batch_size, args.rounds, args.steps,
                progress=(lambda *_: None) if quiet else (lambda m: print(m, flush=True)))
-    miss = check_targets(rows) if cfg.preset == "quick" else []
+    miss = check_targets(rows) if cfg.preset == "quick" and not args.vary else []
     meta = {"preset": cfg.preset, "batch_size": batch_size, "threads": torch.get_num_threads(),
             "rounds": args.rounds, "steps": args.steps, "torch": torch.__version__}
     if args.json:
