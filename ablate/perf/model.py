@@ -195,6 +195,6 @@ def main(args) -> int:
     print(f"bench model: preset {cfg.preset}, batch {batch_size}, {meta['threads']} threads, "
           f"medians of {args.rounds} rounds x {args.steps} steps")
     print(format_table(rows))
-    if cfg.preset == "quick":
+    if cfg.preset == "quick" and not args.vary:
         print("targets met" if not miss else "targets missed:\n  " + "\n  ".join(miss))
     return 0
