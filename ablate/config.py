@@ -33,8 +33,8 @@ class ModelConfig:
     lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch")
     width_mult: float = opt(0.375, "multiplier on backbone stage widths (1.0 = the published model; "
                                    "0.375 meets the CPU speed targets, docs/models.md)")
-    stem: str = opt("patch4", "backbone stem: patch4 (4x4 conv, stride 4; fast on CPU) | regnet (3x3 conv, "
-                              "stride 2, the published one); docs/models.md")
+    stem: str = opt("regnet", "backbone stem: regnet (3x3 conv, stride 2, the published one) | patch4 (4x4 "
+                              "conv, stride 4, needs sizes divisible by 4; quick and tiny); docs/models.md")
     n_layers: int = opt(1, "transformer layers per fusion stage (TransFuser: 4)")
     n_heads: int = opt(4, "attention heads (TransFuser: 4)")
     token_width: int = opt(0, "token channels c of the 1x1 conv; 0 = the stage's own width")
@@ -151,10 +151,12 @@ class RunConfig:
 
 _PRESET_OVERRIDES = {
     "quick": {
+        "model": {"stem": "patch4"},
         "train": {"epochs": 4},
     },
     "tiny": {
-        "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25},
+        "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25,
+                  "stem": "patch4"},
         "sensors": {"camera_hw": [32, 128], "bev_hw": [32, 32], "lidar_channels": 16, "lidar_azimuths": 180},
         "world": {"route_length_m": 120.0, "longest6_routes": 6, "town05_routes": 2,
                   "town05_length_factor": 1.0, "train_routes": 4, "density": 0.5},
@@ -164,7 +166,6 @@ _PRESET_OVERRIDES = {
     },
     "paper": {
         "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4, "width_mult": 1.0,
-                  "stem": "regnet",
                   "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
         "sensors": {"camera_hw": [160, 704], "camera_hfov_deg": 132.0, "bev_hw": [256, 256],
                     "lidar_channels": 64, "lidar_azimuths": 512},

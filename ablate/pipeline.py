@@ -47,11 +47,22 @@ def check_fusion(cfg) -> None:
         raise C.ConfigError(f"unknown fusion '{cfg.fusion}' (known: {', '.join(names)})")
 
 
+def check_stem(cfg) -> None:
+    from fusions.backbones import check_stem as _check
+    try:
+        for hw in (cfg.sensors.camera_hw, cfg.sensors.bev_hw):
+            _check(cfg.model.stem, hw)
+    except ValueError as e:
+        raise C.ConfigError(f"config key 'model.stem': {e}") from e
+
+
 def resolve_encodings(cfg):
-    """cfg with model.pos_enc / model.sensor_enc made concrete ('default' -> the fusion's own)."""
+    """cfg with model.pos_enc / model.sensor_enc made concrete ('default' -> the fusion's own);
+    also where a run's model config is checked, before any data is collected."""
     from fusions.model import resolve_encodings as _resolve
     from fusions.registry import get_fusion
     check_fusion(cfg)
+    check_stem(cfg)
     try:
         pos, sen = _resolve(cfg.model, get_fusion(cfg.fusion))
     except ValueError as e:

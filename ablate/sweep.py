@@ -9,8 +9,9 @@ module-level ``RUNNER``), which itself skips finished stages and resumes interru
 * The training dataset of each distinct data config is collected once, in the driver,
   before any run starts (``ablate.data.collect``), so parallel runs share it.
 * A run whose ``metrics.json`` already holds every suite of ``cfg.eval.suites``, for a model
-  trained under the current training hash, is skipped (a preset or code change that alters the
-  model makes the old run unfinished, and ``ablate run`` redoes its stages).
+  trained under the config's training hash, is skipped. A run directory left by another config of
+  the same name (e.g. after a preset revision) is not: ``ablate run`` retrains it, or, if it still
+  holds that config's checkpoint, fails naming it, and the sweep records the failure.
   Any other existing run directory is re-run and resumes where it stopped.
 * A failed run (exception, or a crashed worker process) writes ``error.txt`` (traceback)
   into its run directory and the sweep continues; a later successful run removes it.
@@ -112,13 +113,15 @@ def dataset_key(cfg) -> str:
 def is_finished(cfg, rd: Path | None = None) -> bool:
     """metrics.json exists, holds every suite the config evaluates, and its model was trained
     under the config's current training hash."""
+    from ablate.pipeline import resolve_encodings
     from ablate.train import train_hash
     rd = Path(rd or run_dir(cfg))
     try:
         m = json.loads((rd / "metrics.json").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return False
-    return m.get("train_hash") == train_hash(cfg) and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
+    trained_here = m.get("train_hash") == train_hash(resolve_encodings(cfg))   # as pipeline.run records it
+    return trained_here and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
 
 
 # --------------------------------------------------------------------------- the grid

@@ -117,6 +117,13 @@ class Conv2d(nn.Conv2d):
 STEMS = ("regnet", "patch4")
 
 
+def check_stem(stem: str, hw=None) -> None:
+    if stem not in STEMS:
+        raise ValueError(f"unknown stem '{stem}' (known: {', '.join(STEMS)})")
+    if stem == "patch4" and hw is not None and (hw[0] % 4 or hw[1] % 4):
+        raise ValueError(f"the patch4 stem needs input sizes divisible by 4, got {hw[0]}x{hw[1]} (or use stem regnet)")
+
+
 def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1, pad: int | None = None) -> nn.Sequential:
     pad = k // 2 if pad is None else pad
     return nn.Sequential(Conv2d(cin, cout, k, stride, pad, groups=groups, bias=False),
@@ -149,7 +156,7 @@ class RegNet(nn.Module):
 
     def __init__(self, p: RegNetParams, in_channels: int = 3, width_mult: float = 1.0, stem: str = "regnet"):
         super().__init__()
-        self.params, self.stem_kind = p, stem
+        self.params = p
         specs = stage_specs(p, width_mult)
         assert len(specs) == 4, f"expected 4 stages, got {specs}"
         stem_w = max(8, _quantize(p.stem_w * width_mult, 8))
@@ -181,8 +188,9 @@ class RegNet(nn.Module):
 
     @staticmethod
     def feature_shapes(hw, stem: str = "regnet") -> list[tuple[int, int]]:
-        """Spatial sizes of the 4 stage outputs for an input of size hw (3x3/2 conv: ceil(x/2),
-        4x4/4 conv: floor(x/4))."""
+        """Spatial sizes of the 4 stage outputs for an input of size hw (3x3/2 conv: ceil(x/2);
+        4x4/4 conv: x/4, so patch4 needs sizes divisible by 4 or it would drop the last pixels)."""
+        check_stem(stem, hw)
         if stem == "patch4":
             h, w = hw[0] // 4, hw[1] // 4
             shapes = [(h, w)]
@@ -211,8 +219,7 @@ def create_backbone(name: str, in_channels: int = 3, width_mult: float = 1.0, st
     """A RegNetY by name ('regnety_002' ... 'regnety_032') with `in_channels` input channels."""
     if name not in REGNETY:
         raise ValueError(f"unknown backbone '{name}' (known: {', '.join(REGNETY)})")
-    if stem not in STEMS:
-        raise ValueError(f"unknown stem '{stem}' (known: {', '.join(STEMS)})")
+    check_stem(stem)
     if not (isinstance(width_mult, (int, float)) and width_mult > 0):
         raise ValueError(f"width_mult must be a positive number, got {width_mult!r}")
     return RegNet(REGNETY[name], in_channels, float(width_mult), stem)

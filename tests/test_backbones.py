@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from fusions.backbones import REFERENCE_PARAMS, REGNETY, STEMS, create_backbone, stage_specs
+from fusions.backbones import REFERENCE_PARAMS, REGNETY, STEMS, RegNet, create_backbone, stage_specs
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -29,12 +29,17 @@ def test_four_stage_outputs_and_shapes(stem):
     assert [tuple(f.shape[-2:]) for f in feats] == [(16, 24), (8, 12), (4, 6), (2, 3)]
 
 
-@pytest.mark.parametrize("hw", [(48, 192), (50, 70), (33, 129)])
-def test_feature_shapes_match_forward_for_odd_sizes(hw):
-    for stem in STEMS:
-        net = create_backbone("regnety_002", 3, width_mult=0.25, stem=stem).eval()
-        feats = net(torch.rand(1, 3, *hw))
-        assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes(hw, stem), stem
+@pytest.mark.parametrize(("stem", "hw"), [("regnet", (50, 70)), ("regnet", (33, 129)), ("patch4", (48, 192)),
+                                          ("patch4", (36, 100))])
+def test_feature_shapes_match_forward(stem, hw):
+    net = create_backbone("regnety_002", 3, width_mult=0.25, stem=stem).eval()
+    feats = net(torch.rand(1, 3, *hw))
+    assert [tuple(f.shape[-2:]) for f in feats] == net.feature_shapes(hw, stem)
+
+
+def test_patch4_refuses_sizes_it_would_crop():
+    with pytest.raises(ValueError, match="divisible by 4, got 50x70"):
+        RegNet.feature_shapes((50, 70), "patch4")
 
 
 def test_patch4_stem_has_nothing_at_stride_2():

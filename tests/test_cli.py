@@ -41,3 +41,8 @@ def test_bench_model_vary_measures_each_value_side_by_side(capsys):
 def test_bench_model_bad_vary_names_the_flag(capsys):
     assert main(["bench", "model", "--preset", "tiny", "--vary", "model.stem"]) == 2
     assert "--vary" in capsys.readouterr().err
+
+
+def test_bench_model_vary_refuses_fields_it_cannot_measure(capsys):
+    assert main(["bench", "model", "--preset", "tiny", "--vary", "train.batch_size=8,16"]) == 2
+    assert "only model., sensors." in capsys.readouterr().err

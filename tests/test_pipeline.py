@@ -91,6 +91,8 @@ def test_run_name_is_readable_and_hashes_only_result_fields():
     (["--device", "cuda"], "CUDA is not available"),
     (["--set", "train.epochz=3"], "unknown config key 'train.epochz'"),
     (["--epochs", "0"], "train.epochs"),
+    (["--set", "model.stem=conv7"], "config key 'model.stem': unknown stem 'conv7' (known: regnet, patch4)"),
+    (["--set", "sensors.camera_hw=[50,190]"], "patch4 stem needs input sizes divisible by 4, got 50x190"),
 ])
 def test_bad_flags_are_clear_errors(args, needle, tmp_path, capsys):
     from ablate.cli import main

@@ -344,7 +344,7 @@ def test_render_demo_writes_a_side_by_side_png(tmp_path):
     out = tmp_path / "demo.png"
     assert main(["render", "--demo", "--daylight", "night", "--out", str(out)]) == 0
     img = Image.open(out)
-    # camera (64x256 -> 256x1024) + BEV (256) + map (256) + 2 gaps; caption strip below.
+    # camera (48x192 -> 256x1024) + BEV (256) + map (256) + 2 gaps; caption strip below.
     assert img.size == (1024 + 256 + 256 + 8, 256 + 22)
     assert main(["render", "--demo", "--weather", "snow", "--out", str(out)]) == 2
     assert main(["render", "--demo", "--out", str(tmp_path / "demo.jpg")]) == 2

@@ -21,6 +21,7 @@ from ablate import config
 
 TOKEN_FUSIONS = ("transfuser", "latent", "spatial")
 TARGETS = {"train_bf16": 300.0, "token_ratio": 0.5, "latency_ms": 15.0}
+VARIABLE = ("model.", "sensors.")              # the fields --vary may change (they change the model)
 
 
 def add_arguments(p):
@@ -32,7 +33,8 @@ def add_arguments(p):
     p.add_argument("--steps", type=int, default=3, help="timed training steps per round (default: 3)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads or all)")
     p.add_argument("--vary", default=None, metavar="KEY=V1,V2",
-                   help="measure each value of one config field side by side, e.g. model.stem=regnet,patch4")
+                   help="measure each value of one model./sensors. field side by side, e.g. "
+                        "model.stem=regnet,patch4; a list value is a JSON list of lists: 'sensors.camera_hw=[[64,256]]'")
 
 
 def synthetic_batch(calib, n, n_waypoints, seed=0):
@@ -49,7 +51,7 @@ def synthetic_batch(calib, n, n_waypoints, seed=0):
 class Candidate:
     """One fusion's model, optimiser and timers."""
 
-    def __init__(self, name, cfg, calib, batch):
+    def __init__(self, name, cfg, calib, batch, variant=None):
         import torch
 
         from ablate.train import make_optimizer
@@ -58,7 +60,8 @@ class Candidate:
         self.name, self.batch = name, batch
         self.model = build_model(cfg.model, calib, name)
         self.params = count_parameters(self.model)
-        self.opt = make_optimizer(self.model.parameters(), 1e-4, 1e-2, "cpu")
+        self.variant = variant
+        self.opt = make_optimizer(self.model.parameters(), cfg.train.lr, cfg.train.weight_decay, "cpu")
         self.one = {k: v[:1] for k, v in batch.items()}
         self.times = {"fp32": [], "bf16": [], "latency": [], "latency_bf16": []}
 
@@ -107,9 +110,7 @@ def run(cfgs, fusions, batch_size, rounds, steps, progress=print):
     for label, cfg in cfgs.items():
         calib = Calibration.from_sensor_config(cfg.sensors)
         batch = synthetic_batch(calib, batch_size, cfg.model.n_waypoints)
-        for f in fusions:
-            cands.append(Candidate(f, cfg, calib, batch))
-            cands[-1].variant = label
+        cands += [Candidate(f, cfg, calib, batch, label) for f in fusions]
     for c in cands:                                  # warm-up: allocator, oneDNN primitive caches
         for bf16 in (False, True):
             for _ in range(2):
@@ -165,10 +166,14 @@ def variant_configs(args) -> dict:
     key, sep, raw = args.vary.partition("=")
     if not (sep and key and raw.strip()):
         raise config.ConfigError(f"--vary expects KEY=V1,V2, got '{args.vary}'")
+    if not key.startswith(VARIABLE):
+        raise config.ConfigError(f"--vary {key}: only {', '.join(VARIABLE)} fields change what is measured")
     cfgs = {}
     for v in parse_values(raw):
-        text = v if isinstance(v, str) else json.dumps(v)
-        cfgs[f"{key}={text}"] = config.from_args(args, **config.parse_set([f"{key}={json.dumps(v)}"]))
+        label = f"{key}={v if isinstance(v, str) else json.dumps(v)}"
+        if label in cfgs:
+            raise config.ConfigError(f"--vary: {label} is given twice")
+        cfgs[label] = config.from_args(args, **config.parse_set([f"{key}={json.dumps(v)}"]))
     return cfgs
 
 
@@ -186,7 +191,8 @@ def main(args) -> int:
     cfgs = variant_configs(args) if args.vary else {None: cfg}
     rows = run(cfgs, fusions, batch_size, args.rounds, args.steps,
                progress=(lambda *_: None) if quiet else (lambda m: print(m, flush=True)))
-    miss = check_targets(rows) if cfg.preset == "quick" and not args.vary else []
+    targeted = cfg.preset == "quick" and not args.vary          # the targets are for the quick preset itself
+    miss = check_targets(rows) if targeted else []
     meta = {"preset": cfg.preset, "batch_size": batch_size, "threads": torch.get_num_threads(),
             "rounds": args.rounds, "steps": args.steps, "torch": torch.__version__}
     if args.json:
@@ -195,6 +201,6 @@ def main(args) -> int:
     print(f"bench model: preset {cfg.preset}, batch {batch_size}, {meta['threads']} threads, "
           f"medians of {args.rounds} rounds x {args.steps} steps")
     print(format_table(rows))
-    if cfg.preset == "quick" and not args.vary:
+    if targeted:
         print("targets met" if not miss else "targets missed:\n  " + "\n  ".join(miss))
     return 0
