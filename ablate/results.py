@@ -266,7 +266,8 @@ def load_runs(paths) -> Results:
         mid = method_id(fusion, pe, se, {k: flat.get(k) for k in varying})
         name = metrics.get("run", d.name)
         suites = metrics.get("suites", {})
-        for suite in dict.fromkeys(list(suites) + [p.stem for p in sorted((d / "routes").glob("*.jsonl"))]):
+        finished = [p.stem for p in sorted((d / "routes").glob("*.jsonl")) if not p.name.startswith(".")]
+        for suite in dict.fromkeys(list(suites) + finished):      # .<suite>.partial.jsonl: mid-evaluation
             recs = read_routes(d, suite)
             m = dict(suites.get(suite) or {})
             if not m and recs:

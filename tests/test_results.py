@@ -186,3 +186,10 @@ def test_metrics_json_of_a_route_file_without_metrics(tmp_path):
     (d / "metrics.json").write_text(json.dumps(m))
     res = R.load_runs(tmp_path)
     assert set(res.runs["suite"]) == {"longest6", "town05long"}   # recomputed from routes/*.jsonl
+
+
+def test_a_run_mid_evaluation_is_read_without_its_partial_file(tmp_path):
+    d = write_run(tmp_path, "late", 0, 0.5)
+    (d / "routes" / ".longest6.partial.jsonl").write_text(json.dumps({"key": "abc"}) + "\n")
+    res = R.load_runs(tmp_path)
+    assert set(res.runs["suite"]) == {"longest6", "town05long"}
