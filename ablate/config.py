@@ -235,6 +235,15 @@ def config_hash(section) -> str:
     return hashlib.sha256(blob).hexdigest()[:10]
 
 
+def nested(key: str, value) -> dict:
+    """"train.epochs", 3 -> {"train": {"epochs": 3}}."""
+    *parents, leaf = key.split(".")
+    out = {leaf: value}
+    for p in reversed(parents):
+        out = {p: out}
+    return out
+
+
 def parse_set(items: list[str]) -> dict:
     """Turn ["train.epochs=3", "model.use_speed=true"] into a nested dict (values parsed as JSON)."""
     out: dict = {}
@@ -246,11 +255,7 @@ def parse_set(items: list[str]) -> dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
+        out = _merge(out, nested(key, value))
     return out
 
 

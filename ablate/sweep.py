@@ -168,15 +168,6 @@ def parse_seeds(text) -> list[int]:
     return seeds
 
 
-def _nested(key: str, value) -> dict:
-    out: dict = {}
-    node = out
-    *parents, leaf = key.split(".")
-    for p in parents:
-        node = node.setdefault(p, {})
-    node[leaf] = value
-    return out
-
 
 def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("default",), seeds=(0,),
            grid: dict | None = None) -> list:
@@ -188,7 +179,7 @@ def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("defa
                                                           *[v for _, v in axes]):
         over = {"fusion": fusion, "seed": int(seed), "model": {"pos_enc": pe, "sensor_enc": se}}
         for (key, _), v in zip(axes, vals):
-            over = C._merge(over, _nested(key, v))
+            over = C._merge(over, C.nested(key, v))
         cfgs.append(C.from_dict(C.RunConfig, C._merge(base_tree, over)))
     return cfgs
 

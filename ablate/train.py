@@ -261,6 +261,7 @@ def make_optimizer(params, lr: float, weight_decay: float, device):
     fused = torch.device(device).type in ("cpu", "cuda")
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
 
+
 def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_after_epoch: int | None = None) -> Path:
     """Train (or resume training) `cfg` on the dataset; returns the checkpoint path.
 

@@ -121,10 +121,11 @@ def check_stem(stem: str, hw=None) -> None:
     if stem not in STEMS:
         raise ValueError(f"unknown stem '{stem}' (known: {', '.join(STEMS)})")
     if stem == "patch4" and hw is not None and (hw[0] % 4 or hw[1] % 4):
-        raise ValueError(f"the patch4 stem needs input sizes divisible by 4, got {hw[0]}x{hw[1]} (or use stem regnet)")
+        raise ValueError(f"the patch4 stem needs input sizes divisible by 4, got {hw[0]}x{hw[1]} "
+                         "(or use stem regnet)")
 
 
-def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1, pad: int | None = None) -> nn.Sequential:
+def conv_bn(cin: int, cout: int, k: int = 1, stride: int = 1, groups: int = 1, pad: int | None = None):
     pad = k // 2 if pad is None else pad
     return nn.Sequential(Conv2d(cin, cout, k, stride, pad, groups=groups, bias=False),
                          nn.BatchNorm2d(cout))
@@ -160,14 +161,15 @@ class RegNet(nn.Module):
         specs = stage_specs(p, width_mult)
         assert len(specs) == 4, f"expected 4 stages, got {specs}"
         stem_w = max(8, _quantize(p.stem_w * width_mult, 8))
-        stem_conv = conv_bn(in_channels, stem_w, 4, 4, pad=0) if stem == "patch4" else conv_bn(in_channels, stem_w, 3, 2)
+        patch4 = stem == "patch4"
+        stem_conv = conv_bn(in_channels, stem_w, 4, 4, pad=0) if patch4 else conv_bn(in_channels, stem_w, 3, 2)
         self.stem = nn.Sequential(stem_conv, nn.ReLU(inplace=True))
         self.widths = tuple(w for w, _, _ in specs)
         stages, cin = [], stem_w
         for s, (w, d, g) in enumerate(specs):
-            first_stride = 1 if (s == 0 and stem == "patch4") else 2
-            blocks = [YBlock(cin if i == 0 else w, w, first_stride if i == 0 else 1, g, p.se_ratio, p.bottleneck)
-                      for i in range(d)]
+            first_stride = 1 if (s == 0 and patch4) else 2
+            blocks = [YBlock(cin if i == 0 else w, w, first_stride if i == 0 else 1, g, p.se_ratio,
+                             p.bottleneck) for i in range(d)]
             stages.append(nn.Sequential(*blocks))
             cin = w
         self.stages = nn.ModuleList(stages)

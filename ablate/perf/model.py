@@ -34,7 +34,8 @@ def add_arguments(p):
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: train.threads or all)")
     p.add_argument("--vary", default=None, metavar="KEY=V1,V2",
                    help="measure each value of one model./sensors. field side by side, e.g. "
-                        "model.stem=regnet,patch4; a list value is a JSON list of lists: 'sensors.camera_hw=[[64,256]]'")
+                        "model.stem=regnet,patch4; list values as a JSON list of lists: "
+                        "'sensors.camera_hw=[[64,256]]'")
 
 
 def synthetic_batch(calib, n, n_waypoints, seed=0):
@@ -173,7 +174,7 @@ def variant_configs(args) -> dict:
         label = f"{key}={v if isinstance(v, str) else json.dumps(v)}"
         if label in cfgs:
             raise config.ConfigError(f"--vary: {label} is given twice")
-        cfgs[label] = config.from_args(args, **config.parse_set([f"{key}={json.dumps(v)}"]))
+        cfgs[label] = config.from_args(args, **config.nested(key, v))
     return cfgs
 
 
