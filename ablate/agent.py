@@ -12,7 +12,7 @@ kinematic bicycle (acceleration and front-wheel angle are commanded directly, no
 engine), so the gains are retuned for it and the speed loop may command a mild deceleration
 (a symmetric error clip) instead of only coasting, because nothing slows a kinematic car down.
 
-Action: (acceleration, steering) in [-1, 1]^2, scaled by the env (see `ablate.bench.env`);
+Action: (acceleration, steering) in [-1, 1]^2, scaled by the env (see `ablate.sim.env`);
 this module works in physical units (m/s^2, wheel angle in rad, left positive in the ego
 frame) and converts in `to_env_action`.
 """
@@ -36,7 +36,7 @@ def env_action_scaling():
     steer_sign = +1 if a positive action steers LEFT in the ego frame; our env follows CARLA
     (positive = right), so it is -1."""
     try:
-        from ablate.bench.actors import EgoVehicle
+        from ablate.sim.actors import EgoVehicle
     except Exception:                      # noqa: BLE001 - the env may be absent in unit tests
         return ACC_MAX, ACC_MAX, STEER_MAX, -1.0
     return float(EgoVehicle.MAX_ACCEL), float(EgoVehicle.MAX_BRAKE), float(EgoVehicle.MAX_STEER), -1.0
@@ -202,7 +202,7 @@ class ExpertAgent:
         self.expert = None
 
     def reset(self, env=None) -> None:
-        from ablate.bench.expert import Expert
+        from ablate.sim.expert import Expert
         if env is None:
             raise ValueError("ExpertAgent.reset(env) needs the env (the expert reads its state)")
         self.expert = Expert(env)

@@ -139,7 +139,7 @@ def lidar_to_counts(lidar: np.ndarray) -> np.ndarray:
 
 def future_waypoints(poses: np.ndarray, k: int, step: int, n: int) -> np.ndarray | None:
     """The ego-frame positions at steps k + step*j (j = 1..n) seen from pose k, or None."""
-    from ablate.bench.frames import world_to_ego
+    from ablate.sim.frames import world_to_ego
     idx = k + step * np.arange(1, n + 1)
     if idx[-1] >= len(poses):
         return None
@@ -175,8 +175,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     labels and are dropped) and the ego has made progress after it; if the route ends
     "Failed - Block", the frames of the final standstill (after the last progress +
     STUCK_MARGIN_S) are dropped, so the data never teaches waiting forever."""
-    from ablate.bench.env import DrivingEnv
-    from ablate.bench.expert import Expert
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
 
     root = Path(root)
     rid = int(route.index)
@@ -319,7 +319,7 @@ def _route_done(root: Path, rid: int) -> dict | None:
 def collect(cfg, progress: bool = True, workers: int | None = None) -> Path:
     """Collect the training data of `cfg` (or reuse the cached copy); returns the dataset dir."""
     from tqdm import tqdm
-    from ablate.bench.suites import get_suite
+    from ablate.sim.suites import get_suite
 
     root = dataset_dir(cfg)
     manifest = root / "manifest.json"

@@ -3,7 +3,7 @@
 Each route runs in a worker process that builds its own env and its own copy of the model
 (`torch.set_num_threads(1)` per worker); results are written to `routes/<suite>.jsonl` (one
 RouteRecord per line, in route order) and `metrics.json` (`suites` mapping: DS, RC, IS, the
-eight per-km rates, km_driven, n_routes; see ablate.bench.scoring.aggregate). A route whose
+eight per-km rates, km_driven, n_routes; see ablate.sim.scoring.aggregate). A route whose
 agent or env raises is recorded with status "Failed - Agent error: ..." and completion 0, and
 the others continue. Deterministic for a seed: every route's env gets `seed = cfg.seed`, and
 the model runs in inference mode on one thread.
@@ -45,7 +45,7 @@ def _with_agent(ckpt_cfg, cfg):
 
 
 def _error_record(route, exc: BaseException, duration: float):
-    from ablate.bench.scoring import RouteRecord
+    from ablate.sim.scoring import RouteRecord
     msg = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:300]
     return RouteRecord(suite=route.suite, route_id=route.index, map_name=route.map_name,
                        weather=route.weather, daylight=route.daylight, length_m=float(route.length_m),
@@ -54,7 +54,7 @@ def _error_record(route, exc: BaseException, duration: float):
 
 def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | None = None):
     """Drive one route; returns its RouteRecord (never raises for agent/env errors)."""
-    from ablate.bench.env import DrivingEnv
+    from ablate.sim.env import DrivingEnv
     t0 = time.time()
     env = None
     try:
@@ -113,8 +113,8 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     out_dir/routes/<suite>.jsonl and merges the suite into out_dir/metrics.json. Returns the
     suite's aggregate metrics."""
     from tqdm import tqdm
-    from ablate.bench.scoring import RouteRecord, aggregate
-    from ablate.bench.suites import get_suite
+    from ablate.sim.scoring import RouteRecord, aggregate
+    from ablate.sim.suites import get_suite
 
     out_dir = Path(out_dir)
     (out_dir / "routes").mkdir(parents=True, exist_ok=True)
@@ -145,7 +145,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     plog = open(partial, "a")
 
     def note(rec: RouteRecord):
-        from ablate.bench.scoring import score_route
+        from ablate.sim.scoring import score_route
         records[rec.route_id] = rec
         plog.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
         plog.flush()
@@ -218,7 +218,7 @@ def merge_metrics(out_dir, update: dict) -> dict:
 
 def check_suite(name: str, cfg) -> None:
     """Raise ConfigError (listing the known suites) if `name` is not an evaluation suite."""
-    from ablate.bench.suites import get_suite
+    from ablate.sim.suites import get_suite
     if name == "train":
         raise C.ConfigError("suite 'train' holds the training routes; evaluate on longest6 or town05long")
     try:

@@ -8,7 +8,7 @@ a picture shows the last step, a clip every `--every`-th step.  The camera and t
 the env's observation (what a model sees); with --weather / --daylight they are re-rendered
 from the same scene under those conditions instead.  The map panel covers exactly the BEV's
 extent (from the Calibration), ego-centred with forward up, so the two line up.
-`--demo` renders the synthetic dense scene of ablate/bench/sensor_scenes.py (no env needed).
+`--demo` renders the synthetic dense scene of ablate/sim/sensor_scenes.py (no env needed).
 """
 
 from __future__ import annotations
@@ -65,9 +65,9 @@ def topdown_panel(scene, calib, height: int = PANEL_H, target_point=None):
     """Ego-centred map over the BEV extent: ground classes, boxes, light heads, the ego."""
     from PIL import Image, ImageDraw
 
-    from ablate.bench import frames
-    from ablate.bench.scene import GREEN, RED, YELLOW
-    from ablate.bench.sensors import _PALETTE
+    from ablate.sim import frames
+    from ablate.sim.scene import GREEN, RED, YELLOW
+    from ablate.sim.sensors import _PALETTE
 
     (x0, x1), (y0, y1) = calib.bev_x_range, calib.bev_y_range
     ppm = height / (x1 - x0)                     # pixels per metre
@@ -153,9 +153,9 @@ def _scene_of(env):
 def _driver(env):
     """The expert's act(obs) if it is available, else a plain pure-pursuit on the target point."""
     try:
-        from ablate.bench.expert import Expert
+        from ablate.sim.expert import Expert
     except ImportError:
-        print("ablate render: ablate.bench.expert not available, following the target point instead",
+        print("ablate render: ablate.sim.expert not available, following the target point instead",
               file=sys.stderr)
 
         def follow(obs):
@@ -169,8 +169,8 @@ def _driver(env):
 
 
 def _frames_from_route(cfg, args, n_steps: int, keep):
-    from ablate.bench.env import DrivingEnv
-    from ablate.bench.suites import get_suite
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.suites import get_suite
 
     try:
         routes = get_suite(args.suite, cfg.world)
@@ -197,8 +197,8 @@ def _frames_from_route(cfg, args, n_steps: int, keep):
 
 
 def main(args) -> int:
-    from ablate.bench.scene import DAYLIGHTS, WEATHERS
-    from ablate.bench.sensors import SensorRig
+    from ablate.sim.scene import DAYLIGHTS, WEATHERS
+    from ablate.sim.sensors import SensorRig
     from fusions.calibration import Calibration
 
     cfg = config.from_args(args)
@@ -218,7 +218,7 @@ def main(args) -> int:
     override = {k: v for k, v in (("weather", args.weather), ("daylight", args.daylight)) if v is not None}
 
     if args.demo:
-        from ablate.bench.sensor_scenes import dense_scene
+        from ablate.sim.sensor_scenes import dense_scene
         scene = dataclasses.replace(dense_scene(args.seed), **override)
         items = [(rig.observe(scene, rng), scene, {}, 0)]
         title = "synthetic dense scene"

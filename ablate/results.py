@@ -43,7 +43,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ablate.bench.scoring import KINDS, MIN_KM, RouteRecord, off_route_m, score_route
+from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, off_route_m, score_route
 
 SCORES = ("DS", "RC", "IS")
 RATES = KINDS                       # Ped Veh Stat Red OR Dev TO Block
@@ -271,7 +271,7 @@ def load_runs(paths) -> Results:
             recs = read_routes(d, suite)
             m = dict(suites.get(suite) or {})
             if not m and recs:
-                from ablate.bench.scoring import aggregate  # noqa: PLC0415
+                from ablate.sim.scoring import aggregate  # noqa: PLC0415
                 m = aggregate(recs)
             runs.append({"run": name, "method": mid, "fusion": fusion, "pos_enc": pe, "sensor_enc": se,
                          "seed": seed, "suite": suite, "source": str(d),

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ablate.bench.scoring import Event, RouteRecord, aggregate
+from ablate.sim.scoring import Event, RouteRecord, aggregate
 from ablate.config import preset, to_dict
 
 WEATHERS = ("Clear", "Rain", "Fog")

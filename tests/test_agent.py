@@ -9,8 +9,8 @@ import pytest
 
 from ablate import config as C
 from ablate.agent import PID, ExpertAgent, ModelAgent, PIDController
-from ablate.bench.actors import EgoVehicle
-from ablate.bench.frames import world_to_ego
+from ablate.sim.actors import EgoVehicle
+from ablate.sim.frames import world_to_ego
 from ablate.data import WAYPOINT_DT
 
 DT = 0.1
@@ -53,7 +53,7 @@ def follow(path, agent_cfg, v_des=6.0, y0=0.0, h0=0.0, seconds=30.0, n_wp=4):
         tp_w = np.array([[np.interp(ds[i] + 20, ds, path[:, 0]), np.interp(ds[i] + 20, ds, path[:, 1])]])
         action, _ = ctl.control(wp, ego.speed, world_to_ego(tp_w, ego.position, ego.heading)[0])
         assert np.all(np.abs(action) <= 1.0)
-        # exactly the env's action scaling (ablate/bench/env.py DrivingEnv.step)
+        # exactly the env's action scaling (ablate/sim/env.py DrivingEnv.step)
         acc = action[0] * (acc_max if action[0] >= 0 else brake_max)
         ego.act({"acceleration": float(acc), "steering": float(action[1] * steer_max)})
         ego.step(DT)

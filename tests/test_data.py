@@ -10,7 +10,7 @@ import pytest
 
 from ablate import config as C
 from ablate import data
-from ablate.bench.frames import world_to_ego
+from ablate.sim.frames import world_to_ego
 from fusions.calibration import Calibration
 
 

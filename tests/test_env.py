@@ -8,14 +8,14 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from ablate import config as C
-from ablate.bench import env as E
-from ablate.bench.actors import Pedestrian, StaticObstacle
-from ablate.bench.frames import world_to_ego
-from ablate.bench.scene import RED, Scene
-from ablate.bench.suites import get_route, get_suite
+from ablate.sim import env as E
+from ablate.sim.actors import Pedestrian, StaticObstacle
+from ablate.sim.frames import world_to_ego
+from ablate.sim.scene import RED, Scene
+from ablate.sim.suites import get_route, get_suite
 
 CFG = C.preset("tiny")
-HAS_SENSORS = importlib.util.find_spec("ablate.bench.sensors") is not None
+HAS_SENSORS = importlib.util.find_spec("ablate.sim.sensors") is not None
 
 
 def make(index=0, suite="longest6", **kw):

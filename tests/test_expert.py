@@ -4,12 +4,12 @@ import numpy as np
 from test_env import clear, place_on_route
 
 from ablate import config as C
-from ablate.bench import env as E
-from ablate.bench import expert as X
-from ablate.bench.actors import Pedestrian
-from ablate.bench.scene import GREEN, RED
-from ablate.bench.scoring import aggregate, score_route
-from ablate.bench.suites import get_route, get_suite
+from ablate.sim import env as E
+from ablate.sim import expert as X
+from ablate.sim.actors import Pedestrian
+from ablate.sim.scene import GREEN, RED
+from ablate.sim.scoring import aggregate, score_route
+from ablate.sim.suites import get_route, get_suite
 
 CFG = C.preset("tiny")
 

@@ -124,7 +124,7 @@ def test_evaluate_run_is_deterministic_and_parallel(smoke):
 
 def test_a_crashing_route_is_recorded_and_the_rest_continue():
     from ablate import evaluate as ev
-    from ablate.bench.suites import get_suite
+    from ablate.sim.suites import get_suite
     cfg = C.preset("tiny", {"world": {"route_length_m": 40.0}})
     route = get_suite("longest6", cfg.world)[0]
 
@@ -144,7 +144,7 @@ def test_a_crashing_route_is_recorded_and_the_rest_continue():
 
 def test_interrupted_evaluation_resumes_finished_routes(tmp_path):
     from ablate import evaluate as ev
-    from ablate.bench.suites import get_suite
+    from ablate.sim.suites import get_suite
     cfg = C.preset("tiny", {"world": {"longest6_routes": 2, "route_length_m": 40.0}})
     routes = get_suite("longest6", cfg.world)
     first = ev.evaluate(cfg, "expert", "longest6", tmp_path / "a", workers=1, progress=False)

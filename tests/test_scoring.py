@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from ablate.bench.scoring import KINDS, Event, EventLog, RouteRecord, aggregate, score_route
+from ablate.sim.scoring import KINDS, Event, EventLog, RouteRecord, aggregate, score_route
 
 
 def rec(completion=1.0, length_m=1000.0, events=(), off_route_m=0.0, status="Completed", rid=0):

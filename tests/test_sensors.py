@@ -1,4 +1,4 @@
-"""The surrogate camera and LiDAR (ablate/bench/sensors.py) on synthetic scenes.
+"""The surrogate camera and LiDAR (ablate/sim/sensors.py) on synthetic scenes.
 
 Geometry is checked against formulas written out here (pinhole + pose, BEV cell maths), not
 against the renderer's own helpers.
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from ablate import config
-from ablate.bench import frames
-from ablate.bench.scene import (
+from ablate.sim import frames
+from ablate.sim.scene import (
     DAYLIGHTS,
     GREEN,
     MARK_WHITE,
@@ -27,8 +27,8 @@ from ablate.bench.scene import (
     YELLOW,
     MapRaster,
 )
-from ablate.bench.sensor_scenes import dense_scene, road_map, scene_at
-from ablate.bench.sensors import BEV_SPLIT_Z, SensorRig
+from ablate.sim.sensor_scenes import dense_scene, road_map, scene_at
+from ablate.sim.sensors import BEV_SPLIT_Z, SensorRig
 from fusions.calibration import Calibration
 
 

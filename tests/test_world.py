@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from ablate import config as C
-from ablate.bench import scene as SC
-from ablate.bench import world as W
-from ablate.bench.suites import SUITES, get_route, get_suite
+from ablate.sim import scene as SC
+from ablate.sim import world as W
+from ablate.sim.suites import SUITES, get_route, get_suite
 
 
 @pytest.fixture(scope="module")

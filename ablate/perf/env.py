@@ -43,10 +43,10 @@ def bench_stock(steps: int) -> dict:
 
 def bench_ours(preset: str, routes, steps: int, sensors: bool) -> dict:
     from ablate import config as C
-    from ablate.bench.env import DrivingEnv
-    from ablate.bench.expert import Expert
-    from ablate.bench.suites import get_suite
-    from ablate.bench.world import get_world
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
+    from ablate.sim.suites import get_suite
+    from ablate.sim.world import get_world
 
     cfg = C.preset(preset)
     specs = get_suite("longest6", cfg.world)

@@ -1,7 +1,7 @@
 """`ablate bench sensors`: per-frame cost of the surrogate camera and LiDAR+BEV.
 
 Renders a dense synthetic scene (24 vehicles, 8 pedestrians, cones, a traffic light; see
-ablate/bench/sensor_scenes.py) under a rotation of weathers and daylights, at each preset, on
+ablate/sim/sensor_scenes.py) under a rotation of weathers and daylights, at each preset, on
 one thread, and reports the median per-frame time of the camera and of the LiDAR point cloud
 plus its BEV histogram.  Target at the quick preset: each <= 5 ms per frame.
 """
@@ -43,8 +43,8 @@ def measure(preset: str, frames: int = 60) -> dict:
     import numpy as np
 
     from ablate import config
-    from ablate.bench.sensor_scenes import dense_scene
-    from ablate.bench.sensors import SensorRig
+    from ablate.sim.sensor_scenes import dense_scene
+    from ablate.sim.sensors import SensorRig
     from fusions.calibration import Calibration
 
     cfg = config.preset(preset)

@@ -28,7 +28,7 @@ import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.road.road import RoadNetwork
 
-from ablate.bench.scene import (
+from ablate.sim.scene import (
     CROSSWALK,
     GREEN,
     KERB,
@@ -42,7 +42,7 @@ from ablate.bench.scene import (
     YELLOW,
     MapRaster,
 )
-from ablate.bench.spatial_index import PointGrid
+from ablate.sim.spatial_index import PointGrid
 
 LANE_W = 3.5            # lane width, m
 SIDEWALK_W = 3.0        # sidewalk width, m
@@ -120,7 +120,7 @@ class PathLane(AbstractLane):
         return float(self.s0[i] + ti), float(lat)
 
     def to_config(self) -> dict:
-        return {"class_path": "ablate.bench.world.PathLane", "config": {"pts": self.pts.tolist()}}
+        return {"class_path": "ablate.sim.world.PathLane", "config": {"pts": self.pts.tolist()}}
 
 
 def bezier(p0, d0, p3, d3, n: int | None = None) -> np.ndarray:

@@ -18,9 +18,9 @@ import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from ablate.bench.scene import GREEN, PEDESTRIAN, RED, STATIC, VEHICLE, YELLOW
-from ablate.bench.spatial_index import DynamicGrid
-from ablate.bench.world import LANE_W, TOWN_SPEED, World
+from ablate.sim.scene import GREEN, PEDESTRIAN, RED, STATIC, VEHICLE, YELLOW
+from ablate.sim.spatial_index import DynamicGrid
+from ablate.sim.world import LANE_W, TOWN_SPEED, World
 
 # heights of the 2.5-D world, metres
 VEHICLE_H, PED_H, CONE_H, PARKED_H, BARRIER_H = 1.5, 1.8, 0.7, 1.5, 1.0

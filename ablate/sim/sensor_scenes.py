@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ablate.bench import frames
-from ablate.bench.scene import (
+from ablate.sim import frames
+from ablate.sim.scene import (
     CROSSWALK,
     KERB,
     MARK_WHITE,

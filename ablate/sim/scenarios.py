@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ablate.bench.actors import Pedestrian, TrafficVehicle
-from ablate.bench.scene import GREEN
-from ablate.bench.world import DIRS, LANE_W, TOWN_SPEED
+from ablate.sim.actors import Pedestrian, TrafficVehicle
+from ablate.sim.scene import GREEN
+from ablate.sim.world import DIRS, LANE_W, TOWN_SPEED
 
 EVENT_SPACING_M = 150.0
 KINDS = ("cut_in", "hard_brake", "red_runner", "occluded_ped")

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ablate.bench.scene import DAYLIGHTS, WEATHERS
-from ablate.bench.world import MAPS, stable_seed
+from ablate.sim.scene import DAYLIGHTS, WEATHERS
+from ablate.sim.world import MAPS, stable_seed
 
 SUITES = ("longest6", "town05long", "train")
 VERSIONS = ("v1",)

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ablate.bench import frames
-from ablate.bench.scene import (
+from ablate.sim import frames
+from ablate.sim.scene import (
     CROSSWALK,
     DAYLIGHTS,
     GREEN,

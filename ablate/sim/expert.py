@@ -23,9 +23,9 @@ import math
 
 import numpy as np
 
-from ablate.bench.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
-from ablate.bench.scene import RED, YELLOW
-from ablate.bench.world import LANE_W
+from ablate.sim.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
+from ablate.sim.scene import RED, YELLOW
+from ablate.sim.world import LANE_W
 
 BRAKE_START_M = 25.0     # never starts braking for a red light earlier than this before the line
 A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
@@ -123,7 +123,7 @@ class Expert:
     def _swept_gap(self, objs, steer, reach: float):
         """Distance along the ego's arc (current steering) to the first pose whose footprint
         overlaps one of objs; None if the arc is clear for `reach` metres."""
-        from ablate.bench.env import obb_overlap
+        from ablate.sim.env import obb_overlap
         if not objs:
             return None
         e = self.env.ego
@@ -489,7 +489,7 @@ class Expert:
 # --------------------------------------------------------------------------- suites
 def drive_route(spec, cfg, seed: int | None = None, max_steps: int | None = None):
     """Drive one route with the expert (sensors off); returns its RouteRecord."""
-    from ablate.bench.env import DrivingEnv
+    from ablate.sim.env import DrivingEnv
     env = DrivingEnv(spec, cfg, sensors=False, seed=seed if seed is not None else cfg.seed)
     env.reset()
     ex = Expert(env)
@@ -508,7 +508,7 @@ def _drive_one(args):
 
 def drive_suite(suite_name: str, cfg, workers: int = 1) -> list:
     """Expert RouteRecords over a suite, in route order (process pool when workers > 1)."""
-    from ablate.bench.suites import get_suite
+    from ablate.sim.suites import get_suite
     specs = get_suite(suite_name, cfg.world)
     if workers <= 1:
         return [drive_route(s, cfg) for s in specs]

@@ -17,7 +17,7 @@ info: ``ego_pose`` (world x, y, heading), ``t``, ``progress_m``, ``new_events`` 
 ``record`` (a scoring.RouteRecord). Reward: metres of route progress in this step (for
 convenience; the benchmark's scores are the record's DS / RC / IS).
 
-Registered ids (use ``gymnasium.make("ablate.bench.env:ablate/Longest6-v1", route=3)`` or
+Registered ids (use ``gymnasium.make("ablate.sim.env:ablate/Longest6-v1", route=3)`` or
 import this module first): ``ablate/Longest6-v1``, ``ablate/Town05Long-v1``, ``ablate/Train-v1``
 with kwargs ``route`` (index), ``preset``, ``sensors``, ``seed``.
 """
@@ -30,12 +30,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ablate.bench.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
-from ablate.bench.frames import world_to_ego, world_yaw_to_ego
-from ablate.bench.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
-from ablate.bench.scoring import EventLog, RouteRecord
-from ablate.bench.suites import RouteSpec, get_route
-from ablate.bench.world import get_world, plan_route
+from ablate.sim.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
+from ablate.sim.frames import world_to_ego, world_yaw_to_ego
+from ablate.sim.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
+from ablate.sim.scoring import EventLog, RouteRecord
+from ablate.sim.suites import RouteSpec, get_route
+from ablate.sim.world import get_world, plan_route
 
 TARGET_AHEAD_M = 20.0       # target point: this far ahead of the progress point along the route
 DEV_M = 12.0                # route deviation: farther than this from the route ends it (Dev)
@@ -107,9 +107,9 @@ class DrivingEnv(gym.Env):
         self.rig = None
         if self.use_sensors:
             try:
-                from ablate.bench.sensors import SensorRig
+                from ablate.sim.sensors import SensorRig
             except ImportError as e:  # pragma: no cover - depends on the sensors issue
-                raise RuntimeError("DrivingEnv(sensors=True) needs ablate/bench/sensors.py (SensorRig); "
+                raise RuntimeError("DrivingEnv(sensors=True) needs ablate/sim/sensors.py (SensorRig); "
                                    "it is missing or fails to import — use sensors=False for "
                                    f"vector-only observations ({e})") from e
             from fusions.calibration import Calibration
@@ -152,7 +152,7 @@ class DrivingEnv(gym.Env):
         self.ego = EgoVehicle(p0.copy(), float(r.heading[0]), float(min(r.speed[0], 4.0)))
         self.actors = ActorManager(self.world, self.rng, self.cfg.world.density, self.dt)
         self.actors.place_statics(r)
-        from ablate.bench.scenarios import attach_scenarios
+        from ablate.sim.scenarios import attach_scenarios
         self.scenarios = attach_scenarios(self)
         self.actors.populate(self.ego)
         self.t = 0.0
@@ -360,7 +360,7 @@ ENV_IDS = {"ablate/Longest6-v1": "longest6", "ablate/Town05Long-v1": "town05long
 def register_envs() -> None:
     for env_id, suite in ENV_IDS.items():
         if env_id not in gym.registry:
-            gym.register(env_id, entry_point="ablate.bench.env:make_env", kwargs={"suite": suite})
+            gym.register(env_id, entry_point="ablate.sim.env:make_env", kwargs={"suite": suite})
 
 
 register_envs()
