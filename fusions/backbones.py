@@ -162,7 +162,10 @@ class RegNet(nn.Module):
         assert len(specs) == 4, f"expected 4 stages, got {specs}"
         stem_w = max(8, _quantize(p.stem_w * width_mult, 8))
         patch4 = stem == "patch4"
-        stem_conv = conv_bn(in_channels, stem_w, 4, 4, pad=0) if patch4 else conv_bn(in_channels, stem_w, 3, 2)
+        if patch4:
+            stem_conv = conv_bn(in_channels, stem_w, 4, 4, pad=0)
+        else:
+            stem_conv = conv_bn(in_channels, stem_w, 3, 2)
         self.stem = nn.Sequential(stem_conv, nn.ReLU(inplace=True))
         self.widths = tuple(w for w, _, _ in specs)
         stages, cin = [], stem_w

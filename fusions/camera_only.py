@@ -1,9 +1,12 @@
 """Single-sensor control: the camera branch and the head only (no LiDAR branch is built)."""
 
-from fusions.late import LateFusion
+from fusions.blocks import LateJoinFusion
 from fusions.registry import register
 
 
 @register("camera_only")
-class CameraOnly(LateFusion):
+class CameraOnly(LateJoinFusion):
+    label = "Camera only"
+    role = "control"
+    order = 6
     lidar_input = "none"

@@ -25,10 +25,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from fusions.blocks import Resample, SumJoin, clip_grid
 from fusions.encodings import Encoding
-from fusions.late import SumJoin
 from fusions.registry import StagedFusion, register
-from fusions.transfuser import Resample, clip_grid
 
 HEIGHTS = (0.0, 0.5, 1.0, 1.5, 2.0)   # metres above ground sampled in each BEV cell's column
 K = len(HEIGHTS)
@@ -125,16 +124,22 @@ class GeometricStage(nn.Module):
 
 @register("geometric")
 class GeometricFusion(StagedFusion):
+    """One `GeometricStage` per backbone stage, then SumJoin; needs a Calibration."""
+
+    label = "Geometric Fusion"
+    role = "baseline"
+    order = 2
+
     def __init__(self, **kw):
         super().__init__(**kw)
         if self.calibration is None:
             raise ValueError("geometric fusion needs a Calibration (fusions.calibration)")
-        stages = []
-        for s in range(4):
-            c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
-            stages.append(GeometricStage(
-                self.calibration, c_cam, c_lid, self.cam_shapes[s], self.lidar_shapes[s], clip_grid(self.camera_tokens, self.cam_shapes[s]),
-                clip_grid(self.lidar_tokens, self.lidar_shapes[s]), self.token_width or c_cam,
-                self.pos_enc, self.sensor_enc))
-        self.stages = nn.ModuleList(stages)
+        self.stages = nn.ModuleList(self._stage(s) for s in range(4))
         self.joiner = SumJoin(self.cam_channels[-1], self.lidar_channels[-1], self.out_dim)
+
+    def _stage(self, s: int) -> GeometricStage:
+        c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
+        cam_grid = clip_grid(self.camera_tokens, self.cam_shapes[s])
+        lid_grid = clip_grid(self.lidar_tokens, self.lidar_shapes[s])
+        return GeometricStage(self.calibration, c_cam, c_lid, self.cam_shapes[s], self.lidar_shapes[s],
+                              cam_grid, lid_grid, self.token_width or c_cam, self.pos_enc, self.sensor_enc)

@@ -102,7 +102,8 @@ def resolve_encodings(model_cfg, fusion_cls) -> tuple[str, bool]:
     elif model_cfg.sensor_enc in SENSOR_ENC:
         sen = SENSOR_ENC[model_cfg.sensor_enc]
     else:
-        raise ValueError(f"config key 'model.sensor_enc': expected on | off | default, got {model_cfg.sensor_enc!r}")
+        raise ValueError(f"config key 'model.sensor_enc': expected on | off | default, "
+                         f"got {model_cfg.sensor_enc!r}")
     from fusions.encodings import POS_ENCODINGS
     if pos not in POS_ENCODINGS:
         raise ValueError(f"config key 'model.pos_enc': expected {' | '.join(POS_ENCODINGS)} | default, "

@@ -1,9 +1,16 @@
 """The fusion registry and the contract every fusion keeps.
 
-A fusion is an `nn.Module` subclass of `Fusion`, registered under its CLI name:
+A fusion is an `nn.Module` subclass of `Fusion` in its own module of the `fusions` package,
+registered under its CLI name with the paper's vocabulary declared on the class:
 
     @register("spatial")
-    class SpatialFusion(Fusion): ...
+    class SpatialFusion(TokenFusion):
+        label = "Ours"          # the row label in the paper's tables and plots
+        role = "ours"           # "baseline" | "ours" | "control"
+        order = 5               # position in `list_fusions()` / `ablate list`
+
+That file is the whole declaration: the registry imports every module of the `fusions` package
+(pkgutil), then the plugins declared under the entry-point group `fusion_ablate.fusions`.
 
 `DrivingModel` (fusions/model.py) runs two RegNetY branches and calls, never branching on a name:
 
@@ -19,21 +26,33 @@ A fusion is an `nn.Module` subclass of `Fusion`, registered under its CLI name:
   (pass None to get them). Token fusions add them to tokens (eq. 1: v = z + s_n + e(x, y));
   late and geometric fusion to their feature maps / gathered tokens.
 
+Paper vocabulary (read by the tables, plots, sweep and benchmarks; nothing outside `fusions/`
+lists fusion names or labels):
+
+- `label` (required): a non-empty string, unique among fusions ignoring case, and not another
+  fusion's name; a label typed by a user ("TransFuser") finds its fusion (`fusion_by_label`).
+- `role` (required): one of `ROLES`. Tables put the baselines above the separating line, then
+  "ours" and its ablations, then the controls; `paper_fusions()` = baselines + ours.
+- `order` (int, default 1000: after the built-ins): position in `list_fusions()`; ties keep
+  registration order. `table_order` (int, default `order`): row of the paper's tables.
+
 Constructor keywords (all passed by `create_fusion` from `build_model`; `Fusion.__init__` keeps
 them as attributes): `cam_channels`, `lidar_channels` (4 stage widths each), `cam_shapes`,
 `lidar_shapes` (4 stage (h, w) each), `calibration` (fusions.calibration.Calibration),
 `pos_enc`, `sensor_enc`, `n_layers`, `n_heads`, `token_width` (0 = the stage's own width),
 `camera_tokens`, `lidar_tokens` (token grids (h, w), clipped to each stage's map),
-`dropout`, `out_dim` (512).
+`dropout`, `out_dim` (512). Building blocks fusions share are in fusions/blocks.py.
 
-Registering a key twice is an error; an unknown key raises an error listing the known ones.
-Tests are generated from `list_fusions()`, so a registered fusion is tested automatically.
+Registering a key twice, or a class whose declarations break the rules above, is an error; an
+unknown key raises an error listing the known ones. Tests are generated from `list_fusions()`,
+so a registered fusion is tested automatically.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import pkgutil
 
 from torch import nn
 
@@ -41,8 +60,7 @@ from fusions.encodings import POS_ENCODINGS, check_pos_enc
 
 LIDAR_INPUTS = ("lidar", "latent", "none")
 CAMERA_INPUTS = ("camera", "none")
-# Built-in fusions, in the order `list_fusions()` reports them.
-BUILTIN = ("late", "geometric", "transfuser", "latent", "spatial", "camera_only", "lidar_only")
+ROLES = ("baseline", "ours", "control")
 
 ENTRY_POINT_GROUP = "fusion_ablate.fusions"
 _REGISTRY: dict[str, type] = {}
@@ -54,8 +72,13 @@ class RegistryError(ValueError):
 
 
 class Fusion(nn.Module):
-    """Base class: identity exchange, declared inputs and encoding defaults (see module doc)."""
+    """Base class: identity exchange, declared inputs and encoding defaults (see module doc).
+    Subclasses to be registered declare `label` and `role` (and usually `order`)."""
 
+    label: str | None = None
+    role: str | None = None
+    order = 1000
+    table_order: int | None = None
     lidar_input = "lidar"
     camera_input = "camera"
     default_pos_enc = "none"
@@ -96,18 +119,46 @@ class StagedFusion(Fusion):
         return self.joiner(cam, lidar)
 
 
+# --------------------------------------------------------------------------- registration
+def _check_inputs(name: str, cls) -> None:
+    if cls.lidar_input not in LIDAR_INPUTS:
+        raise RegistryError(f"fusion '{name}': lidar_input must be one of {LIDAR_INPUTS}")
+    if cls.camera_input not in CAMERA_INPUTS:
+        raise RegistryError(f"fusion '{name}': camera_input must be one of {CAMERA_INPUTS}")
+    check_pos_enc(cls.default_pos_enc)
+
+
+def _table_order(cls) -> int:
+    return cls.order if cls.table_order is None else cls.table_order
+
+
+def _check_vocabulary(name: str, cls) -> None:
+    """label / role / order / table_order as the module docstring states them."""
+    if cls.role not in ROLES:
+        raise RegistryError(f"fusion '{name}': role must be one of {ROLES}, got {cls.role!r}")
+    label = cls.label
+    if not (isinstance(label, str) and label.strip()):
+        raise RegistryError(f"fusion '{name}': label must be a non-empty string, got {label!r}")
+    for other, c in _REGISTRY.items():
+        if label.strip().lower() in (c.label.strip().lower(), other.lower()):
+            raise RegistryError(f"fusion '{name}': label {label!r} is already used by fusion '{other}'")
+    for attr, v in (("order", cls.order), ("table_order", _table_order(cls))):
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise RegistryError(f"fusion '{name}': {attr} must be an int, got {v!r}")
+
+
 def register(name: str):
-    """Class decorator: `@register("name")` adds a Fusion subclass under `name`."""
+    """Class decorator: `@register("name")` adds a Fusion subclass under `name` after checking
+    its declarations (inputs, encoding defaults, label, role, order; see the module doc)."""
     def deco(cls):
         if name in _REGISTRY:
             raise RegistryError(f"fusion '{name}' is already registered (by {_REGISTRY[name].__qualname__})")
         if not (isinstance(cls, type) and issubclass(cls, Fusion)):
             raise RegistryError(f"@register('{name}') needs a subclass of fusions.registry.Fusion")
-        if cls.lidar_input not in LIDAR_INPUTS:
-            raise RegistryError(f"fusion '{name}': lidar_input must be one of {LIDAR_INPUTS}")
-        if cls.camera_input not in CAMERA_INPUTS:
-            raise RegistryError(f"fusion '{name}': camera_input must be one of {CAMERA_INPUTS}")
-        check_pos_enc(cls.default_pos_enc)
+        if any(c.label.strip().lower() == name.lower() for c in _REGISTRY.values()):
+            raise RegistryError(f"fusion name '{name}' is another fusion's label")
+        _check_inputs(name, cls)
+        _check_vocabulary(name, cls)
         cls.name = name
         _REGISTRY[name] = cls
         return cls
@@ -121,21 +172,24 @@ def unregister(name: str) -> None:
 
 
 def _load_builtins():
-    """Import the built-in fusions, then plugins declared under the entry-point group
-    `fusion_ablate.fusions` (a package's `[project.entry-points."fusion_ablate.fusions"]`)."""
+    """Import every module of the `fusions` package (each fusion file registers itself), then
+    the plugins declared under the entry-point group `fusion_ablate.fusions` (a package's
+    `[project.entry-points."fusion_ablate.fusions"]`)."""
     global _loaded
     if not _loaded:
         _loaded = True
-        for mod in BUILTIN:                     # each module is named after its fusion
-            importlib.import_module(f"fusions.{mod}")
+        package = importlib.import_module("fusions")
+        for mod in pkgutil.iter_modules(package.__path__):
+            importlib.import_module(f"fusions.{mod.name}")
         for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
             ep.load()
 
 
+# --------------------------------------------------------------------------- lookups
 def get_fusion(name: str) -> type:
     _load_builtins()
     if name not in _REGISTRY:
-        raise RegistryError(f"unknown fusion '{name}' (known: {', '.join(_REGISTRY)})")
+        raise RegistryError(f"unknown fusion '{name}' (known: {', '.join(list_fusions())})")
     return _REGISTRY[name]
 
 
@@ -143,10 +197,43 @@ def create_fusion(name: str, **kw) -> Fusion:
     return get_fusion(name)(**kw)
 
 
-def list_fusions() -> list[str]:
-    """Registered names: the built-ins first, in the paper's order, then any added later."""
+def _roles(role) -> tuple[str, ...]:
+    roles = ROLES if role is None else (role,) if isinstance(role, str) else tuple(role)
+    unknown = [r for r in roles if r not in ROLES]
+    if unknown:
+        raise RegistryError(f"unknown role(s) {', '.join(map(repr, unknown))} (known: {', '.join(ROLES)})")
+    return roles
+
+
+def list_fusions(role=None, *, table: bool = False) -> list[str]:
+    """Registered names with `role` (a role or a tuple of roles; None: all), sorted by `order`
+    (the `ablate list` order) or, with `table=True`, by `table_order` (the paper's rows)."""
     _load_builtins()
-    return [n for n in BUILTIN if n in _REGISTRY] + [n for n in _REGISTRY if n not in BUILTIN]
+    roles = _roles(role)
+    key = _table_order if table else (lambda cls: cls.order)
+    return [n for n, cls in sorted(_REGISTRY.items(), key=lambda item: key(item[1])) if cls.role in roles]
+
+
+def paper_fusions() -> tuple[str, ...]:
+    """The fusions the paper compares: the baselines and ours, in table order."""
+    return tuple(list_fusions(("baseline", "ours"), table=True))
+
+
+def fusion_label(name: str) -> str:
+    """The paper's label of fusion `name` ("Latent TransFuser", "Ours", ...)."""
+    return get_fusion(name).label
+
+
+def fusion_role(name: str) -> str:
+    """"baseline", "ours" or "control"."""
+    return get_fusion(name).role
+
+
+def fusion_by_label(label: str) -> str | None:
+    """The fusion whose label is `label` (case and surrounding spaces ignored), else None."""
+    _load_builtins()
+    text = str(label).strip().lower()
+    return next((n for n, cls in _REGISTRY.items() if cls.label.strip().lower() == text), None)
 
 
 def fusion_defaults(name: str) -> dict:
@@ -157,16 +244,21 @@ def fusion_defaults(name: str) -> dict:
 
 
 __all__ = [
-    "BUILTIN",
+    "CAMERA_INPUTS",
     "LIDAR_INPUTS",
     "POS_ENCODINGS",
+    "ROLES",
     "Fusion",
     "RegistryError",
     "StagedFusion",
     "create_fusion",
+    "fusion_by_label",
     "fusion_defaults",
+    "fusion_label",
+    "fusion_role",
     "get_fusion",
     "list_fusions",
+    "paper_fusions",
     "register",
     "unregister",
 ]

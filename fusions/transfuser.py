@@ -1,4 +1,4 @@
-"""TransFuser (Chitta et al., TPAMI 2022) and the token-fusion machinery `spatial` and `latent` share.
+"""TransFuser (Chitta et al., TPAMI 2022): multi-scale token fusion with a GPT-style transformer.
 
 At each of the 4 stages: average-pool both maps to token grids (TransFuser: image 5x22, BEV 8x8,
 the last-stage map sizes at 160x704 / 256x256; grids are clipped to each stage's map), flatten,
@@ -7,200 +7,21 @@ stack (ReLU MLP x4, final LayerNorm, N(0, 0.02) init), split, reshape, bilinearl
 each map and add back (residual). TransFuser's tokens have the stage's own width; with
 `token_width` > 0 (or branches of different widths) a linear projection maps in and out
 (pool and 1x1 conv commute, as do a 1x1 conv and bilinear upsampling, so projections run on
-tokens). Defaults: learned positional encoding, no sensor encoding.
-
-CPU notes: attention is `F.scaled_dot_product_attention` in fp32 and explicit matmuls in bf16
-(see `attention`); dropout modules are skipped entirely when p = 0.
+tokens). Defaults: learned positional encoding, no sensor encoding. The machinery
+(`TokenFusion`, `TokenStage`, `Transformer`) is in fusions/blocks.py, shared with `latent`
+and `spatial`.
 """
 
-from __future__ import annotations
-
-import torch
-import torch.nn.functional as F
-from torch import nn
-
-from fusions.encodings import Encoding
-from fusions.late import SumJoin
-from fusions.registry import StagedFusion, register
-
-
-def clip_grid(tokens, shape) -> tuple[int, int]:
-    """Token grid (h, w) no larger than the map it is pooled from."""
-    return min(int(tokens[0]), shape[0]), min(int(tokens[1]), shape[1])
-
-
-def _axis_matrix(n_in: int, n_out: int, kind: str) -> torch.Tensor:
-    """[n_out, n_in] matrix of 1-D adaptive average pooling or bilinear (align_corners=False)
-    resampling, read off by applying the torch op to the identity basis."""
-    eye = torch.eye(n_in)[None, None]                          # [1,1,n_in,n_in]: row i = e_i
-    if kind == "pool":
-        m = F.adaptive_avg_pool2d(eye, (n_in, n_out))
-    else:
-        m = F.interpolate(eye, size=(n_in, n_out), mode="bilinear", align_corners=False)
-    return m[0, 0].T.contiguous()
-
-
-class Resample(nn.Module):
-    """Separable resampling of an NHWC map as two small matmuls: exactly TransFuser's
-    adaptive_avg_pool2d (pool) or F.interpolate(bilinear) (upsample), but on CPU much faster
-    in backward than the native kernels at our sizes (bilinear backward was 15% of a fusion).
-
-    pool:     [B, C, H, W] map  -> [B, gh*gw, C] tokens
-    upsample: [B, gh*gw, C] tokens -> [B, C, H, W] map (channels_last strides)
-    """
-
-    def __init__(self, map_hw, grid, kind: str):
-        super().__init__()
-        self.map_hw, self.grid, self.kind = tuple(map_hw), tuple(grid), kind
-        (h, w), (gh, gw) = self.map_hw, self.grid
-        args = ((h, gh), (w, gw)) if kind == "pool" else ((gh, h), (gw, w))
-        self.register_buffer("mh", _axis_matrix(*args[0], kind), persistent=False)
-        self.register_buffer("mw", _axis_matrix(*args[1], kind), persistent=False)
-        self.identity = self.map_hw == self.grid
-
-    def forward(self, x):
-        return self._pool(x) if self.kind == "pool" else self._upsample(x)
-
-    def _pool(self, x):                                       # x: [B,C,H,W]
-        x = x.permute(0, 2, 3, 1)                             # [B,H,W,C] (a view if channels_last)
-        B, H, _, C = x.shape
-        if not self.identity:
-            x = self.mw.to(x.dtype) @ x                       # [B,H,gw,C]
-            x = (self.mh.to(x.dtype) @ x.reshape(B, H, -1)).view(B, self.grid[0], self.grid[1], C)
-        return x.reshape(B, -1, C)                            # [B,gh*gw,C]
-
-    def _upsample(self, t):                                   # t: [B,gh*gw,C]
-        B, _, C = t.shape
-        (gh, gw), H = self.grid, self.map_hw[0]
-        x = t.reshape(B, gh, gw, C)
-        if not self.identity:
-            x = (self.mh.to(x.dtype) @ x.reshape(B, gh, -1)).view(B, H, gw, C)   # [B,H,gw,C]
-            x = self.mw.to(x.dtype) @ x                                         # [B,H,W,C]
-        return x.permute(0, 3, 1, 2)                          # [B,C,H,W]
-
-
-def maybe_dropout(p: float) -> nn.Module:
-    return nn.Dropout(p) if p > 0 else nn.Identity()
-
-
-def attention(q, k, v, dropout_p: float = 0.0):
-    """softmax(q k^T / sqrt(hs)) v. fp32: the fused F.scaled_dot_product_attention. bf16: explicit
-    matmuls, because on CPU the fused bf16 kernel's backward is ~10x slower at our sizes
-    (B=64, 4 heads, 32 tokens: 22 ms vs 1.7 ms per call, measured; see docs/models.md)."""
-    if q.dtype == torch.float32:
-        return F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p)
-    a = (q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5       # [B,nh,T,T]
-    a = a.softmax(-1)
-    if dropout_p > 0:
-        a = F.dropout(a, dropout_p)
-    return a @ v
-
-
-class SelfAttention(nn.Module):
-    def __init__(self, c: int, n_heads: int, dropout: float):
-        super().__init__()
-        if c % n_heads:
-            raise ValueError(f"token width {c} is not divisible by n_heads={n_heads}")
-        self.n_heads, self.dropout = n_heads, dropout
-        self.qkv = nn.Linear(c, 3 * c)
-        self.proj = nn.Linear(c, c)
-        self.resid_drop = maybe_dropout(dropout)
-
-    def forward(self, x):                                     # x: [B,T,C]
-        B, T, C = x.shape
-        q, k, v = self.qkv(x).view(B, T, 3, self.n_heads, C // self.n_heads).permute(2, 0, 3, 1, 4)
-        p = self.dropout if self.training else 0.0            # q,k,v: [B,nh,T,hs]
-        y = attention(q, k, v, p)                             # [B,nh,T,hs]
-        y = y.transpose(1, 2).reshape(B, T, C)                # [B,T,C]
-        return self.resid_drop(self.proj(y))
-
-
-class Block(nn.Module):
-    """Pre-LN transformer block: x + attn(ln(x)), x + mlp(ln(x))."""
-
-    def __init__(self, c: int, n_heads: int, dropout: float, expansion: int = 4):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(c), nn.LayerNorm(c)
-        self.attn = SelfAttention(c, n_heads, dropout)
-        self.mlp = nn.Sequential(nn.Linear(c, expansion * c), nn.ReLU(inplace=True),
-                                 nn.Linear(expansion * c, c), maybe_dropout(dropout))
-
-    def forward(self, x):                                     # x: [B,T,C]
-        x = x + self.attn(self.ln1(x))
-        return x + self.mlp(self.ln2(x))
-
-
-class Transformer(nn.Module):
-    """Embedding dropout, n_layers blocks, final LayerNorm (TransFuser's GPT without heads)."""
-
-    def __init__(self, c: int, n_layers: int, n_heads: int, dropout: float):
-        super().__init__()
-        self.drop = maybe_dropout(dropout)
-        self.blocks = nn.Sequential(*[Block(c, n_heads, dropout) for _ in range(n_layers)])
-        self.ln_f = nn.LayerNorm(c)
-        self.apply(self._init)
-
-    @staticmethod
-    def _init(m):
-        if isinstance(m, nn.Linear):
-            nn.init.normal_(m.weight, 0.0, 0.02)
-            nn.init.zeros_(m.bias)
-
-    def forward(self, x):                                     # x: [B,T,C]
-        return self.ln_f(self.blocks(self.drop(x)))
-
-
-def linear_or_identity(cin: int, cout: int, force: bool) -> nn.Module:
-    return nn.Linear(cin, cout) if (force or cin != cout) else nn.Identity()
-
-
-class TokenStage(nn.Module):
-    """One stage: pool -> tokens (+ encodings) -> transformer over both sensors -> residual add."""
-
-    def __init__(self, c_cam, c_lid, cam_hw, lid_hw, cam_grid, lid_grid, width, project, pos_enc,
-                 sensor_enc, n_layers, n_heads, dropout):
-        super().__init__()
-        self.cam_pool, self.cam_up = Resample(cam_hw, cam_grid, "pool"), Resample(cam_hw, cam_grid, "up")
-        self.lid_pool, self.lid_up = Resample(lid_hw, lid_grid, "pool"), Resample(lid_hw, lid_grid, "up")
-        self.cam_in, self.cam_out = linear_or_identity(c_cam, width, project), linear_or_identity(width, c_cam, project)
-        self.lid_in, self.lid_out = linear_or_identity(c_lid, width, project), linear_or_identity(width, c_lid, project)
-        self.cam_enc = Encoding(width, cam_grid, pos_enc, sensor_enc)
-        self.lid_enc = Encoding(width, lid_grid, pos_enc, sensor_enc)
-        self.transformer = Transformer(width, n_layers, n_heads, dropout)
-        self.n_cam = cam_grid[0] * cam_grid[1]
-
-    def forward(self, cam, lid):                              # cam [B,Cc,H,W], lid [B,Cl,Hb,Wb]
-        tc = self.cam_enc(self.cam_in(self.cam_pool(cam)))     # [B,Nc,c]
-        tl = self.lid_enc(self.lid_in(self.lid_pool(lid)))     # [B,Nl,c]
-        x = self.transformer(torch.cat([tc, tl], 1))          # [B,Nc+Nl,c]
-        yc = self.cam_up(self.cam_out(x[:, :self.n_cam]))      # [B,Cc,H,W]
-        yl = self.lid_up(self.lid_out(x[:, self.n_cam:]))      # [B,Cl,Hb,Wb]
-        return cam + yc, lid + yl
-
-
-class TokenFusion(StagedFusion):
-    """Multi-scale token fusion; subclasses pick the encodings and whether tokens are projected."""
-
-    always_project = False
-
-    def __init__(self, **kw):
-        super().__init__(**kw)
-        stages = []
-        for s in range(4):
-            c_cam, c_lid = self.cam_channels[s], self.lidar_channels[s]
-            width = self.token_width or c_cam
-            stages.append(TokenStage(
-                c_cam, c_lid, self.cam_shapes[s], self.lidar_shapes[s],
-                clip_grid(self.camera_tokens, self.cam_shapes[s]),
-                clip_grid(self.lidar_tokens, self.lidar_shapes[s]), width, self.always_project,
-                self.pos_enc, self.sensor_enc, self.n_layers, self.n_heads, self.dropout))
-        self.stages = nn.ModuleList(stages)
-        self.joiner = SumJoin(self.cam_channels[-1], self.lidar_channels[-1], self.out_dim)
+from fusions.blocks import TokenFusion
+from fusions.registry import register
 
 
 @register("transfuser")
 class TransFuser(TokenFusion):
     """TransFuser: GPT fusion at 4 scales, learned positional encoding, no sensor encoding."""
 
+    label = "TransFuser"
+    role = "baseline"
+    order = 3
     default_pos_enc = "learned"
     default_sensor_enc = False
