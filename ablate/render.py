@@ -67,7 +67,7 @@ def topdown_panel(scene, calib, height: int = PANEL_H, target_point=None):
 
     from ablate.sim import frames
     from ablate.sim.scene import GREEN, RED, YELLOW
-    from ablate.sim.sensors import _PALETTE
+    from ablate.sim.camera import PALETTE
 
     (x0, x1), (y0, y1) = calib.bev_x_range, calib.bev_y_range
     ppm = height / (x1 - x0)                     # pixels per metre
@@ -77,7 +77,7 @@ def topdown_panel(scene, calib, height: int = PANEL_H, target_point=None):
     X, Y = np.meshgrid(rows, cols, indexing="ij")
     world = frames.ego_to_world(np.stack([X.ravel(), Y.ravel()], 1), scene.ego_xy, scene.ego_heading)
     sem, hgt = scene.map.lookup(world)
-    rgb = _PALETTE[sem] * np.where(hgt < -1.0, 0.55, 1.0)[:, None]
+    rgb = PALETTE[sem] * np.where(hgt < -1.0, 0.55, 1.0)[:, None]
     img = Image.fromarray((np.clip(rgb, 0, 1) * 255).astype(np.uint8).reshape(height, width, 3))
     draw = ImageDraw.Draw(img)
 

@@ -1,4 +1,5 @@
-"""The surrogate camera and LiDAR (ablate/sim/sensors.py) on synthetic scenes.
+"""The surrogate camera and LiDAR (ablate/sim/camera.py, ablate/sim/lidar.py, behind the rig
+in ablate/sim/sensors.py) on synthetic scenes.
 
 Geometry is checked against formulas written out here (pinhole + pose, BEV cell maths), not
 against the renderer's own helpers.
@@ -27,6 +28,8 @@ from ablate.sim.scene import (
     YELLOW,
     MapRaster,
 )
+from ablate.sim.camera import Camera
+from ablate.sim.lidar import Lidar
 from ablate.sim.sensor_scenes import dense_scene, road_map, scene_at
 from ablate.sim.sensors import BEV_SPLIT_Z, SensorRig
 from fusions.calibration import Calibration
@@ -334,6 +337,44 @@ def test_offroad_outside_the_raster(rig):
     tiny = MapRaster(0.0, 0.0, 1.0, np.full((2, 2), OFFROAD, np.uint8), np.zeros((2, 2), np.float32))
     obs = rig.observe(scene_at(raster=tiny, ego_xy=(500.0, 500.0)), rng())
     assert obs["camera"].shape[0] == 3 and obs["lidar"][0].sum() > 0
+
+
+# ------------------------------------------------------------------------- units alone ---
+def test_camera_and_lidar_work_alone_and_match_the_rig(rig, raster):
+    cfg = config.preset("quick")
+    cal = Calibration.from_sensor_config(cfg.sensors)
+    cam, lidar = Camera(cal), Lidar(cfg.sensors, cal)
+    s = dense_scene(2, weather="hard_rain", daylight="dusk", raster=raster)
+    img = cam.render(s, rng(3))
+    assert img.shape == (3, *cal.image_hw) and img.dtype == np.uint8
+    pts = lidar.points(s, rng(4))
+    assert pts.ndim == 2 and pts.shape[1] == 3 and pts.dtype == np.float32
+    bev = lidar.bev(pts)
+    assert bev.shape == (2, *cal.bev_hw) and bev.dtype == np.float32
+    # the rig draws the camera first, then the LiDAR, from one rng
+    r = rng(5)
+    both = rig.observe(s, rng(5))
+    assert np.array_equal(both["camera"], cam.render(s, r))
+    assert np.array_equal(both["lidar"], lidar.bev(lidar.points(s, r)))
+
+
+def test_camera_box_hits_name_the_box_seen_in_front(raster):
+    cal = Calibration.from_sensor_config(config.preset("quick").sensors)
+    cam = Camera(cal)
+    near = dict(xy=(15.0, 0.0), size=(4.6, 2.0, 1.5), color=(200, 0, 0), kind=VEHICLE)
+    far = dict(xy=(30.0, 0.0), size=(4.6, 2.0, 0.4), color=(0, 200, 0), kind=VEHICLE)   # low: hidden
+    ego = dict(xy=(0.0, 0.0), size=(4.6, 2.0, 1.5), color=(0, 0, 200), kind=VEHICLE)
+    boxes = scene_at([near, far, ego], raster=raster).boxes
+    idx = cam.visible_boxes(boxes)
+    assert list(idx) == [0, 1]                       # the ego itself is not drawn
+    zbuf = np.full(int(np.prod(cal.image_hw)), np.inf, np.float32)
+    hits = cam.box_hits(boxes, idx, zbuf)
+    assert len(np.unique(hits.pix)) == len(hits.pix)            # one winner per pixel
+    assert set(idx[hits.box].tolist()) == {0}                    # the near car hides the far one
+    assert np.all(zbuf[hits.pix] == hits.depth)
+    assert set(hits.face.tolist()) <= {0, 5}                     # its rear face and its roof
+    rear = hits.face == 0
+    assert rear.sum() > 20 and np.allclose(hits.depth[rear], 15.0 - 2.3 - cal.cam_xyz[0], atol=1e-3)
 
 
 # ------------------------------------------------------------------------------- render ---

@@ -36,7 +36,7 @@ class MapRaster:
     y0: float
     res: float                      # metres per cell
     sem: np.ndarray                 # uint8 [H, W], one of the surface classes above
-    height: np.ndarray              # float32 [H, W], surface height over road level (kerbs, sidewalks ~0.15 m)
+    height: np.ndarray              # float32 [H, W], height over road level (kerbs, sidewalks ~0.15 m)
 
     def lookup(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """[N,2] world points -> (semantic class [N], height [N]); outside the raster is OFFROAD."""
@@ -69,6 +69,17 @@ class Boxes:
 
     def __len__(self) -> int:
         return len(self.yaw)
+
+
+def not_ego(boxes: Boxes) -> np.ndarray:
+    """Mask of boxes that are not the ego itself (a footprint containing the ego origin)."""
+    if len(boxes) == 0:
+        return np.zeros(0, bool)
+    c, s = np.cos(boxes.yaw), np.sin(boxes.yaw)
+    lx = -boxes.xy[:, 0] * c - boxes.xy[:, 1] * s
+    ly = boxes.xy[:, 0] * s - boxes.xy[:, 1] * c
+    inside = (np.abs(lx) < boxes.size[:, 0] / 2) & (np.abs(ly) < boxes.size[:, 1] / 2) & (boxes.z0 < 0.5)
+    return ~inside
 
 
 @dataclass
