@@ -1,5 +1,6 @@
-"""`ablate list [--preset P] [--json]`: every registered fusion with its default encodings,
-LiDAR input mode and parameter count at the chosen preset."""
+"""`ablate list [--preset P] [--json]`: every registered fusion, in registry order, with its
+default encodings, LiDAR input mode and parameter count at the chosen preset (and with --json
+its paper label and role)."""
 
 from __future__ import annotations
 
@@ -14,12 +15,12 @@ def add_arguments(p):
 
 
 def rows(cfg) -> list[dict]:
-    """One dict per fusion: name, pos_enc, sensor_enc, lidar_input, camera_input, params."""
+    """One dict per fusion: name, default and resolved encodings, inputs, params, label, role."""
     import torch
 
     from fusions.calibration import Calibration
     from fusions.model import build_model, count_parameters, resolve_encodings
-    from fusions.registry import fusion_defaults, get_fusion, list_fusions
+    from fusions.registry import fusion_defaults, fusion_label, fusion_role, get_fusion, list_fusions
 
     calib = Calibration.from_sensor_config(cfg.sensors)
     out = []
@@ -30,7 +31,8 @@ def rows(cfg) -> list[dict]:
         d = fusion_defaults(name)
         out.append({"fusion": name, "default_pos_enc": d["pos_enc"], "default_sensor_enc": d["sensor_enc"],
                     "pos_enc": pos, "sensor_enc": sen, "lidar_input": d["lidar_input"],
-                    "camera_input": d["camera_input"], "params": count_parameters(model)})
+                    "camera_input": d["camera_input"], "params": count_parameters(model),
+                    "label": fusion_label(name), "role": fusion_role(name)})
     return out
 
 
@@ -47,6 +49,7 @@ def main(args) -> int:
           f"LiDAR {cfg.model.lidar_backbone}, width x{cfg.model.width_mult})")
     print(f"{'fusion':<12} {'pos_enc':<11} {'sensor_enc':<10} {'lidar input':<11} {'params':>12}")
     for r in table:
-        print(f"{r['fusion']:<12} {r['default_pos_enc']:<11} {'on' if r['default_sensor_enc'] else 'off':<10} "
+        sensor_enc = "on" if r["default_sensor_enc"] else "off"
+        print(f"{r['fusion']:<12} {r['default_pos_enc']:<11} {sensor_enc:<10} "
               f"{r['lidar_input']:<11} {r['params']:>12,}")
     return 0

@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ablate import results as R  # noqa: E402
+from ablate.report import header_line, parse_labels  # noqa: E402
 
 EVENT_RATES = ("Ped", "Veh", "Stat", "Red", "Dev", "TO", "Block")
 NAMES = {"Ped": "Pedestrian\ncollisions", "Veh": "Vehicle\ncollisions", "Stat": "Static\ncollisions",
@@ -63,7 +64,16 @@ def _stats(res: R.Results, suite, methods, metrics):
     return mean, std
 
 
-def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=None, header=None) -> list[Path]:
+def _bar_axis(ax, x, names, ylabel) -> None:
+    ax.set_xticks(x, names, fontsize=9)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_axisbelow(True)
+
+
+def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=None,
+                     header=None) -> list[Path]:
     """Grouped bars: infractions per km per category per method, std over seeds."""
     methods = list(methods or res.methods(suite))
     mean, std = _stats(res, suite, methods, R.RATES)
@@ -78,16 +88,8 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
                label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
         ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=std[m].get("OR", np.nan), capsize=2,
                   color=colors[i], error_kw={"elinewidth": 0.8})
-    ax.set_xticks(x, [NAMES[k] for k in EVENT_RATES], fontsize=9)
-    ax.set_ylabel("infractions per km driven")
-    ax.set_ylim(bottom=0)
-    ax.grid(axis="y", alpha=0.3)
-    ax.set_axisbelow(True)
-    ax_or.set_xticks([0], [NAMES["OR"]], fontsize=9)
-    ax_or.set_ylabel("% of km driven off-route")
-    ax_or.set_ylim(bottom=0)
-    ax_or.grid(axis="y", alpha=0.3)
-    ax_or.set_axisbelow(True)
+    _bar_axis(ax, x, [NAMES[k] for k in EVENT_RATES], "infractions per km driven")
+    _bar_axis(ax_or, [0], [NAMES["OR"]], "% of km driven off-route")
     handles, names = ax.get_legend_handles_labels()
     fig.legend(handles, names, fontsize=9, ncol=min(len(methods), 5), loc="lower center",
                bbox_to_anchor=(0.5, -0.01), frameon=False)
@@ -138,16 +140,24 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     return save(fig, out_base, header)
 
 
-def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None, header=None) -> list[Path]:
-    """Heatmap of a method's DS by weather (rows) x daylight (columns)."""
-    g = res.routes[(res.routes["suite"] == suite) & (res.routes["method"] == method)] if len(res.routes) else None
+def _weather_grid(res: R.Results, suite: str, method: str):
+    """(mean DS, route count) frames weather x daylight, rows and columns in suite order."""
+    r = res.routes
+    g = r[(r["suite"] == suite) & (r["method"] == method)] if len(r) else None
     if g is None or g.empty:
-        raise ValueError(f"no per-route records for {method!r} on {suite!r}; the weather plot needs run directories")
-    rows, cols = list(dict.fromkeys(g["weather"])), list(dict.fromkeys(g["daylight"]))   # suite order
+        raise ValueError(f"no per-route records for {method!r} on {suite!r}; "
+                         "the weather plot needs run directories")
+    rows, cols = list(dict.fromkeys(g["weather"])), list(dict.fromkeys(g["daylight"]))
     table = g.pivot_table(index="weather", columns="daylight", values="DS", aggfunc="mean").reindex(
         index=rows, columns=cols)
     counts = g.pivot_table(index="weather", columns="daylight", values="DS", aggfunc="count").reindex(
         index=rows, columns=cols).fillna(0)
+    return table, counts
+
+
+def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None, header=None) -> list[Path]:
+    """Heatmap of a method's DS by weather (rows) x daylight (columns)."""
+    table, counts = _weather_grid(res, suite, method)
     fig, ax = plt.subplots(figsize=(max(1.3 * table.shape[1] + 2.5, 5.5), 0.7 * table.shape[0] + 1.5))
     im = ax.imshow(table.to_numpy(float), cmap="viridis", vmin=0, vmax=100, aspect="auto")
     for i in range(table.shape[0]):
@@ -178,33 +188,33 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-resamples", type=int, default=1000)
 
 
+def _plots(res, args, labels, header) -> list[Path]:
+    """The figures --kind asks for; with --kind all a missing weather plot is skipped with a note."""
+    methods = [R.canonical_method(x.strip()) for x in args.rows.split(";")] if args.rows else None
+    out, suite, written = Path(args.out_dir), args.suite, []
+    if args.kind in ("all", "infractions"):
+        written += plot_infractions(res, suite, out / f"infractions_{suite}", methods, labels, header=header)
+    if args.kind in ("all", "scores"):
+        written += plot_scores(res, suite, out / f"scores_{suite}", methods, labels,
+                               n_resamples=args.n_resamples, header=header)
+    if args.kind in ("all", "weather"):
+        m = R.canonical_method(args.method)
+        safe = m.replace(",", "_").replace("=", "-")
+        try:
+            written += plot_weather(res, suite, m, out / f"weather_{suite}_{safe}", labels, header=header)
+        except ValueError as e:
+            if args.kind == "weather":
+                raise
+            print(f"ablate plot: skipping the weather plot: {e}", file=sys.stderr)
+    return written
+
+
 def main(args) -> int:
-    from ablate.tables import header_line, parse_labels  # noqa: PLC0415
     try:
         res = R.load_sources(args.sources, suite=args.suite)
         if res.runs.empty or args.suite not in set(res.runs["suite"]):
             raise ValueError(f"no results for suite {args.suite!r} in {', '.join(args.sources)}")
-        labels = parse_labels(args.label)
-        methods = [R.canonical_method(x.strip()) for x in args.rows.split(";")] if args.rows else None
-        out = Path(args.out_dir)
-        header = header_line(args._argv)
-        written = []
-        if args.kind in ("all", "infractions"):
-            written += plot_infractions(res, args.suite, out / f"infractions_{args.suite}", methods, labels,
-                                         header=header)
-        if args.kind in ("all", "scores"):
-            written += plot_scores(res, args.suite, out / f"scores_{args.suite}", methods, labels,
-                                   n_resamples=args.n_resamples, header=header)
-        if args.kind in ("all", "weather"):
-            m = R.canonical_method(args.method)
-            try:
-                safe = m.replace(",", "_").replace("=", "-")
-                written += plot_weather(res, args.suite, m, out / f"weather_{args.suite}_{safe}", labels,
-                                         header=header)
-            except ValueError as e:
-                if args.kind == "weather":
-                    raise
-                print(f"ablate plot: skipping the weather plot: {e}", file=sys.stderr)
+        written = _plots(res, args, parse_labels(args.label), header_line(args._argv))
     except ValueError as e:
         print(f"ablate plot: error: {e}", file=sys.stderr)
         return 2

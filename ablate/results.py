@@ -12,7 +12,9 @@ Two frames, used by `ablate.tables` and `ablate.plots`:
 ``method`` identifies a configuration independent of its seed: the fusion name, plus
 ``,pos_enc=...`` / ``,sensor_enc=...`` when an encoding differs from the fusion's default, plus
 ``,key=value`` for every other config field that varies between the loaded runs (e.g. a
-``--grid train.lr=...`` axis). ``method_label`` turns it into a readable row label.
+``--grid train.lr=...`` axis). ``method_label`` turns it into a readable row label and
+``default_order`` sorts the rows, from the labels, roles and table order the fusions declare
+(``fusions.registry``).
 
 Sources: run directories (``results/<run>/{config.json, metrics.json, routes/<suite>.jsonl}``),
 a summary CSV (``method,suite,seed,DS,RC,IS,Ped,Veh,Stat,Red,OR,Dev,TO,Block``) and CARLA
@@ -43,7 +45,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, off_route_m, score_route
+from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, aggregate, off_route_m, score_route
+from fusions import registry
 
 SCORES = ("DS", "RC", "IS")
 RATES = KINDS                       # Ped Veh Stat Red OR Dev TO Block
@@ -51,23 +54,6 @@ METRICS = SCORES + RATES
 CSV_COLUMNS = ("method", "suite", "seed") + METRICS
 HIGHER_IS_BETTER = {m: m in SCORES for m in METRICS}
 
-#: Paper order of the baselines (above the separating line) and their labels.
-BASELINES = ("latent", "late", "geometric", "transfuser")
-DEFAULT_LABELS = {
-    "latent": "Latent TransFuser",
-    "late": "Late Fusion",
-    "geometric": "Geometric Fusion",
-    "transfuser": "TransFuser",
-    "spatial": "Ours",
-    "camera_only": "Camera only",
-    "lidar_only": "LiDAR only",
-}
-#: Fallback encoding defaults per fusion (pos_enc, sensor_enc) when the registry is absent.
-_FALLBACK_DEFAULTS = {
-    "spatial": ("sinusoidal", True),
-    "transfuser": ("learned", False),
-    "latent": ("learned", False),
-}
 #: Config fields that never make two runs different methods.
 _IGNORED_FIELDS = {
     "seed", "fusion", "results_dir", "model.pos_enc", "model.sensor_enc", "data.workers",
@@ -91,17 +77,12 @@ def _as_bool(v) -> bool | None:
 
 
 def fusion_defaults(fusion: str) -> tuple[str, bool]:
-    """(pos_enc, sensor_enc) defaults of a fusion: from fusions.registry if available."""
-    try:
-        from fusions.registry import fusion_defaults as reg_defaults  # noqa: PLC0415
-        d = reg_defaults(fusion)
-        pe = d.get("pos_enc") if isinstance(d, dict) else getattr(d, "pos_enc", None)
-        se = d.get("sensor_enc") if isinstance(d, dict) else getattr(d, "sensor_enc", None)
-        if pe is not None and _as_bool(se) is not None:
-            return str(pe), bool(_as_bool(se))
-    except Exception:  # noqa: BLE001 - registry missing or fusion unknown: use the fallback
-        pass
-    return _FALLBACK_DEFAULTS.get(fusion, ("none", False))
+    """(pos_enc, sensor_enc) defaults of a registered fusion; ("none", False) for a fusion not
+    registered here (a run of an uninstalled plugin), so its id names every encoding that is on."""
+    if fusion not in registry.list_fusions():
+        return "none", False
+    d = registry.fusion_defaults(fusion)
+    return d["pos_enc"], d["sensor_enc"]
 
 
 def method_id(fusion: str, pos_enc=None, sensor_enc=None, extra: dict | None = None) -> str:
@@ -118,24 +99,26 @@ def method_id(fusion: str, pos_enc=None, sensor_enc=None, extra: dict | None = N
     return ",".join(parts)
 
 
-_LABEL_TO_ID = {v.lower(): k for k, v in DEFAULT_LABELS.items()}
-
-
 def canonical_method(name: str) -> str:
     """Map a paper label ("TransFuser", "Ours") to its method id; other names unchanged."""
-    return _LABEL_TO_ID.get(str(name).strip().lower(), str(name).strip())
+    return registry.fusion_by_label(name) or str(name).strip()
+
+
+def _paper_label(fusion: str) -> str | None:
+    return registry.fusion_label(fusion) if fusion in registry.list_fusions() else None
 
 
 def method_label(mid: str, labels: dict | None = None) -> str:
-    """Readable row label: user labels first, then the paper's names, e.g.
+    """Readable row label: user labels first, then the fusions' paper labels, e.g.
     ``spatial,sensor_enc=off`` -> "Ours w/o sensor enc."."""
     labels = labels or {}
     if mid in labels:
         return labels[mid]
     base, *parts = mid.split(",")
-    if base not in DEFAULT_LABELS and not parts:
+    paper = _paper_label(base)
+    if paper is None and not parts:
         return mid
-    text = labels.get(base, DEFAULT_LABELS.get(base, base))
+    text = labels.get(base, paper or base)
     extras = []
     for p in parts:
         k, _, v = p.partition("=")
@@ -150,22 +133,21 @@ def method_label(mid: str, labels: dict | None = None) -> str:
     return text
 
 
+def _row_key(mid: str, rows: list[str]) -> tuple:
+    base, *parts = mid.split(",")
+    role = registry.fusion_role(base) if base in rows else None
+    if role == "baseline" and not parts:                  # above the line, in table order
+        return (0, rows.index(base), 0, mid)
+    group = {"ours": 0, "baseline": 1, "control": 2}.get(role, 3)
+    pos = rows.index(base) if role in ("ours", "control") else 0
+    return (1, group, pos, len(parts), mid)
+
+
 def default_order(methods) -> list[str]:
-    """Baselines in paper order, then Ours and its ablations, single-sensor controls, rest."""
-    methods = list(dict.fromkeys(methods))
-
-    def key(m):
-        base, *parts = m.split(",")
-        if base in BASELINES and not parts:
-            return (0, BASELINES.index(base), m)
-        rank = {"spatial": 0, "camera_only": 2, "lidar_only": 3}.get(base, 1 if base in BASELINES else 4)
-        return (1, rank, len(parts), m)
-
-    return sorted(methods, key=key)
-
-
-def is_baseline(mid: str) -> bool:
-    return mid in BASELINES
+    """The baselines in table order, then each "ours" fusion with its ablations, the baselines'
+    ablations, the controls and anything unregistered (roles and order from fusions.registry)."""
+    rows = registry.list_fusions(table=True)
+    return sorted(dict.fromkeys(methods), key=lambda m: _row_key(m, rows))
 
 
 # --------------------------------------------------------------------------- run directories
@@ -245,39 +227,48 @@ def _frame(rows, columns) -> pd.DataFrame:
     return df[columns + [c for c in df.columns if c not in columns]]
 
 
+def _varying_fields(flats) -> list[str]:
+    """Config fields that vary between the loaded runs: they become part of the method id."""
+    keys = set().union(*map(set, flats)) if flats else set()
+    return sorted(k for k in keys - _IGNORED_FIELDS
+                  if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1)
+
+
+def _run_rows(d: Path, metrics: dict, config: dict, flat: dict, varying) -> tuple[list, list]:
+    """(runs rows, routes rows) of one run directory: one runs row per suite it has results for."""
+    fusion = metrics.get("fusion") or config.get("fusion", "unknown")
+    pe = metrics.get("pos_enc", flat.get("model.pos_enc"))
+    se = metrics.get("sensor_enc", flat.get("model.sensor_enc"))
+    seed = metrics.get("seed", config.get("seed"))
+    mid = method_id(fusion, pe, se, {k: flat.get(k) for k in varying})
+    name = metrics.get("run", d.name)
+    suites = metrics.get("suites", {})
+    finished = [p.stem for p in sorted((d / "routes").glob("*.jsonl")) if not p.name.startswith(".")]
+    runs, routes = [], []
+    for suite in dict.fromkeys(list(suites) + finished):      # .<suite>.partial.jsonl: mid-evaluation
+        recs = read_routes(d, suite)
+        m = dict(suites.get(suite) or {})
+        if not m and recs:
+            m = aggregate(recs)
+        runs.append({"run": name, "method": mid, "fusion": fusion, "pos_enc": pe, "sensor_enc": se,
+                     "seed": seed, "suite": suite, "source": str(d),
+                     **{k: m.get(k, np.nan) for k in (*METRICS, "km_driven", "n_routes")}})
+        routes += [{"run": name, "method": mid, "seed": seed, **route_row(r)} for r in recs]
+    return runs, routes
+
+
 def load_runs(paths) -> Results:
     """Read run directories (or roots holding them) into the runs and routes frames."""
-    dirs = find_run_dirs(paths)
     metas = []
-    for d in dirs:
-        metrics = _read_json(d / "metrics.json")
+    for d in find_run_dirs(paths):
         config = _read_json(d / "config.json")
-        metas.append((d, metrics, config, _flatten(config)))
-    # config fields that vary between the loaded runs become part of the method id
-    keys = set().union(*(set(m[3]) for m in metas)) if metas else set()
-    varying = sorted(k for k in keys - _IGNORED_FIELDS
-                     if len({json.dumps(m[3].get(k), sort_keys=True) for m in metas}) > 1)
+        metas.append((d, _read_json(d / "metrics.json"), config, _flatten(config)))
+    varying = _varying_fields([m[3] for m in metas])
     runs, routes = [], []
-    for d, metrics, config, flat in metas:
-        fusion = metrics.get("fusion") or config.get("fusion", "unknown")
-        pe = metrics.get("pos_enc", flat.get("model.pos_enc"))
-        se = metrics.get("sensor_enc", flat.get("model.sensor_enc"))
-        seed = metrics.get("seed", config.get("seed"))
-        mid = method_id(fusion, pe, se, {k: flat.get(k) for k in varying})
-        name = metrics.get("run", d.name)
-        suites = metrics.get("suites", {})
-        finished = [p.stem for p in sorted((d / "routes").glob("*.jsonl")) if not p.name.startswith(".")]
-        for suite in dict.fromkeys(list(suites) + finished):      # .<suite>.partial.jsonl: mid-evaluation
-            recs = read_routes(d, suite)
-            m = dict(suites.get(suite) or {})
-            if not m and recs:
-                from ablate.sim.scoring import aggregate  # noqa: PLC0415
-                m = aggregate(recs)
-            runs.append({"run": name, "method": mid, "fusion": fusion, "pos_enc": pe, "sensor_enc": se,
-                         "seed": seed, "suite": suite, "source": str(d),
-                         **{k: m.get(k, np.nan) for k in (*METRICS, "km_driven", "n_routes")}})
-            for r in recs:
-                routes.append({"run": name, "method": mid, "seed": seed, **route_row(r)})
+    for meta in metas:
+        r, rr = _run_rows(*meta, varying)
+        runs += r
+        routes += rr
     return Results(_frame(runs, RUN_COLUMNS), _frame(routes, ROUTE_COLUMNS))
 
 
@@ -324,6 +315,23 @@ def _carla_off_route_m(messages) -> float:
     return total
 
 
+def _carla_route(r: dict, i: int) -> dict:
+    """One leaderboard record -> the route columns (see load_carla_json)."""
+    sc, meta, inf = r.get("scores", {}), r.get("meta", {}), r.get("infractions", {})
+    rc = float(sc.get("score_route", 0.0))
+    length = float(meta.get("route_length", 0.0))
+    row = {"route_id": r.get("route_id", i), "map_name": meta.get("town", ""),
+           "weather": meta.get("weather", ""), "daylight": meta.get("daylight", ""),
+           "length_m": length, "completion": rc / 100.0, "status": r.get("status", ""),
+           "duration_s": float(meta.get("duration_game", 0.0) or 0.0),
+           "DS": float(sc.get("score_composed", 0.0)), "RC": rc, "IS": float(sc.get("score_penalty", 0.0))}
+    for ck, k in CARLA_KEYS.items():
+        row[k] = len(inf.get(ck, []) or [])
+    row["off_route_m"] = _carla_off_route_m(inf.get("outside_route_lanes"))
+    row["km_driven"] = max(0.0, min(rc, 100.0)) / 100.0 * length / 1000.0
+    return row
+
+
 def load_carla_json(path, method: str | None = None, suite: str = "longest6", seed=None) -> Results:
     """One CARLA leaderboard 1.0 result file (``_checkpoint.records``) as one run.
 
@@ -340,24 +348,8 @@ def load_carla_json(path, method: str | None = None, suite: str = "longest6", se
         raise ValueError(f"{path}: not a CARLA leaderboard result file (no _checkpoint.records)")
     method = canonical_method(method or path.stem)
     run = f"{method}@{path.stem}" if seed is None else f"{method}@{seed}"
-    rows = []
-    for i, r in enumerate(records):
-        sc = r.get("scores", {})
-        meta = r.get("meta", {})
-        inf = r.get("infractions", {})
-        rc = float(sc.get("score_route", 0.0))
-        length = float(meta.get("route_length", 0.0))
-        row = {"run": run, "method": method, "seed": seed, "suite": suite,
-               "route_id": r.get("route_id", i), "map_name": meta.get("town", ""),
-               "weather": meta.get("weather", ""), "daylight": meta.get("daylight", ""),
-               "length_m": length, "completion": rc / 100.0, "status": r.get("status", ""),
-               "duration_s": float(meta.get("duration_game", 0.0) or 0.0),
-               "DS": float(sc.get("score_composed", 0.0)), "RC": rc, "IS": float(sc.get("score_penalty", 0.0))}
-        for ck, k in CARLA_KEYS.items():
-            row[k] = len(inf.get(ck, []) or [])
-        row["off_route_m"] = _carla_off_route_m(inf.get("outside_route_lanes"))
-        row["km_driven"] = max(0.0, min(rc, 100.0)) / 100.0 * length / 1000.0
-        rows.append(row)
+    ids = {"run": run, "method": method, "seed": seed, "suite": suite}
+    rows = [{**ids, **_carla_route(r, i)} for i, r in enumerate(records)]
     routes = _frame(rows, ROUTE_COLUMNS)
     agg = summarize_routes(routes)
     agg.update({"run": run, "method": method, "fusion": method.split(",")[0], "seed": seed,

@@ -1,10 +1,12 @@
 """`ablate bench model [--preset P] [--json]`: per fusion, parameters, training samples/s (fp32 and
-bf16 autocast), batch-1 inference latency, and each as a ratio to `late`, measured in one run.
+bf16 autocast), batch-1 inference latency, and each as a ratio to `REFERENCE` (late fusion),
+measured in one run.
 
 Fusions are measured round-robin (every round times each fusion once), so load from other jobs
 hits them alike; figures are medians over rounds. Training = forward, L1 loss, backward, AdamW
 step on a synthetic batch of the preset's sizes. Targets (quick preset, 2 cores): bf16 training
->= 300 samples/s for every fusion, token fusions >= 50% of late's, batch-1 latency <= 15 ms.
+>= 300 samples/s for every fusion, token fusions (`fusions.blocks.TokenFusion` subclasses)
+>= 50% of late's, batch-1 latency <= 15 ms.
 
 `--vary KEY=V1,V2` measures every fusion under each value of one config field in the same
 round-robin, so a change (e.g. `--vary model.stem=regnet,patch4`) is compared side by side;
@@ -19,7 +21,7 @@ import time
 
 from ablate import config
 
-TOKEN_FUSIONS = ("transfuser", "latent", "spatial")
+REFERENCE = "late"                             # the fusion the ratios are to
 TARGETS = {"train_bf16": 300.0, "token_ratio": 0.5, "latency_ms": 15.0}
 VARIABLE = ("model.", "sensors.")              # the fields --vary may change (they change the model)
 
@@ -125,24 +127,34 @@ def run(cfgs, fusions, batch_size, rounds, steps, progress=print):
         progress(f"round {r + 1}/{rounds} done")
     rows = [{"variant": c.variant, **c.summary(batch_size)} for c in cands]
     for r in rows:
-        late = next((x for x in rows if x["fusion"] == "late" and x["variant"] == r["variant"]), None)
+        late = next((x for x in rows if x["fusion"] == REFERENCE and x["variant"] == r["variant"]), None)
         for k in ("train_fp32", "train_bf16", "latency_ms"):
             r[f"{k}_vs_late"] = r[k] / late[k] if late else None
     return rows
 
 
+def is_token_fusion(name: str) -> bool:
+    from fusions.blocks import TokenFusion
+    from fusions.registry import get_fusion
+    return issubclass(get_fusion(name), TokenFusion)
+
+
+def _misses(r) -> list[str]:
+    name, t = r["fusion"], TARGETS
+    miss = []
+    if r["train_bf16"] < t["train_bf16"]:
+        miss.append(f"{name}: bf16 training {r['train_bf16']:.0f} < {t['train_bf16']:.0f} samples/s")
+    ratio = r["train_bf16_vs_late"]
+    if is_token_fusion(name) and ratio is not None and ratio < t["token_ratio"]:
+        miss.append(f"{name}: bf16 training at {ratio:.0%} of late's")
+    if r["latency_ms"] > t["latency_ms"]:
+        miss.append(f"{name}: batch-1 latency {r['latency_ms']:.1f} > {t['latency_ms']:.0f} ms")
+    return miss
+
+
 def check_targets(rows) -> list[str]:
     """Human-readable misses of the quick-preset targets (empty = all met)."""
-    miss = []
-    for r in rows:
-        if r["train_bf16"] < TARGETS["train_bf16"]:
-            miss.append(f"{r['fusion']}: bf16 training {r['train_bf16']:.0f} < {TARGETS['train_bf16']:.0f} samples/s")
-        if r["fusion"] in TOKEN_FUSIONS and r["train_bf16_vs_late"] is not None \
-                and r["train_bf16_vs_late"] < TARGETS["token_ratio"]:
-            miss.append(f"{r['fusion']}: bf16 training at {r['train_bf16_vs_late']:.0%} of late's")
-        if r["latency_ms"] > TARGETS["latency_ms"]:
-            miss.append(f"{r['fusion']}: batch-1 latency {r['latency_ms']:.1f} > {TARGETS['latency_ms']:.0f} ms")
-    return miss
+    return [m for r in rows for m in _misses(r)]
 
 
 def format_table(rows) -> str:
@@ -156,8 +168,9 @@ def format_table(rows) -> str:
             variant = r["variant"]
             lines.append(f"[{variant}]")
         lines.append(f"{r['fusion']:<12} {r['params']:>11,} {r['train_fp32']:>8.0f} {r['train_bf16']:>8.0f} "
-                     f"{r['latency_ms']:>6.1f} {r['latency_bf16_ms']:>7.1f} | {ratio(r['train_fp32_vs_late'])} "
-                     f"{ratio(r['train_bf16_vs_late'])} {ratio(r['latency_ms_vs_late'])}")
+                     f"{r['latency_ms']:>6.1f} {r['latency_bf16_ms']:>7.1f} | "
+                     f"{ratio(r['train_fp32_vs_late'])} {ratio(r['train_bf16_vs_late'])} "
+                     f"{ratio(r['latency_ms_vs_late'])}")
     return "\n".join(lines)
 
 
