@@ -138,38 +138,11 @@ def compose(camera, lidar, scene, calib, caption: str = "", target_point=None, h
 
 
 # ---------------------------------------------------------------------------- sources ----
-def _scene_of(env):
-    """The env's current Scene (the world developer's accessor)."""
-    for name in ("scene", "current_scene", "get_scene"):
-        attr = getattr(env, name, None)
-        if attr is not None:
-            return attr() if callable(attr) else attr
-    inner = getattr(env, "unwrapped", None)
-    if inner is not None and inner is not env:
-        return _scene_of(inner)
-    raise AttributeError("the env exposes no scene() accessor")
-
-
-def _driver(env):
-    """The expert's act(obs) if it is available, else a plain pure-pursuit on the target point."""
-    try:
-        from ablate.sim.expert import Expert
-    except ImportError:
-        print("ablate render: ablate.sim.expert not available, following the target point instead",
-              file=sys.stderr)
-
-        def follow(obs):
-            tx, ty = (float(v) for v in obs["target_point"])
-            steer = float(np.clip(-2.0 * np.arctan2(ty, max(tx, 1.0)), -1, 1))   # +steer = right
-            accel = float(np.clip(0.5 * (6.0 - float(obs["speed"])), -1, 1))
-            return np.array([accel, steer], np.float32)
-        return follow
-    expert = Expert(env)
-    return lambda obs: expert.act()
-
-
 def _frames_from_route(cfg, args, n_steps: int, keep):
+    """The expert drives the chosen route; (obs, scene, info, step) of the steps `keep` picks
+    and of the last one."""
     from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
     from ablate.sim.suites import get_suite
 
     try:
@@ -181,35 +154,41 @@ def _frames_from_route(cfg, args, n_steps: int, keep):
     route = routes[args.route]
     env = DrivingEnv(route, cfg, sensors=True, seed=args.seed)
     obs, info = env.reset(seed=args.seed)
-    act = _driver(env)
+    expert = Expert(env)
     out = []
     for step in range(n_steps + 1):
         if keep(step):
-            out.append((obs, _scene_of(env), info, step))
+            out.append((obs, env.scene(), info, step))
         if step == n_steps:
             break
-        obs, _, terminated, truncated, info = env.step(act(obs))
+        obs, _, terminated, truncated, info = env.step(expert.act())
         if terminated or truncated:
-            out.append((obs, _scene_of(env), info, step + 1))
+            out.append((obs, env.scene(), info, step + 1))
             break
     env.close()
     return route, out
 
 
-def main(args) -> int:
+def _output_of(args) -> Path:
+    """The checked --out path (and the checked --weather / --daylight)."""
     from ablate.sim.scene import DAYLIGHTS, WEATHERS
-    from ablate.sim.sensors import SensorRig
-    from fusions.calibration import Calibration
-
-    cfg = config.from_args(args)
     checks = (("--weather", args.weather, WEATHERS), ("--daylight", args.daylight, DAYLIGHTS))
     for flag, value, known in checks:
         if value is not None and value not in known:
             raise config.ConfigError(f"{flag} {value!r}: known are {', '.join(known)}")
     out = Path(args.out or ("render_demo.png" if args.demo else f"render_{args.suite}_{args.route}.png"))
-    kind = out.suffix.lower()
-    if kind not in (".png", ".gif", ".mp4"):
+    if out.suffix.lower() not in (".png", ".gif", ".mp4"):
         raise config.ConfigError(f"--out {out}: use a .png, .gif or .mp4 file")
+    return out
+
+
+def main(args) -> int:
+    from ablate.sim.sensors import SensorRig
+    from fusions.calibration import Calibration
+
+    cfg = config.from_args(args)
+    out = _output_of(args)
+    kind = out.suffix.lower()
     clip = kind in (".gif", ".mp4")
     n_steps = args.steps if args.steps is not None else (120 if clip else 40)
     calib = Calibration.from_sensor_config(cfg.sensors)
@@ -227,27 +206,36 @@ def main(args) -> int:
         route, items = _frames_from_route(cfg, args, n_steps, keep)
         if not clip:
             items = items[-1:]
-        title = f"{args.suite} #{args.route} {getattr(route, 'map_name', '')}"
+        title = f"{args.suite} #{args.route} {route.map_name}"
     images = []
     for obs, scene, info, step in items:
-        if override:
+        if override:       # the same moment under other conditions
             scene = dataclasses.replace(scene, **override)
             obs = {**obs, **rig.observe(scene, rng)}
-        speed = obs.get("speed")
-        sp = f"  v={float(np.asarray(speed).reshape(-1)[0]):.1f} m/s" if speed is not None else ""
         caption = (f"{title}  {scene.weather}/{scene.daylight}  t={float(info.get('t', scene.t)):.1f}s"
-                   f"  step {step}{sp}  preset {cfg.preset}")
+                   f"  step {step}{_speed_label(obs)}  preset {cfg.preset}")
         images.append(compose(obs["camera"], obs["lidar"], scene, calib, caption, obs.get("target_point")))
+    _save(images, out, cfg.world.sim_hz, max(1, args.every))
+    print(f"wrote {out} ({len(images)} frame{'s' if len(images) != 1 else ''})")
+    return 0
+
+
+def _speed_label(obs) -> str:
+    speed = obs.get("speed")
+    return f"  v={float(np.asarray(speed).reshape(-1)[0]):.1f} m/s" if speed is not None else ""
+
+
+def _save(images, out: Path, sim_hz: float, every: int) -> None:
+    """A .png of the last image, or a .gif / .mp4 clip of all of them (one per `every` steps)."""
     out.parent.mkdir(parents=True, exist_ok=True)
+    kind = out.suffix.lower()
     if kind == ".png":
         images[-1].save(out)
     elif kind == ".gif":
-        ms = int(1000 * max(1, args.every) / cfg.world.sim_hz)
+        ms = int(1000 * every / sim_hz)
         images[0].save(out, save_all=True, append_images=images[1:], duration=ms, loop=0, optimize=False)
     else:
-        _write_mp4(images, out, cfg.world.sim_hz / max(1, args.every))
-    print(f"wrote {out} ({len(images)} frame{'s' if len(images) != 1 else ''})")
-    return 0
+        _write_mp4(images, out, sim_hz / every)
 
 
 def _write_mp4(images, out: Path, fps: float) -> None:

@@ -1,31 +1,42 @@
 """The privileged expert: completes routes, obeys lights, yields, avoids statics (tiny preset)."""
 
+import json
+
 import numpy as np
 from test_env import clear, place_on_route
 
 from ablate import config as C
+from ablate.evaluate import evaluate
 from ablate.sim import env as E
 from ablate.sim import expert as X
 from ablate.sim.actors import Pedestrian
 from ablate.sim.scene import GREEN, RED
-from ablate.sim.scoring import aggregate, score_route
+from ablate.sim.scoring import RouteRecord, aggregate, score_route
 from ablate.sim.suites import get_route, get_suite
 
 CFG = C.preset("tiny")
 
 
-def test_expert_completes_a_tiny_route_without_infractions():
-    rec = X.drive_route(get_route("longest6", 0, CFG.world), CFG)
+def _expert_records(suite, out_dir, routes=None):
+    """The expert through the real evaluation path: its metrics and routes/<suite>.jsonl."""
+    metrics = evaluate(CFG, "expert", suite, out_dir, workers=1, progress=False, routes=routes)
+    lines = (out_dir / "routes" / f"{suite}.jsonl").read_text().splitlines()
+    return metrics, [RouteRecord.from_dict(json.loads(line)) for line in lines]
+
+
+def test_expert_completes_a_tiny_route_without_infractions(tmp_path):
+    _, (rec,) = _expert_records("longest6", tmp_path, routes=[get_route("longest6", 0, CFG.world)])
     assert rec.status == "Completed", rec.status
     assert rec.events == [] and rec.off_route_m == 0.0
     assert score_route(rec) == {"DS": 100.0, "RC": 100.0, "IS": 1.0}
 
 
-def test_drive_suite_returns_records_in_order():
-    recs = X.drive_suite("town05long", CFG, workers=1)
+def test_expert_evaluation_writes_records_in_order(tmp_path):
+    metrics, recs = _expert_records("town05long", tmp_path)
     assert [r.route_id for r in recs] == [s.index for s in get_suite("town05long", CFG.world)]
     m = aggregate(recs)
     assert m["n_routes"] == len(recs) and m["km_driven"] > 0
+    assert metrics["n_routes"] == m["n_routes"] and metrics["km_driven"] == m["km_driven"]
 
 
 def _env(index=0, cfg=CFG):
@@ -61,7 +72,8 @@ def test_expert_goes_on_green():
     env = _env(0)
     s_stop, j, arm = env.route.stops[0]
     J = env.world.junctions[j]
-    env.t = float(next(t for t in np.arange(0, 400, 0.5) if all(J.state(arm, t + d) == GREEN for d in range(8))))
+    env.t = float(next(t for t in np.arange(0, 400, 0.5)
+                       if all(J.state(arm, t + d) == GREEN for d in range(8))))
     place_on_route(env, s_stop - 20.0, speed=8.0)
     ex = X.Expert(env)
     for _ in range(40):

@@ -32,6 +32,7 @@ from gymnasium import spaces
 
 from ablate.sim.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
 from ablate.sim.frames import world_to_ego, world_yaw_to_ego
+from ablate.sim.scenarios import attach_scenarios
 from ablate.sim.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
 from ablate.sim.scoring import EventLog, RouteRecord
 from ablate.sim.suites import RouteSpec, get_route
@@ -81,6 +82,10 @@ def obb_overlap(c1, h1, s1, c2, h2, s2) -> bool:
     return True
 
 
+def _collision_kind(o) -> str:
+    return "Ped" if isinstance(o, Pedestrian) else "Veh" if isinstance(o, TrafficVehicle) else "Stat"
+
+
 def _seg_cross(p0, p1, q0, q1) -> bool:
     def orient(a, b, c):
         return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
@@ -106,12 +111,7 @@ class DrivingEnv(gym.Env):
                "speed": spaces.Box(0.0, 50.0, (), np.float32)}
         self.rig = None
         if self.use_sensors:
-            try:
-                from ablate.sim.sensors import SensorRig
-            except ImportError as e:  # pragma: no cover - depends on the sensors issue
-                raise RuntimeError("DrivingEnv(sensors=True) needs ablate/sim/sensors.py (SensorRig); "
-                                   "it is missing or fails to import — use sensors=False for "
-                                   f"vector-only observations ({e})") from e
+            from ablate.sim.sensors import SensorRig      # only sensor envs pay for the renderer
             from fusions.calibration import Calibration
             self.calibration = Calibration.from_sensor_config(cfg.sensors)
             self.rig = SensorRig(cfg.sensors, self.calibration)
@@ -122,12 +122,22 @@ class DrivingEnv(gym.Env):
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.time_budget = TO_BASE_S + self.route.length / TO_SPEED
+        self._index_stop_lines()
+        self._index_fixed_boxes()
+        self.ego = None
+
+    def _index_stop_lines(self) -> None:
+        """(end a, end b, junction, arm) of every stop line, and their midpoints for the red-light check."""
         self._stoplines = []
         for J in self.world.junctions:
             for ai, seg in enumerate(J.stop_lines):
                 if seg is not None:
                     self._stoplines.append((seg[0], seg[1], J.idx, ai))
-        self._sl_mid = np.array([(a + b) / 2 for a, b, _, _ in self._stoplines]) if self._stoplines else np.zeros((0, 2))
+        mids = [(a + b) / 2 for a, b, _, _ in self._stoplines]
+        self._sl_mid = np.array(mids) if mids else np.zeros((0, 2))
+
+    def _index_fixed_boxes(self) -> None:
+        """The map's poles and railings as obstacles, with positions and reach for quick range tests."""
         fb = self.world.fixed_boxes
         self._fixed = [StaticObstacle(xy, yaw, size, 1_000_000 + i, color, label=kind)
                        for i, (xy, yaw, size, z0, kind, color) in enumerate(fb)]
@@ -135,7 +145,6 @@ class DrivingEnv(gym.Env):
             ob.box_kind = POLE if kind == "pole" else STATIC
         self._fixed_xy = np.array([o.position for o in self._fixed]) if self._fixed else np.zeros((0, 2))
         self._fixed_r = np.array([o.size[0] / 2 + 3.0 for o in self._fixed]) if self._fixed else np.zeros(0)
-        self.ego = None
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options=None):
@@ -152,7 +161,6 @@ class DrivingEnv(gym.Env):
         self.ego = EgoVehicle(p0.copy(), float(r.heading[0]), float(min(r.speed[0], 4.0)))
         self.actors = ActorManager(self.world, self.rng, self.cfg.world.density, self.dt)
         self.actors.place_statics(r)
-        from ablate.sim.scenarios import attach_scenarios
         self.scenarios = attach_scenarios(self)
         self.actors.populate(self.ego)
         self.t = 0.0
@@ -212,19 +220,24 @@ class DrivingEnv(gym.Env):
         return e.position + (e.LENGTH / 2) * np.array([math.cos(e.heading), math.sin(e.heading)])
 
     def _add(self, kind, actor_id=None, value=0.0) -> None:
-        if self.log.add(kind, self.t, float(self.ego.position[0]), float(self.ego.position[1]), actor_id, value):
+        x, y = float(self.ego.position[0]), float(self.ego.position[1])
+        if self.log.add(kind, self.t, x, y, actor_id, value):
             self.new_events.append(kind)
 
     def _check_events(self) -> None:
+        self._check_collisions()
+        self._check_red_light()
+        self._check_off_route()
+
+    def _check_collisions(self) -> None:
+        """Collisions with actors (grid) and fixed boxes (poles, railings)."""
         e = self.ego
         esize = (e.LENGTH, e.WIDTH)
-        # collisions with actors (grid) and fixed boxes (poles, railings)
         for o in self.actors.grid.query(e.position, 9.0):
             if getattr(o, "done", False) and isinstance(o, Pedestrian) and getattr(o, "hit", False):
                 continue
             if obb_overlap(e.position, e.heading, esize, o.position, o.heading, o.size[:2]):
-                kind = "Ped" if isinstance(o, Pedestrian) else "Veh" if isinstance(o, TrafficVehicle) else "Stat"
-                self._add(kind, o.actor_id)
+                self._add(_collision_kind(o), o.actor_id)
                 if isinstance(o, TrafficVehicle):
                     o.crashed = True
                 if isinstance(o, Pedestrian):
@@ -235,7 +248,9 @@ class DrivingEnv(gym.Env):
                 o = self._fixed[k]
                 if obb_overlap(e.position, e.heading, esize, o.position, o.heading, o.size[:2]):
                     self._add("Stat", o.actor_id)
-        # red light: the front crosses a stop line (entering the junction) on red
+
+    def _check_red_light(self) -> None:
+        """Red light: the front crosses a stop line (entering the junction) on red."""
         front = self._front()
         if len(self._sl_mid):
             d = np.hypot(*(self._sl_mid - front[None]).T)
@@ -247,7 +262,10 @@ class DrivingEnv(gym.Env):
                     if float(u @ (front - self._front_prev)) > 0 and J.state(arm, self.t) == RED:
                         self._add("Red", f"J{j}:{arm}")
         self._front_prev = front
-        # off-route: not on a lane driven in this direction
+
+    def _check_off_route(self) -> None:
+        """Off-route: not on a lane driven in this direction (stretches add up until back on)."""
+        e = self.ego
         moved = e.speed * self.dt
         if not self.world.on_route_lanes(e.position, e.heading):
             self._or_run += moved
@@ -303,12 +321,19 @@ class DrivingEnv(gym.Env):
 
     def _info(self) -> dict:
         e = self.ego
-        return {"ego_pose": np.array([e.position[0], e.position[1], e.heading], np.float64), "t": float(self.t),
-                "progress_m": float(self.progress), "route_length_m": float(self.route.length),
-                "new_events": list(self.new_events)}
+        return {"ego_pose": np.array([e.position[0], e.position[1], e.heading], np.float64),
+                "t": float(self.t), "progress_m": float(self.progress),
+                "route_length_m": float(self.route.length), "new_events": list(self.new_events)}
 
     def scene(self) -> Scene:
         """The 2.5-D snapshot for the sensors: boxes and light heads in the ego frame."""
+        e = self.ego
+        return Scene(map=self.world.raster, ego_xy=e.position.copy(), ego_heading=float(e.heading),
+                     boxes=self._scene_boxes(), lights=self._scene_lights(), weather=self.spec_route.weather,
+                     daylight=self.spec_route.daylight, t=float(self.t))
+
+    def _scene_boxes(self) -> Boxes:
+        """Actors (hit pedestrians lie down: not drawn) and fixed boxes within SCENE_RANGE_M."""
         e = self.ego
         objs = self.actors.grid.query(e.position, SCENE_RANGE_M)
         fixed = []
@@ -317,34 +342,34 @@ class DrivingEnv(gym.Env):
             fixed = [self._fixed[k] for k in np.nonzero(d < SCENE_RANGE_M + self._fixed_r)[0]]
         objs = [o for o in objs if not (isinstance(o, Pedestrian) and getattr(o, "hit", False))] + fixed
         n = len(objs)
-        if n:
-            xy = np.array([o.position for o in objs])
-            yaw = np.array([o.heading for o in objs])
-            size = np.array([o.size for o in objs], np.float32)
-            kind = np.array([getattr(o, "box_kind", o.kind) for o in objs], np.uint8)
-            boxes = Boxes(world_to_ego(xy, e.position, e.heading).astype(np.float32),
-                          world_yaw_to_ego(yaw, e.heading).astype(np.float32), size,
-                          np.zeros(n, np.float32), np.array([o.color for o in objs], np.uint8), kind,
-                          np.array([bool(getattr(o, "braking", False)) for o in objs]),
-                          np.array([o.actor_id for o in objs], np.int64))
-        else:
-            boxes = Boxes.empty()
+        if not n:
+            return Boxes.empty()
+        xy = np.array([o.position for o in objs])
+        yaw = np.array([o.heading for o in objs])
+        size = np.array([o.size for o in objs], np.float32)
+        kind = np.array([getattr(o, "box_kind", o.kind) for o in objs], np.uint8)
+        return Boxes(world_to_ego(xy, e.position, e.heading).astype(np.float32),
+                     world_yaw_to_ego(yaw, e.heading).astype(np.float32), size,
+                     np.zeros(n, np.float32), np.array([o.color for o in objs], np.uint8), kind,
+                     np.array([bool(getattr(o, "braking", False)) for o in objs]),
+                     np.array([o.actor_id for o in objs], np.int64))
+
+    def _scene_lights(self) -> LightHeads:
+        """The heads of signalised junctions within SCENE_RANGE_M, with their current state."""
+        e = self.ego
         heads = []
         for J in self.world.junctions:
             if not J.signalised or np.hypot(*(J.centre - e.position)) > SCENE_RANGE_M + J.h:
                 continue
             for xyz, facing, arm in J.heads:
                 heads.append((xyz, facing, J.state(arm, self.t)))
-        if heads:
-            xyz = np.array([h[0] for h in heads])
-            exy = world_to_ego(xyz[:, :2], e.position, e.heading)
-            lights = LightHeads(np.concatenate([exy, xyz[:, 2:]], 1).astype(np.float32),
-                                world_yaw_to_ego(np.array([h[1] for h in heads]), e.heading).astype(np.float32),
-                                np.array([h[2] for h in heads], np.uint8))
-        else:
-            lights = LightHeads.empty()
-        return Scene(map=self.world.raster, ego_xy=e.position.copy(), ego_heading=float(e.heading), boxes=boxes,
-                     lights=lights, weather=self.spec_route.weather, daylight=self.spec_route.daylight, t=float(self.t))
+        if not heads:
+            return LightHeads.empty()
+        xyz = np.array([h[0] for h in heads])
+        exy = world_to_ego(xyz[:, :2], e.position, e.heading)
+        facing = world_yaw_to_ego(np.array([h[1] for h in heads]), e.heading)
+        return LightHeads(np.concatenate([exy, xyz[:, 2:]], 1).astype(np.float32), facing.astype(np.float32),
+                          np.array([h[2] for h in heads], np.uint8))
 
 
 def make_env(suite: str, route: int = 0, preset: str = "quick", sensors: bool = True, seed: int | None = None,

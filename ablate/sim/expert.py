@@ -13,17 +13,21 @@ Rules (docs/benchmark.md states the numbers):
 * avoids static obstacles that block its lane by a lane change to a free same-direction lane
   (a lateral offset of one lane width), waiting behind the obstacle until the gap is free.
 
-`drive_suite` drives the expert over a suite (optionally on a process pool) and returns the
-RouteRecords; `ablate evaluate --agent expert` reuses it.
+`Expert.act` composes four parts, each a group of methods below: the lateral plan (avoidance
+zones, route lane changes, pure pursuit, the swept arc while swinging round an obstacle), the
+reference speed, the corridor (what is in or will enter the ego's path) and the lights.
+`ablate evaluate --agent expert` drives it through `ablate.agent.ExpertAgent`.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from ablate.sim.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
+from ablate.sim.env import obb_overlap
 from ablate.sim.scene import RED, YELLOW
 from ablate.sim.world import LANE_W
 
@@ -31,11 +35,27 @@ BRAKE_START_M = 25.0     # never starts braking for a red light earlier than thi
 A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
 B_COMF = 2.5             # comfortable deceleration, m/s^2
 YELLOW_B = 3.5           # stops for yellow only if it can with this deceleration
+TAUS_VEHICLE = (0.5, 1.0, 1.5, 2.0, 2.5)          # prediction times of vehicles, s
+TAUS_PEDESTRIAN = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # and of pedestrians
 
 
 def _smooth(x):
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3 - 2 * x)
+
+
+@dataclass
+class _Path:
+    """The route window one step plans on: points [i0, i1) of the route and the ego on it."""
+    route: object
+    i0: int
+    i1: int
+    P0: np.ndarray          # [n,2] route points
+    hd: np.ndarray          # [n] their headings
+    S: np.ndarray           # [n] their route distance
+    normals: np.ndarray     # [n,2] unit normals (right +, the offset direction)
+    ego_s: float            # the ego projected on the window: route distance
+    ego_lat: float          # and lateral offset (right +)
 
 
 class Expert:
@@ -123,7 +143,6 @@ class Expert:
     def _swept_gap(self, objs, steer, reach: float):
         """Distance along the ego's arc (current steering) to the first pose whose footprint
         overlaps one of objs; None if the arc is clear for `reach` metres."""
-        from ablate.sim.env import obb_overlap
         if not objs:
             return None
         e = self.env.ego
@@ -156,41 +175,50 @@ class Expert:
 
     # ---------------------------------------------------------------- main
     def act(self, obs=None) -> np.ndarray:
-        env = self.env
-        e = env.ego
-        v = float(e.speed)
+        """The next action; obs is ignored (the expert reads the simulator state)."""
+        v = float(self.env.ego.speed)
+        path = self._window(v)
+        off, hold_gap = self._lateral_offset(path)
+        P = path.P0 + off[:, None] * path.normals
+        v_ref = self._reference_speed(path)
+        objs = self.env.actors.grid.query(self.env.ego.position, 60.0)
+        gaps = self._corridor_gaps(objs, P, path, v)
+        steer, swing_gap = self._steer_clear(objs, P, path, off, v)
+        if swing_gap is not None:
+            gaps.append((swing_gap, 0.0))
+        if hold_gap is not None:
+            gaps.append((max(hold_gap, 0.0), 0.0))
+        stop_gap = self._light_gap(path.ego_s, v, EgoVehicle.LENGTH / 2)
+        if stop_gap is not None:
+            gaps.append((stop_gap, 0.0))
+        a_cmd = self._acceleration(v, v_ref, gaps)
+        return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
+
+    def _window(self, v: float) -> "_Path":
+        """The stretch of route around the ego that this step plans on, and the ego on it."""
+        e = self.env.ego
         r, i0, i1 = self._path(max(70.0, v * 7.0))
         P0, hd, S = r.xy[i0:i1], r.heading[i0:i1], r.s[i0:i1]
-        nrm = np.stack([-np.sin(hd), np.cos(hd)], 1)
         ego_s, ego_lat, _, _ = self._project(e.position[None], P0, hd, S)
-        ego_s, ego_lat = float(ego_s[0]), float(ego_lat[0])
-        half_l = EgoVehicle.LENGTH / 2
+        return _Path(r, i0, i1, P0, hd, S, np.stack([-np.sin(hd), np.cos(hd)], 1), float(ego_s[0]),
+                     float(ego_lat[0]))
 
-        # ---- static obstacles blocking the route: plan lane-change zones
+    # ---------------------------------------------------------------- lateral
+    def _lateral_offset(self, path: "_Path"):
+        """Lateral shift (right +) of each path point, and the gap to hold back by while a
+        route lane change waits for a free gap (None if none waits)."""
+        P0, hd, S, ego_s = path.P0, path.hd, path.S, path.ego_s
+        # static obstacles blocking the route: plan lane-change zones
         self._plan_zones(P0, hd, S, ego_s)
         off = np.zeros(len(S))
         for z in self.zones:
-            s_a, s_b, tl, started = z[:4]
-            full = self._lane_offset(P0, tl)
-            o = float(np.interp(s_a, S, full))
-            # gate: (re)check the target lane until we have moved over by a metre
-            if ego_s > s_a - 32.0 and (not started or abs(ego_lat) < 1.0) and ego_s < s_a:
-                now = self._lane_free(P0, hd, S, ego_s, s_b, o)
-                if now and not started:
-                    # ramp over from here if we start late (e.g. after waiting behind it)
-                    r0 = s_a - 26.0 if ego_s < s_a - 26.0 else ego_s - 1.0
-                    z[4:6] = [r0, max(10.0, min(20.0, s_a - 4.0 - r0))]
-                started = z[3] = now
-            if not started:
-                continue
-            ramp_in = _smooth((S - z[4]) / z[5])      # fully over some metres before the obstacle
-            ramp_out = 1.0 - _smooth((S - s_b - 2.0) / 18.0)
-            prof = full * np.minimum(ramp_in, ramp_out)
-            off = np.where(np.abs(prof) > np.abs(off), prof, off)
+            prof = self._zone_profile(z, path)
+            if prof is not None:
+                off = np.where(np.abs(prof) > np.abs(off), prof, off)
         self.zones = [z for z in self.zones if z[1] + 20.0 > ego_s]
-        # ---- lane changes of the route itself (turn lanes, merges): only into a free gap
+        # lane changes of the route itself (turn lanes, merges): only into a free gap
         hold_gap = None
-        hold = self._route_lane_change(P0, hd, S, i0, ego_s, ego_lat)
+        hold = self._route_lane_change(P0, hd, S, path.i0, ego_s, path.ego_lat)
         if hold is not None and not any(z[3] and z[2] != hold[1] for z in self.zones):
             # (an avoidance zone into another lane has its own gating and wins)
             k_c, lane_a = hold
@@ -198,25 +226,102 @@ class Expert:
             mask = S >= S[k_c] - 22.0
             off = np.where(mask, keep, off)
             hold_gap = float(S[k_c] + 8.0 - ego_s - EgoVehicle.LENGTH / 2)
-        P = P0 + off[:, None] * nrm
+        return off, hold_gap
 
-        # ---- speed limit and curvature
+    def _zone_profile(self, z: list, path: "_Path"):
+        """The offset profile of one avoidance zone, or None while its target lane is not free
+        (a zone is [s_a, s_b, lane, started, ramp start, ramp length], updated here)."""
+        P0, hd, S, ego_s = path.P0, path.hd, path.S, path.ego_s
+        s_a, s_b, tl, started = z[:4]
+        full = self._lane_offset(P0, tl)
+        o = float(np.interp(s_a, S, full))
+        # gate: (re)check the target lane until we have moved over by a metre
+        if ego_s > s_a - 32.0 and (not started or abs(path.ego_lat) < 1.0) and ego_s < s_a:
+            now = self._lane_free(P0, hd, S, ego_s, s_b, o)
+            if now and not started:
+                # ramp over from here if we start late (e.g. after waiting behind it)
+                r0 = s_a - 26.0 if ego_s < s_a - 26.0 else ego_s - 1.0
+                z[4:6] = [r0, max(10.0, min(20.0, s_a - 4.0 - r0))]
+            started = z[3] = now
+        if not started:
+            return None
+        ramp_in = _smooth((S - z[4]) / z[5])      # fully over some metres before the obstacle
+        ramp_out = 1.0 - _smooth((S - s_b - 2.0) / 18.0)
+        return full * np.minimum(ramp_in, ramp_out)
+
+    def _steer_clear(self, objs, P, path: "_Path", off, v: float):
+        """Pure-pursuit steering and, while swinging around an obstacle, the free distance along
+        the arc of that steering (None if not swinging or the arc is clear)."""
+        e = self.env.ego
+        ego_s, S = path.ego_s, path.S
+        # while swinging around an obstacle: sweep the ego's footprint along the arc of the
+        # steering it is about to apply and stop short of anything it would touch
+        swinging = any(z[3] and z[4] - 2.0 < ego_s < z[1] + 20.0 for z in self.zones)
+        steer = self._steer(P, S, ego_s, v)
+        if not (objs and swinging):
+            return steer, None
+        near = [o for o in objs if isinstance(o, (TrafficVehicle, StaticObstacle))
+                and (o.position[0] - e.position[0]) ** 2 + (o.position[1] - e.position[1]) ** 2 < 144.0]
+        reach = max(4.0, 1.2 * v)
+        g = self._swept_gap(near, steer, reach)
+        if g is not None and g < 1.5 and v < 2.0:
+            # stuck close behind something: try a tighter lock towards the free lane
+            side = float(np.sign(np.interp(ego_s + 5.0, S, off)))
+            for alt in (side * 0.7, side * 1.0):
+                g_alt = self._swept_gap(near, alt, reach)
+                if side != 0.0 and (g_alt is None or g_alt > 2.5):
+                    steer, g = alt, g_alt
+                    break
+        return steer, g
+
+    # ---------------------------------------------------------------- speed
+    def _reference_speed(self, path: "_Path") -> float:
+        """Speed limit, curvature limit (A_LAT) and comfortable braking (B_COMF) for what lies ahead."""
+        r, i0, i1, hd, S = path.route, path.i0, path.i1, path.hd, path.S
         dh = np.diff(np.unwrap(hd))
         ds = np.maximum(np.diff(S), 1e-3)
         kappa = np.abs(np.convolve(dh / ds, np.ones(5) / 5, mode="same"))
         v_curve = np.sqrt(A_LAT / np.maximum(kappa, 1e-4))
         lim = np.minimum(r.speed[i0:i1][:-1], v_curve)
-        ahead = np.maximum(S[:-1] - ego_s, 0.0)
+        ahead = np.maximum(S[:-1] - path.ego_s, 0.0)
         v_allow = np.sqrt(lim ** 2 + 2 * B_COMF * ahead)
-        v_ref = float(min(np.min(v_allow), r.speed[min(env.idx, len(r.speed) - 1)] + 0.0))
-        v_ref = max(v_ref, 0.5)
-        acc = idm(v, v_ref, None, 0.0, a_max=2.5)
+        v_ref = float(min(np.min(v_allow), r.speed[min(self.env.idx, len(r.speed) - 1)] + 0.0))
+        return max(v_ref, 0.5)
 
-        # ---- obstacles in the corridor
-        gaps = []     # (gap to front bumper, speed of obstacle)
-        objs = env.actors.grid.query(e.position, 60.0)
-        taus_v = (0.5, 1.0, 1.5, 2.0, 2.5)
-        taus_p = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    @staticmethod
+    def _acceleration(v: float, v_ref: float, gaps) -> float:
+        """Normalised acceleration command: IDM towards v_ref behind the nearest of the gaps
+        (gap, speed of what is there), a hard stop where IDM would be too late."""
+        acc = idm(v, v_ref, None, 0.0, a_max=2.5)
+        for g, vo in gaps:
+            a = idm(v, v_ref, max(g, 0.01), v - vo, a_max=2.5, b=3.0, s0=2.0 if vo < 0.5 else 3.0, T=1.0)
+            acc = min(acc, a)
+            if g < v * v / (2 * 6.0) + 0.5 and v > 0.5:
+                acc = -8.0
+        if v < 0.3 and acc < 0.3:
+            acc = -2.0          # hold still
+        return acc / EgoVehicle.MAX_ACCEL if acc >= 0 else acc / EgoVehicle.MAX_BRAKE
+
+    # ---------------------------------------------------------------- corridor
+    def _corridor_gaps(self, objs, P, path: "_Path", v: float) -> list:
+        """(gap to the front bumper, speed) of everything in or predicted to enter the ego's
+        corridor: vehicles along their plans, pedestrians along their walks, statics."""
+        owners, allpts = self._predicted_points(objs)
+        if not allpts:
+            return []
+        SO, LO, K, DIST = self._project(np.asarray(allpts), P, path.hd, path.S)
+        gaps = []
+        for o, i0_, n_, margin in owners:
+            sl = slice(i0_, i0_ + n_)
+            gap = self._first_conflict(o, margin, SO[sl], LO[sl], K[sl], DIST[sl], path, v)
+            if gap is not None:
+                gaps.append(gap)
+        return gaps
+
+    def _predicted_points(self, objs):
+        """Each relevant object's current and predicted positions, flattened: (owners, points)
+        with owners (object, first point, number of points, lateral margin)."""
+        e = self.env.ego
         fwd = np.array([math.cos(e.heading), math.sin(e.heading)])
         owners, allpts = [], []
         for o in objs:
@@ -225,10 +330,10 @@ class Expert:
             if (o.position - e.position) @ fwd < -8.0:
                 continue
             if isinstance(o, TrafficVehicle):
-                pts = [o.position] + self._predict_vehicle(o, taus_v)
+                pts = [o.position] + self._predict_vehicle(o, TAUS_VEHICLE)
                 margin = 0.45
             elif isinstance(o, Pedestrian):
-                pts = [o.position] + self._predict_ped(o, taus_p)
+                pts = [o.position] + self._predict_ped(o, TAUS_PEDESTRIAN)
                 if o.walking and o.crossing:
                     # a crossing pedestrian: yield to its whole remaining walk across the road
                     pts += self._remaining_walk(o)
@@ -238,74 +343,38 @@ class Expert:
                 margin = 0.4
             owners.append((o, len(allpts), len(pts), margin))
             allpts.extend(pts)
-        if allpts:
-            SO, LO, K, DIST = self._project(np.asarray(allpts), P, hd, S)
-        for o, i0_, n_, margin in owners:
-            so, lo, k, dist = SO[i0_:i0_ + n_], LO[i0_:i0_ + n_], K[i0_:i0_ + n_], DIST[i0_:i0_ + n_]
-            # lateral half extent of the object seen across the path
-            dpsi = o.heading - hd[k]
-            ext = np.abs(np.cos(dpsi)) * o.size[1] / 2 + np.abs(np.sin(dpsi)) * o.size[0] / 2
-            inside = (np.abs(lo) < EgoVehicle.WIDTH / 2 + ext + margin) & (dist < 6.0)
-            if not inside.any():
-                continue
-            lon_ext = np.abs(np.cos(dpsi)) * o.size[0] / 2 + np.abs(np.sin(dpsi)) * o.size[1] / 2
-            for n in np.nonzero(inside)[0]:
-                g = float(so[n] - ego_s - half_l - lon_ext[n])
-                if g < -half_l - 1.0:
-                    continue       # behind us
-                if n == 0:
-                    vo = float(getattr(o, "speed", 0.0)) * float(np.cos(dpsi[0])) if isinstance(o, TrafficVehicle) else 0.0
-                    # wait well behind static obstacles: room to steer around them from a stop
-                    gaps.append((g - 5.0 if isinstance(o, StaticObstacle) else g, max(vo, 0.0)))
-                    break
-                if isinstance(o, Pedestrian):
-                    gaps.append((max(g - 1.0, 0.0), 0.0))
-                    break
-                # predicted conflict at time tau: relevant if we would be there around then
-                tau = taus_v[n - 1]
-                if isinstance(o, TrafficVehicle) and abs(math.cos(dpsi[n])) > 0.85 and lo[0] * lo[n] > 0 \
-                        and abs(lo[0]) < abs(lo[n]):
-                    continue       # same-direction vehicle drifting away from us
-                if g < max(v, 1.0) * (tau + 1.5) + 3.0:
-                    gaps.append((max(g, 0.0), 0.0))
-                    break
+        return owners, allpts
 
-        # while swinging around an obstacle: sweep the ego's footprint along the arc of the
-        # steering it is about to apply and stop short of anything it would touch
-        swinging = any(z[3] and z[4] - 2.0 < ego_s < z[1] + 20.0 for z in self.zones)
-        steer = self._steer(P, S, ego_s, v)
-        if objs and swinging:
-            near = [o for o in objs if isinstance(o, (TrafficVehicle, StaticObstacle))
-                    and (o.position[0] - e.position[0]) ** 2 + (o.position[1] - e.position[1]) ** 2 < 144.0]
-            reach = max(4.0, 1.2 * v)
-            g = self._swept_gap(near, steer, reach)
-            if g is not None and g < 1.5 and v < 2.0:
-                # stuck close behind something: try a tighter lock towards the free lane
-                side = float(np.sign(np.interp(ego_s + 5.0, S, off)))
-                for alt in (side * 0.7, side * 1.0):
-                    g_alt = self._swept_gap(near, alt, reach)
-                    if side != 0.0 and (g_alt is None or g_alt > 2.5):
-                        steer, g = alt, g_alt
-                        break
-            if g is not None:
-                gaps.append((g, 0.0))
-        if hold_gap is not None:
-            gaps.append((max(hold_gap, 0.0), 0.0))
-        # ---- lights and junction rules
-        stop_gap = self._light_gap(ego_s, v, half_l)
-        if stop_gap is not None:
-            gaps.append((stop_gap, 0.0))
-
-        for g, vo in gaps:
-            a = idm(v, v_ref, max(g, 0.01), v - vo, a_max=2.5, b=3.0, s0=2.0 if vo < 0.5 else 3.0, T=1.0)
-            acc = min(acc, a)
-            if g < v * v / (2 * 6.0) + 0.5 and v > 0.5:
-                acc = -8.0
-        if v < 0.3 and acc < 0.3:
-            acc = -2.0          # hold still
-        a_cmd = acc / EgoVehicle.MAX_ACCEL if acc >= 0 else acc / EgoVehicle.MAX_BRAKE
-
-        return np.array([np.clip(a_cmd, -1.0, 1.0), np.clip(steer, -1.0, 1.0)], np.float32)
+    def _first_conflict(self, o, margin, so, lo, k, dist, path: "_Path", v: float):
+        """The gap (and speed) that object o imposes, from its points projected on the path
+        (n = 0 now, n > 0 predicted), or None if it stays out of the corridor."""
+        ego_s, hd = path.ego_s, path.hd
+        half_l = EgoVehicle.LENGTH / 2
+        # lateral half extent of the object seen across the path
+        dpsi = o.heading - hd[k]
+        ext = np.abs(np.cos(dpsi)) * o.size[1] / 2 + np.abs(np.sin(dpsi)) * o.size[0] / 2
+        inside = (np.abs(lo) < EgoVehicle.WIDTH / 2 + ext + margin) & (dist < 6.0)
+        if not inside.any():
+            return None
+        lon_ext = np.abs(np.cos(dpsi)) * o.size[0] / 2 + np.abs(np.sin(dpsi)) * o.size[1] / 2
+        vehicle = isinstance(o, TrafficVehicle)
+        for n in np.nonzero(inside)[0]:
+            g = float(so[n] - ego_s - half_l - lon_ext[n])
+            if g < -half_l - 1.0:
+                continue       # behind us
+            if n == 0:
+                vo = float(getattr(o, "speed", 0.0)) * float(np.cos(dpsi[0])) if vehicle else 0.0
+                # wait well behind static obstacles: room to steer around them from a stop
+                return (g - 5.0 if isinstance(o, StaticObstacle) else g, max(vo, 0.0))
+            if isinstance(o, Pedestrian):
+                return (max(g - 1.0, 0.0), 0.0)
+            # predicted conflict at time tau: relevant if we would be there around then
+            tau = TAUS_VEHICLE[n - 1]
+            if vehicle and abs(math.cos(dpsi[n])) > 0.85 and lo[0] * lo[n] > 0 and abs(lo[0]) < abs(lo[n]):
+                continue       # same-direction vehicle drifting away from us
+            if g < max(v, 1.0) * (tau + 1.5) + 3.0:
+                return (max(g, 0.0), 0.0)
+        return None
 
     def _route_lane_change(self, P0, hd, S, i0, ego_s, ego_lat):
         """If the route wants the ego in another lane of the road it is on (within 40 m) and
@@ -409,30 +478,58 @@ class Expert:
         return False
 
     def _plan_zones(self, P, hd, S, ego_s):
-        env = self.env
-        w = env.world
-        sts = [o for o in env.actors.statics if o.blocking and self._zone_ids.get(o.actor_id, -1e9) + 25.0 < ego_s]
-        if not sts:
+        """Open (or extend) an avoidance zone for the nearest group of blocking statics ahead:
+        a lateral move into the free neighbour lane of the obstacle's lane."""
+        group = self._blocking_group(P, hd, S, ego_s)
+        if group is None:
             return
+        s_a = group[0][0]
+        s_b = max(h[0] for h in group) + 6.0
+        first = group[0][1]
+        if first.lane_id < 0:
+            return
+        lane = self._avoidance_lane(first, P, hd, S)
+        if lane is None:
+            self._mark_planned(group, s_b)
+            return
+        for z in self.zones:
+            if z[0] - 8.0 <= s_a <= z[1] + 15.0:      # same obstacle group: extend the zone
+                z[1] = max(z[1], s_b)
+                self._mark_planned(group, s_b)
+                return
+        self.zones.append([s_a - 3.0, s_b, int(lane), False, s_a - 29.0, 20.0])
+        self._mark_planned(group, s_b)
+
+    def _mark_planned(self, group, s_b: float) -> None:
+        for h in group:
+            self._zone_ids[h[1].actor_id] = s_b
+
+    def _blocking_group(self, P, hd, S, ego_s):
+        """(route s, static, path index) of the not yet planned blocking statics on the path
+        ahead that lie within 20 m of the first one, nearest first; None if there are none."""
+        env = self.env
+        sts = [o for o in env.actors.statics
+               if o.blocking and self._zone_ids.get(o.actor_id, -1e9) + 25.0 < ego_s]
+        if not sts:
+            return None
         pts = np.array([o.position for o in sts])
         near = np.hypot(*(pts - env.ego.position[None]).T) < 60.0
         if not near.any():
-            return
+            return None
         sts = [o for o, n in zip(sts, near) if n]
         pts = pts[near]
         so, lo, k, dist = self._project(pts, P, hd, S)
         hits = [(float(so[n]), o, int(k[n])) for n, o in enumerate(sts)
-                if abs(lo[n]) < EgoVehicle.WIDTH / 2 + o.size[1] / 2 + 0.6 and so[n] > ego_s + 5.0 and dist[n] < 6.0]
+                if abs(lo[n]) < EgoVehicle.WIDTH / 2 + o.size[1] / 2 + 0.6
+                and so[n] > ego_s + 5.0 and dist[n] < 6.0]
         if not hits:
-            return
+            return None
         hits.sort(key=lambda h: h[0])
-        s_a = hits[0][0]
-        group = [h for h in hits if h[0] < s_a + 20.0]
-        s_b = max(h[0] for h in group) + 6.0
-        first = group[0][1]
-        ob_lane = w.lanes[first.lane_id] if first.lane_id >= 0 else None
-        if ob_lane is None:
-            return
+        return [h for h in hits if h[0] < hits[0][0] + 20.0]
+
+    def _avoidance_lane(self, first: StaticObstacle, P, hd, S):
+        """The neighbour of the obstacle's lane nearest the route, or None if it has none."""
+        ob_lane = self.env.world.lanes[first.lane_id]
         # lateral offset (relative to the route) of the obstacle lane's centre, then of its neighbours
         c_pt = ob_lane.lane.position(min(max(first.s, 0.0), ob_lane.length), 0.0)
         _, rel_c, _, _ = self._project(c_pt[None], P, hd, S)
@@ -442,20 +539,7 @@ class Expert:
             targets.append((abs(rel_c - LANE_W), ob_lane.left))
         if ob_lane.right >= 0:
             targets.append((abs(rel_c + LANE_W), ob_lane.right))
-        if not targets:
-            for h in group:
-                self._zone_ids[h[1].actor_id] = s_b
-            return
-        o = min(targets)[1]
-        for z in self.zones:
-            if z[0] - 8.0 <= s_a <= z[1] + 15.0:      # same obstacle group: extend the zone
-                z[1] = max(z[1], s_b)
-                for h in group:
-                    self._zone_ids[h[1].actor_id] = s_b
-                return
-        self.zones.append([s_a - 3.0, s_b, int(o), False, s_a - 29.0, 20.0])
-        for h in group:
-            self._zone_ids[h[1].actor_id] = s_b
+        return min(targets)[1] if targets else None
 
     def _lane_offset(self, P, lane_idx: int) -> np.ndarray:
         """Lateral shift (right +) that moves each path point onto the centre of a lane."""
@@ -484,35 +568,3 @@ class Expert:
                 if rel < 10.0 + max(0.0, v_e - x.speed) * 2.0 or x.speed < 1.0:
                     return False
         return True
-
-
-# --------------------------------------------------------------------------- suites
-def drive_route(spec, cfg, seed: int | None = None, max_steps: int | None = None):
-    """Drive one route with the expert (sensors off); returns its RouteRecord."""
-    from ablate.sim.env import DrivingEnv
-    env = DrivingEnv(spec, cfg, sensors=False, seed=seed if seed is not None else cfg.seed)
-    env.reset()
-    ex = Expert(env)
-    n = 0
-    while True:
-        _, _, term, trunc, info = env.step(ex.act())
-        n += 1
-        if term or trunc or (max_steps and n >= max_steps):
-            return info.get("record") or env._end("Failed - TO", True)[4]["record"]
-
-
-def _drive_one(args):
-    spec, cfg = args
-    return drive_route(spec, cfg)
-
-
-def drive_suite(suite_name: str, cfg, workers: int = 1) -> list:
-    """Expert RouteRecords over a suite, in route order (process pool when workers > 1)."""
-    from ablate.sim.suites import get_suite
-    specs = get_suite(suite_name, cfg.world)
-    if workers <= 1:
-        return [drive_route(s, cfg) for s in specs]
-    import multiprocessing as mp
-    ctx = mp.get_context("fork")
-    with ctx.Pool(workers) as pool:
-        return pool.map(_drive_one, [(s, cfg) for s in specs], chunksize=1)
