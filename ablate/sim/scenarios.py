@@ -23,10 +23,13 @@ from ablate.sim.scene import GREEN
 from ablate.sim.world import DIRS, LANE_W, TOWN_SPEED
 
 EVENT_SPACING_M = 150.0
-KINDS = ("cut_in", "hard_brake", "red_runner", "occluded_ped")
+SCENARIO_KINDS = ("cut_in", "hard_brake", "red_runner", "occluded_ped")
 
 
-class Event:
+class Scenario:
+    """One planned adversarial event (one of SCENARIO_KINDS): `update` runs every step until
+    `done`; `executed` says whether the manoeuvre happened. Its infractions, if any, are
+    scored as scoring.Event records like any other."""
     kind = ""
 
     def __init__(self, env, s_trigger: float):
@@ -55,7 +58,7 @@ def _route_lane_at(env, s: float):
     return env.world.lanes[int(r.lane[k])], k
 
 
-class CutIn(Event):
+class CutIn(Scenario):
     kind = "cut_in"
 
     def update(self, actors, ego, t):
@@ -124,7 +127,7 @@ class CutIn(Event):
             self.done = True
 
 
-class HardBrake(Event):
+class HardBrake(Scenario):
     kind = "hard_brake"
 
     def update(self, actors, ego, t):
@@ -163,7 +166,7 @@ class HardBrake(Event):
             self.done = True
 
 
-class RedRunner(Event):
+class RedRunner(Scenario):
     kind = "red_runner"
 
     def __init__(self, env, s_trigger, stop):
@@ -222,7 +225,7 @@ class RedRunner(Event):
         self.executed = True
 
 
-class OccludedPed(Event):
+class OccludedPed(Scenario):
     kind = "occluded_ped"
 
     def __init__(self, env, s_trigger, lane, s_lane, route_s):
@@ -265,7 +268,7 @@ def attach_scenarios(env) -> list:
     def free_at(s):
         return all(abs(s - u) > 60.0 for u in used) and 40.0 < s < r.length - 30.0
 
-    kinds = list(rng.permutation(KINDS))
+    kinds = list(rng.permutation(SCENARIO_KINDS))
     attempts = 0
     while len(events) < n_events and attempts < 12:
         kind = kinds[attempts % len(kinds)]

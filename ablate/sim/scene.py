@@ -17,7 +17,7 @@ SURFACES = ("offroad", "road", "mark_white", "mark_yellow", "stop_line", "crossw
 
 # Kinds of boxes.
 VEHICLE, PEDESTRIAN, STATIC, POLE = range(4)
-KINDS = ("vehicle", "pedestrian", "static", "pole")
+BOX_KINDS = ("vehicle", "pedestrian", "static", "pole")
 
 # Traffic-light states.
 GREEN, YELLOW, RED = range(3)
