@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import importlib
+import inspect
+import sys
 
 import numpy as np
 import pytest
@@ -15,13 +19,19 @@ from fusions.encodings import POS_ENCODINGS
 from fusions.geometric import HEIGHTS, GeometricFusion
 from fusions.model import build_model
 from fusions.registry import (
+    ROLES,
     Fusion,
     RegistryError,
     create_fusion,
+    fusion_by_label,
     fusion_defaults,
+    fusion_label,
+    fusion_role,
     get_fusion,
     list_fusions,
+    paper_fusions,
     register,
+    unregister,
 )
 
 CFG = config.preset("tiny")
@@ -90,6 +100,112 @@ def test_paper_defaults():
     assert fusion_defaults("lidar_only")["camera_input"] == "none"
 
 
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_paper_vocabulary_declared(fusion):
+    cls = get_fusion(fusion)
+    assert fusion_label(fusion) == cls.label and cls.label.strip()
+    assert fusion_role(fusion) in ROLES
+    assert fusion_by_label(cls.label) == fusion and fusion_by_label(f" {cls.label.upper()} ") == fusion
+    assert fusion in list_fusions(fusion_role(fusion)) and fusion in list_fusions(table=True)
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_fusion_files_import_no_other_fusion_file(fusion):
+    """Shared pieces come from fusions/blocks.py, never from another fusion's module."""
+    fusion_modules = {get_fusion(f).__module__ for f in FUSIONS}
+    module = get_fusion(fusion).__module__
+    tree = ast.parse(inspect.getsource(sys.modules[module]))
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not (imported & fusion_modules - {module}), (module, imported & fusion_modules)
+
+
+def test_paper_labels_roles_and_orders():
+    assert {f: fusion_label(f) for f in FUSIONS} == {
+        "late": "Late Fusion", "geometric": "Geometric Fusion", "transfuser": "TransFuser",
+        "latent": "Latent TransFuser", "spatial": "Ours", "camera_only": "Camera only",
+        "lidar_only": "LiDAR only"}
+    assert FUSIONS == ["late", "geometric", "transfuser", "latent", "spatial", "camera_only", "lidar_only"]
+    assert list_fusions("baseline", table=True) == ["latent", "late", "geometric", "transfuser"]
+    assert list_fusions("ours") == ["spatial"]
+    assert list_fusions(("control",)) == ["camera_only", "lidar_only"]
+    assert paper_fusions() == ("latent", "late", "geometric", "transfuser", "spatial")
+    assert fusion_by_label("TransFuser") == "transfuser" and fusion_by_label("nope") is None
+    with pytest.raises(RegistryError, match="unknown role.*'proposed'"):
+        list_fusions("proposed")
+
+
+def _declared(**attrs):
+    base = {"label": "Probe", "role": "ours", **attrs}
+    return type("Probe", (Fusion,), {k: v for k, v in base.items() if v is not ...})
+
+
+@pytest.mark.parametrize("attrs,match", [
+    ({"role": "proposed"}, "role must be one of"),
+    ({"role": ...}, "role must be one of .* got None"),
+    ({"label": ""}, "label must be a non-empty string"),
+    ({"label": ...}, "label must be a non-empty string"),
+    ({"label": 3}, "label must be a non-empty string"),
+    ({"label": "transfuser"}, "label 'transfuser' is already used by fusion 'transfuser'"),
+    ({"label": "Late"}, "already used by fusion 'late'"),
+    ({"order": "1"}, "order must be an int"),
+    ({"order": True}, "order must be an int"),
+    ({"table_order": 1.5}, "table_order must be an int"),
+])
+def test_register_refuses_bad_vocabulary(attrs, match):
+    with pytest.raises(RegistryError, match=match):
+        register("probe")(_declared(**attrs))
+    assert "probe" not in list_fusions()
+
+
+def test_register_refuses_a_name_that_is_another_label():
+    with pytest.raises(RegistryError, match="another fusion's label"):
+        register("ours")(_declared())
+
+
+PROBE = '''"""A fusion declared the way a new built-in is: one file, one decorator."""
+
+from fusions.blocks import LateJoinFusion
+from fusions.registry import register
+
+
+@register("probe")
+class ProbeFusion(LateJoinFusion):
+    label = "Probe Fusion"
+    role = "ours"
+'''
+
+
+@pytest.fixture
+def probe_file(tmp_path, monkeypatch):
+    """fusions/probe.py, as if added to the package: the registry must find it by itself."""
+    import fusions
+    from fusions import registry
+    (tmp_path / "probe.py").write_text(PROBE)
+    monkeypatch.setattr(fusions, "__path__", [*fusions.__path__, str(tmp_path)])
+    monkeypatch.setattr(registry, "_loaded", False)
+    importlib.invalidate_caches()
+    yield "probe"
+    if "probe" in registry._REGISTRY:
+        unregister("probe")
+    sys.modules.pop("fusions.probe", None)
+
+
+def test_a_new_fusion_file_is_listed_labelled_and_tested(probe_file):
+    from ablate import results as R
+    assert list_fusions()[-1] == probe_file and probe_file in paper_fusions()
+    assert fusion_label(probe_file) == "Probe Fusion" and fusion_role(probe_file) == "ours"
+    assert R.canonical_method("probe fusion") == probe_file
+    assert R.method_label(f"{probe_file},sensor_enc=on") == "Probe Fusion w/ sensor enc."
+    assert R.default_order([probe_file, "lidar_only", "spatial", "late"]) == ["late", "spatial", probe_file,
+                                                                               "lidar_only"]
+    for pos_enc in POS_ENCODINGS:
+        for sensor_enc in ("on", "off"):
+            check_builds_and_learns(probe_file, pos_enc, sensor_enc)
+    for toggle in TOGGLES:
+        test_toggling_an_encoding_changes_the_output(probe_file, toggle)
+
+
 def test_sinusoidal_is_fixed_and_learned_trains():
     sin, lea = make_model("spatial", "sinusoidal"), make_model("spatial", "learned")
     assert not any(n.endswith(".pe") for n, _ in sin.named_parameters())
@@ -155,12 +271,12 @@ def test_identity_exchange_means_no_interaction_before_join(fusion):
     cam_changed, lid_changed = make_batch(0), make_batch(0)
     cam_changed["camera"] = torch.randint(0, 256, base["camera"].shape, dtype=torch.uint8)
     lid_changed["lidar"] = torch.rand_like(base["lidar"])
-    ref, c, l = (_join_inputs(model, b) for b in (base, cam_changed, lid_changed))
+    ref, c, li = (_join_inputs(model, b) for b in (base, cam_changed, lid_changed))
     if ref["lidar"] is not None:
         assert torch.equal(ref["lidar"], c["lidar"])        # the camera never reaches the LiDAR branch
-        assert not torch.equal(ref["lidar"], l["lidar"])
+        assert not torch.equal(ref["lidar"], li["lidar"])
     if ref["cam"] is not None:
-        assert torch.equal(ref["cam"], l["cam"])            # and vice versa
+        assert torch.equal(ref["cam"], li["cam"])            # and vice versa
         assert not torch.equal(ref["cam"], c["cam"])
 
 

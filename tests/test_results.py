@@ -10,6 +10,7 @@ import pytest
 from _runs import make_results, write_run
 
 from ablate import results as R
+from fusions.registry import fusion_defaults, fusion_label, list_fusions
 
 FIX = Path(__file__).parent / "fixtures"
 
@@ -33,6 +34,27 @@ def test_method_ids_and_labels():
                              "transfuser", "geometric", "spatial,sensor_enc=off"])
     assert order == ["latent", "late", "geometric", "transfuser", "spatial", "spatial,pos_enc=none",
                      "spatial,sensor_enc=off", "camera_only", "lidar_only"]
+
+
+@pytest.mark.parametrize("fusion", list_fusions())
+def test_every_fusion_is_labelled_and_found_by_its_label(fusion):
+    label = fusion_label(fusion)
+    assert R.method_label(fusion) == label
+    assert R.method_label(f"{fusion},pos_enc=none") == f"{label} w/o pos. enc."
+    assert R.canonical_method(label) == fusion and R.canonical_method(f" {label.lower()} ") == fusion
+    d = fusion_defaults(fusion)
+    assert R.method_id(fusion, d["pos_enc"], d["sensor_enc"]) == fusion
+
+
+def test_rows_follow_the_registry_roles_and_table_order():
+    table = list_fusions(table=True)
+    baselines = list_fusions("baseline", table=True)
+    order = R.default_order(list(reversed(table)) + ["unknown"])
+    assert order[:len(baselines)] == baselines
+    assert order[len(baselines):] == list_fusions("ours", table=True) + list_fusions("control", table=True) \
+        + ["unknown"]
+    assert R.method_label("unknown") == "unknown" and R.canonical_method("unknown") == "unknown"
+    assert R.method_id("unknown", "learned", "on") == "unknown,pos_enc=learned,sensor_enc=on"
 
 
 def test_load_runs_frames(tmp_path):
@@ -108,7 +130,8 @@ def test_paired_compare_hand_computed():
     a = _routes([[3.0, 5.0, 7.0]], method="a")
     b = _routes([[1.0, 3.0, 5.0]], method="b")
     c = R.paired_compare(pd.concat([a, b]), "x", "a", "b", "DS", n_resamples=999)
-    assert c["diff"] == pytest.approx(2.0) and (c["ci_low"], c["ci_high"]) == (pytest.approx(2.0), pytest.approx(2.0))
+    assert c["diff"] == pytest.approx(2.0)
+    assert (c["ci_low"], c["ci_high"]) == (pytest.approx(2.0), pytest.approx(2.0))
     assert c["p_value"] == pytest.approx(1 / 1000)           # no resample is as far from 2 as 0 is
     assert c["n_routes"] == 3
     same = R.paired_compare(pd.concat([a, _routes([[3.0, 5.0, 7.0]], method="b")]), "x", "a", "b", "DS")
