@@ -492,117 +492,143 @@ def build_highway_loop(w: World, rng, box, R: float, n_lanes: int, median: float
     is the inside of the loop), "ccw" the other way (right side outside). `ramps` maps
     (carriageway, side index) -> list of fractions where a service loop (exit, service road,
     on-ramp) starts. `links` maps (carriageway, side) -> fraction where an external link
-    joins: returns {name: (exit_lane_end_idx, onramp_start_point...)} for the caller."""
-    x0, y0, x1, y1 = box
-    ramps = ramps or {}
-    links = links or {}
-    link_out = {}
-    pieces = _loop_pieces(x0, y0, x1, y1, R)
-    for cw in ("cw", "ccw"):
-        seq = pieces if cw == "cw" else [_reverse_piece(p) for p in reversed(pieces)]
-        side_ids = list(range(0, 8, 2)) if cw == "cw" else [6, 4, 2, 0]
-        prev_lanes = None
-        first_lanes = None
-        node = 0
-        side_counter = 0
+    joins: returns {(carriageway, side, "off" | "on"): lane idx} of the link's exit lane end
+    and acceleration lane for the caller."""
+    builder = _LoopBuilder(w, R, n_lanes, median, ramps or {}, bridge_side, links or {})
+    pieces = _loop_pieces(*box, R)
+    builder.carriageway("cw", pieces, list(range(0, 8, 2)))
+    builder.carriageway("ccw", [_reverse_piece(p) for p in reversed(pieces)], [6, 4, 2, 0])
+    return builder.link_out
 
-        def nn(cw=cw):
-            nonlocal node
-            node += 1
-            return f"H{cw}{node - 1}", f"H{cw}{node}"
 
+class _LoopBuilder:
+    """Adds one carriageway of a highway loop at a time: arcs at the corners, and each side
+    cut into plain, deceleration / acceleration (one extra lane) and bridge segments."""
+
+    def __init__(self, w: World, R, n_lanes, median, ramps, bridge_side, links):
+        self.w, self.R, self.n_lanes, self.median = w, R, n_lanes, median
+        self.ramps, self.bridge_side, self.links = ramps, bridge_side, links
+        self.link_out = {}
+
+    def carriageway(self, cw: str, seq, side_ids) -> None:
+        self.cw, self.node = cw, 0
+        self.prev_lanes = self.first_lanes = None
+        sides = iter(side_ids)
         for piece in seq:
             if piece[0] == "A":
-                _, c, ph0, ph1 = piece
-                clockwise = ph1 > ph0
-                frm, to = nn()
-                cur = []
-                for k in range(n_lanes):
-                    off = median / 2 + (k + 0.5) * LANE_W
-                    rad = R - off if clockwise else R + off
-                    lane = CircularLane(c, rad, ph0, ph1, clockwise=clockwise, width=LANE_W)
-                    cur.append(w.add_lane(frm, to, lane, "road", k, HIGHWAY_SPEED, outer_sidewalk=False))
-                _chain(w, prev_lanes, cur)
-                prev_lanes = cur
-                first_lanes = first_lanes or cur
-                continue
-            _, pa, pb = piece
-            side = side_ids[side_counter]
-            side_counter += 1
-            L = float(np.linalg.norm(pb - pa))
-            u = (pb - pa) / L
-            r = right_of(u)
-            # cut points along this side
-            cuts = []   # (s_start, s_end, kind, extra)
-            for f in ramps.get((cw, side), []):
-                s_exit = f * L
-                cuts.append((s_exit, s_exit + 55.0, "decel", None))
-                cuts.append((s_exit + 55.0 + 120.0, s_exit + 55.0 + 120.0 + 70.0, "accel", None))
-            if (cw, side) in links:
-                f = links[(cw, side)]
-                s_c = f * L
-                cuts.append((s_c - 95.0, s_c - 40.0, "decel", "link"))
-                cuts.append((s_c + 40.0, s_c + 110.0, "accel", "link"))
-            is_bridge = bridge_side is not None and side == bridge_side
-            if is_bridge:
-                cuts.append((0.15 * L, 0.85 * L, "bridge", None))
-            cuts.sort(key=lambda c: c[0])
-            marks = [0.0]
-            kinds = []
-            for s_a, s_b, kind, extra in cuts:
-                if s_a > marks[-1] + 1.0:
-                    marks.append(s_a)
-                    kinds.append(("plain", None))
-                marks.append(s_b)
-                kinds.append((kind, extra))
-            if L > marks[-1] + 1.0:
-                marks.append(L)
-                kinds.append(("plain", None))
+                self._arc(*piece[1:])
             else:
-                marks[-1] = L
-            pending_exit = None
-            service = []
-            for (sa, sb), (kind, extra) in zip(zip(marks[:-1], marks[1:]), kinds):
-                frm, to = nn()
-                cur = []
-                nl = n_lanes + (1 if kind in ("decel", "accel") else 0)
-                for k in range(nl):
-                    off = median / 2 + (k + 0.5) * LANE_W
-                    lane = StraightLane(pa + sa * u + off * r, pa + sb * u + off * r, width=LANE_W)
-                    cur.append(w.add_lane(frm, to, lane, "road", k, HIGHWAY_SPEED if k < n_lanes else RAMP_SPEED + 4,
-                                          bridge=kind == "bridge"))
-                _chain(w, prev_lanes, cur[:n_lanes])
-                if kind == "accel":
-                    # the acceleration lane ends; its predecessor is the on-ramp
-                    if extra == "link":
-                        link_out[(cw, side, "on")] = cur[n_lanes]
-                    elif pending_exit is not None:
-                        service.append(("on", cur[n_lanes]))
-                if kind == "decel":
-                    if extra == "link":
-                        link_out[(cw, side, "off")] = cur[n_lanes]
-                    else:
-                        pending_exit = cur[n_lanes]
-                        service.append(("off", cur[n_lanes]))
-                prev_lanes = cur[:n_lanes]
-                first_lanes = first_lanes or cur[:n_lanes]
-            # service loops: exit end -> service road (offset right) -> on-ramp start
-            for (ka, la), (kb, lb) in zip(service[::2], service[1::2]):
-                if ka != "off" or kb != "on":
-                    continue
-                A, B = w.lanes[la], w.lanes[lb]
-                pA = A.lane.position(A.length, 0.0)
-                pB = B.lane.position(0.0, 0.0)
-                off = 22.0
-                q0 = pA + 35.0 * u + off * r
-                q1 = pB - 35.0 * u + off * r
-                ex = w.add_lane(*nn(), PathLane(bezier(pA, u, q0, u), width=LANE_W), "ramp", 0, RAMP_SPEED,
-                                outer_sidewalk=False)
-                sv = w.add_lane(*nn(), StraightLane(q0, q1, width=LANE_W), "road", 0, RAMP_SPEED)
-                on = w.add_lane(*nn(), PathLane(bezier(q1, u, pB, u), width=LANE_W), "ramp", 0, RAMP_SPEED)
-                w.connect(la, ex), w.connect(ex, sv), w.connect(sv, on), w.connect(on, lb)
-        _chain(w, prev_lanes, first_lanes)
-    return link_out
+                self._side(next(sides), *piece[1:])
+        _chain(self.w, self.prev_lanes, self.first_lanes)
+
+    def _nodes(self):
+        self.node += 1
+        return f"H{self.cw}{self.node - 1}", f"H{self.cw}{self.node}"
+
+    def _continue_with(self, lanes) -> None:
+        _chain(self.w, self.prev_lanes, lanes)
+        self.prev_lanes = lanes
+        self.first_lanes = self.first_lanes or lanes
+
+    def _arc(self, c, ph0, ph1) -> None:
+        clockwise = ph1 > ph0
+        frm, to = self._nodes()
+        cur = []
+        for k in range(self.n_lanes):
+            off = self.median / 2 + (k + 0.5) * LANE_W
+            rad = self.R - off if clockwise else self.R + off
+            lane = CircularLane(c, rad, ph0, ph1, clockwise=clockwise, width=LANE_W)
+            cur.append(self.w.add_lane(frm, to, lane, "road", k, HIGHWAY_SPEED, outer_sidewalk=False))
+        self._continue_with(cur)
+
+    def _cuts(self, side: int, L: float) -> list:
+        """(s_start, s_end, kind, extra) of the special segments along one side, in order."""
+        cw = self.cw
+        cuts = []
+        for f in self.ramps.get((cw, side), []):
+            s_exit = f * L
+            cuts.append((s_exit, s_exit + 55.0, "decel", None))
+            cuts.append((s_exit + 55.0 + 120.0, s_exit + 55.0 + 120.0 + 70.0, "accel", None))
+        if (cw, side) in self.links:
+            s_c = self.links[(cw, side)] * L
+            cuts.append((s_c - 95.0, s_c - 40.0, "decel", "link"))
+            cuts.append((s_c + 40.0, s_c + 110.0, "accel", "link"))
+        if self.bridge_side is not None and side == self.bridge_side:
+            cuts.append((0.15 * L, 0.85 * L, "bridge", None))
+        cuts.sort(key=lambda c: c[0])
+        return cuts
+
+    @staticmethod
+    def _segments(cuts: list, L: float):
+        """The side cut at the cuts' ends: marks [0 .. L] and (kind, extra) of each segment."""
+        marks = [0.0]
+        kinds = []
+        for s_a, s_b, kind, extra in cuts:
+            if s_a > marks[-1] + 1.0:
+                marks.append(s_a)
+                kinds.append(("plain", None))
+            marks.append(s_b)
+            kinds.append((kind, extra))
+        if L > marks[-1] + 1.0:
+            marks.append(L)
+            kinds.append(("plain", None))
+        else:
+            marks[-1] = L
+        return marks, kinds
+
+    def _side(self, side: int, pa, pb) -> None:
+        n_lanes = self.n_lanes
+        L = float(np.linalg.norm(pb - pa))
+        u = (pb - pa) / L
+        r = right_of(u)
+        marks, kinds = self._segments(self._cuts(side, L), L)
+        pending_exit = None
+        service = []
+        for (sa, sb), (kind, extra) in zip(zip(marks[:-1], marks[1:]), kinds):
+            cur = self._straight(pa + sa * u, pa + sb * u, r, kind)
+            self._continue_with(cur[:n_lanes])
+            if kind == "accel":
+                # the acceleration lane ends; its predecessor is the on-ramp
+                if extra == "link":
+                    self.link_out[(self.cw, side, "on")] = cur[n_lanes]
+                elif pending_exit is not None:
+                    service.append(("on", cur[n_lanes]))
+            if kind == "decel":
+                if extra == "link":
+                    self.link_out[(self.cw, side, "off")] = cur[n_lanes]
+                else:
+                    pending_exit = cur[n_lanes]
+                    service.append(("off", cur[n_lanes]))
+        for (ka, la), (kb, lb) in zip(service[::2], service[1::2]):
+            if ka == "off" and kb == "on":
+                self._service_loop(la, lb, u, r)
+
+    def _straight(self, a, b, r, kind: str) -> list:
+        """The lanes of one straight segment (plus the ramp lane of a decel / accel segment)."""
+        frm, to = self._nodes()
+        cur = []
+        nl = self.n_lanes + (1 if kind in ("decel", "accel") else 0)
+        for k in range(nl):
+            off = self.median / 2 + (k + 0.5) * LANE_W
+            lane = StraightLane(a + off * r, b + off * r, width=LANE_W)
+            speed = HIGHWAY_SPEED if k < self.n_lanes else RAMP_SPEED + 4
+            cur.append(self.w.add_lane(frm, to, lane, "road", k, speed, bridge=kind == "bridge"))
+        return cur
+
+    def _service_loop(self, la: int, lb: int, u, r) -> None:
+        """Exit end la -> service road (offset right) -> on-ramp start lb."""
+        w = self.w
+        A, B = w.lanes[la], w.lanes[lb]
+        pA = A.lane.position(A.length, 0.0)
+        pB = B.lane.position(0.0, 0.0)
+        off = 22.0
+        q0 = pA + 35.0 * u + off * r
+        q1 = pB - 35.0 * u + off * r
+        ex = w.add_lane(*self._nodes(), PathLane(bezier(pA, u, q0, u), width=LANE_W), "ramp", 0, RAMP_SPEED,
+                        outer_sidewalk=False)
+        sv = w.add_lane(*self._nodes(), StraightLane(q0, q1, width=LANE_W), "road", 0, RAMP_SPEED)
+        on = w.add_lane(*self._nodes(), PathLane(bezier(q1, u, pB, u), width=LANE_W), "ramp", 0, RAMP_SPEED)
+        w.connect(la, ex), w.connect(ex, sv), w.connect(sv, on), w.connect(on, lb)
 
 
 def _reverse_piece(p):
@@ -746,126 +772,166 @@ def _lane_dense(ln: LaneInfo, world: World, step: float):
 
 
 def build_raster(world: World) -> MapRaster:
-    lo, hi = world.bounds
-    area = float((hi[0] - lo[0]) * (hi[1] - lo[1]))
-    res = max(RASTER_RES, float(np.sqrt(area / RASTER_MAX_CELLS)))
-    res = float(np.ceil(res * 100) / 100)
-    W = int(np.ceil((hi[0] - lo[0]) / res))
-    H = int(np.ceil((hi[1] - lo[1]) / res))
-    sem = np.full((H, W), OFFROAD, np.uint8)
-    height = np.zeros((H, W), np.float32)
-    x0, y0 = float(lo[0]), float(lo[1])
-    step = res / 2
+    """The world's ground as a MapRaster, painted in layers: each later layer overwrites."""
+    painter = _RasterPainter(world)
+    painter.sidewalks()
+    painter.roads()
+    painter.markings()
+    painter.crosswalks()
+    painter.stop_lines()
+    painter.kerbs()
+    return painter.raster()
 
-    def put(pts, cls, hval=None):
-        j = np.floor((pts[:, 0] - x0) / res).astype(np.int64)
-        i = np.floor((pts[:, 1] - y0) / res).astype(np.int64)
-        ok = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+
+class _RasterPainter:
+    """Paints surface classes and heights into a raster over the world's bounds, by sampling
+    lane strips and areas at half the cell size."""
+
+    def __init__(self, world: World):
+        self.world = world
+        lo, hi = world.bounds
+        area = float((hi[0] - lo[0]) * (hi[1] - lo[1]))
+        res = max(RASTER_RES, float(np.sqrt(area / RASTER_MAX_CELLS)))
+        self.res = res = float(np.ceil(res * 100) / 100)
+        self.W = int(np.ceil((hi[0] - lo[0]) / res))
+        self.H = int(np.ceil((hi[1] - lo[1]) / res))
+        self.sem = np.full((self.H, self.W), OFFROAD, np.uint8)
+        self.height = np.zeros((self.H, self.W), np.float32)
+        self.x0, self.y0 = float(lo[0]), float(lo[1])
+        self.step = res / 2
+
+    def raster(self) -> MapRaster:
+        return MapRaster(x0=self.x0, y0=self.y0, res=self.res, sem=self.sem, height=self.height)
+
+    # ------------------------------------------------------------------ primitives
+    def put(self, pts, cls, hval=None) -> None:
+        j = np.floor((pts[:, 0] - self.x0) / self.res).astype(np.int64)
+        i = np.floor((pts[:, 1] - self.y0) / self.res).astype(np.int64)
+        ok = (i >= 0) & (i < self.H) & (j >= 0) & (j < self.W)
         i, j = i[ok], j[ok]
-        sem[i, j] = cls
+        self.sem[i, j] = cls
         if hval is not None:
-            height[i, j] = hval
+            self.height[i, j] = hval
 
-    def strip(ln, lat_a, lat_b, cls, hval=None, dash=None, s_range=None):
-        sd, p, hd = _lane_dense(ln, world, step)
-        keep = np.ones(len(sd), bool)
+    def strip(self, ln, lat_a, lat_b, cls, hval=None, dash=None) -> None:
+        """The band [lat_a, lat_b] (right +) beside a lane's centre line, optionally dashed
+        (dash = (on, period) metres)."""
+        step = self.step
+        sd, p, hd = _lane_dense(ln, self.world, step)
         if dash is not None:
-            keep &= (sd % dash[1]) < dash[0]
-        if s_range is not None:
-            keep &= (sd >= s_range[0]) & (sd <= s_range[1])
-        sd, p, hd = sd[keep], p[keep], hd[keep]
+            keep = (sd % dash[1]) < dash[0]
+            sd, p, hd = sd[keep], p[keep], hd[keep]
         lats = np.arange(lat_a, lat_b + 1e-9, step)
         nrm = np.stack([-np.sin(hd), np.cos(hd)], 1)
         pts = (p[:, None, :] + lats[None, :, None] * nrm[:, None, :]).reshape(-1, 2)
-        put(pts, cls, hval)
+        self.put(pts, cls, hval)
 
-    def grid_pts(xa, xb, ya, yb):
-        xs = np.arange(xa, xb, step)
-        ys = np.arange(ya, yb, step)
+    def square(self, J) -> np.ndarray:
+        """Sample points of a junction's square."""
+        C = J.centre
+        xs = np.arange(C[0] - J.h, C[0] + J.h, self.step)
+        ys = np.arange(C[1] - J.h, C[1] + J.h, self.step)
         X, Y = np.meshgrid(xs, ys)
         return np.stack([X.ravel(), Y.ravel()], 1)
 
-    hw = LANE_W / 2
-    # 1) sidewalks right of every outermost town lane (and around curved corners), junction squares
-    for ln in world.lanes:
-        if ln.outer_sidewalk or (ln.kind == "connector" and ln.right == -1 and not world.junctions[ln.junction].signalised):
-            strip(ln, hw, hw + SIDEWALK_W, SIDEWALK, SIDEWALK_H)
-    for J in world.junctions:
-        if not J.signalised:
-            continue
-        C = J.centre
-        pts = grid_pts(C[0] - J.h, C[0] + J.h, C[1] - J.h, C[1] + J.h)
-        put(pts, SIDEWALK, SIDEWALK_H)
-    # 2) road surfaces (bridges: drop the ground on both sides first)
-    for ln in world.lanes:
-        if ln.bridge:
-            strip(ln, -hw - 12.0, hw + 14.0, OFFROAD, -4.0)
-    for ln in world.lanes:
-        extra_r = 1.5 if (world.kind != "town" and ln.right == -1 and ln.kind != "connector" and not ln.outer_sidewalk) else 0.0
-        strip(ln, -hw, hw + extra_r, ROAD, 0.0)
-    for J in world.junctions:
-        if not J.signalised:
-            continue
+    # ------------------------------------------------------------------ layers
+    def sidewalks(self) -> None:
+        """Right of every outermost town lane (and around curved corners); junction squares."""
+        world, hw = self.world, LANE_W / 2
+        for ln in world.lanes:
+            corner = ln.kind == "connector" and ln.right == -1 and not world.junctions[ln.junction].signalised
+            if ln.outer_sidewalk or corner:
+                self.strip(ln, hw, hw + SIDEWALK_W, SIDEWALK, SIDEWALK_H)
+        for J in world.junctions:
+            if J.signalised:
+                self.put(self.square(J), SIDEWALK, SIDEWALK_H)
+
+    def roads(self) -> None:
+        """Road surfaces; bridges drop the ground on both sides first."""
+        world, hw = self.world, LANE_W / 2
+        for ln in world.lanes:
+            if ln.bridge:
+                self.strip(ln, -hw - 12.0, hw + 14.0, OFFROAD, -4.0)
+        for ln in world.lanes:
+            shoulder = world.kind != "town" and ln.right == -1 and ln.kind != "connector" and not ln.outer_sidewalk
+            self.strip(ln, -hw, hw + (1.5 if shoulder else 0.0), ROAD, 0.0)
+        for J in world.junctions:
+            if J.signalised:
+                self._junction_road(J)
+        for ln in world.lanes:
+            if ln.kind == "connector":
+                self.strip(ln, -hw, hw, ROAD, 0.0)
+
+    def _junction_road(self, J) -> None:
+        """The cross of a signalised junction, with rounded kerb corners."""
         C = J.centre
         hwx = max((J.arm_lanes[a][0] for a in J.arms if a in "EW"), default=1) * LANE_W
         hwy = max((J.arm_lanes[a][0] for a in J.arms if a in "NS"), default=1) * LANE_W
-        pts = grid_pts(C[0] - J.h, C[0] + J.h, C[1] - J.h, C[1] + J.h)
+        pts = self.square(J)
         dx, dy = pts[:, 0] - C[0], pts[:, 1] - C[1]
         in_cross = (np.abs(dy) <= hwx) | (np.abs(dx) <= hwy)
         # rounded kerb corners: a fillet of radius rr between the two road edges
         rr = J.h - max(hwx, hwy)
         ax, ay = np.abs(dx) - hwy, np.abs(dy) - hwx
         corner_road = (ax < rr) & (ay < rr) & (np.hypot(rr - ax, rr - ay) > rr)
-        put(pts[in_cross | corner_road], ROAD, 0.0)
-    for ln in world.lanes:
-        if ln.kind == "connector":
-            strip(ln, -hw, hw, ROAD, 0.0)
-    # 3) markings on road lanes
-    town_dash = (3.0, 8.0)
-    hwy_dash = (4.0, 12.0)
-    for ln in world.lanes:
-        if ln.kind != "road":
-            continue
-        dash = town_dash if ln.speed <= TOWN_SPEED + 0.1 else hwy_dash
-        if ln.left == -1 and not (ln.kind == "road" and ln.speed == RAMP_SPEED):
-            strip(ln, -hw, -hw + 0.14, MARK_YELLOW)
-        if ln.right == -1:
-            strip(ln, hw - 0.16, hw - 0.02, MARK_WHITE)
-        else:
-            strip(ln, hw - 0.07, hw + 0.07, MARK_WHITE, dash=dash)
-    # 4) crosswalks (zebra: stripes along the road) and stop lines
-    for cw in world.crosswalks:
-        J = world.junctions[cw.junction]
-        a = cw.a
-        v = cw.b - cw.a
-        L = float(np.linalg.norm(v))
-        v = v / L
-        u = DIRS[J.arms[cw.arm]]
-        ts = np.arange(1.5, L - 1.5, step)
-        ts = ts[(ts - 1.5) % 1.0 < 0.5]
-        ds = np.arange(-cw.depth / 2, cw.depth / 2, step)
-        pts = (a[None, None] + ts[:, None, None] * v[None, None] + ds[None, :, None] * u[None, None]).reshape(-1, 2)
-        put(pts, CROSSWALK, 0.0)
-    for J in world.junctions:
-        for ai, seg in enumerate(J.stop_lines):
-            if seg is None:
+        self.put(pts[in_cross | corner_road], ROAD, 0.0)
+
+    def markings(self) -> None:
+        """Edge lines (yellow left, white right) and dashed lane dividers on road lanes."""
+        hw = LANE_W / 2
+        town_dash = (3.0, 8.0)
+        hwy_dash = (4.0, 12.0)
+        for ln in self.world.lanes:
+            if ln.kind != "road":
                 continue
-            pa, pb = seg
-            u = DIRS[J.arms[ai]]
-            ts = np.linspace(0, 1, max(2, int(np.linalg.norm(pb - pa) / step)))
-            ds = np.arange(0.0, 0.4, step)
-            pts = (pa[None, None] + ts[:, None, None] * (pb - pa)[None, None] + ds[None, :, None] * u[None, None]).reshape(-1, 2)
-            put(pts, STOP_LINE, 0.0)
-    # 5) kerbs: sidewalk cells touching drivable surface
-    side = sem == SIDEWALK
-    road = (sem != SIDEWALK) & (sem != OFFROAD)
-    touch = np.zeros_like(road)
-    touch[1:] |= road[:-1]
-    touch[:-1] |= road[1:]
-    touch[:, 1:] |= road[:, :-1]
-    touch[:, :-1] |= road[:, 1:]
-    sem[side & touch] = KERB
-    return MapRaster(x0=x0, y0=y0, res=res, sem=sem, height=height)
+            dash = town_dash if ln.speed <= TOWN_SPEED + 0.1 else hwy_dash
+            if ln.left == -1 and not (ln.kind == "road" and ln.speed == RAMP_SPEED):
+                self.strip(ln, -hw, -hw + 0.14, MARK_YELLOW)
+            if ln.right == -1:
+                self.strip(ln, hw - 0.16, hw - 0.02, MARK_WHITE)
+            else:
+                self.strip(ln, hw - 0.07, hw + 0.07, MARK_WHITE, dash=dash)
+
+    def crosswalks(self) -> None:
+        """Zebra crossings: stripes along the road."""
+        step = self.step
+        for cw in self.world.crosswalks:
+            J = self.world.junctions[cw.junction]
+            a = cw.a
+            v = cw.b - cw.a
+            L = float(np.linalg.norm(v))
+            v = v / L
+            u = DIRS[J.arms[cw.arm]]
+            ts = np.arange(1.5, L - 1.5, step)
+            ts = ts[(ts - 1.5) % 1.0 < 0.5]
+            ds = np.arange(-cw.depth / 2, cw.depth / 2, step)
+            pts = a[None, None] + ts[:, None, None] * v[None, None] + ds[None, :, None] * u[None, None]
+            self.put(pts.reshape(-1, 2), CROSSWALK, 0.0)
+
+    def stop_lines(self) -> None:
+        step = self.step
+        for J in self.world.junctions:
+            for ai, seg in enumerate(J.stop_lines):
+                if seg is None:
+                    continue
+                pa, pb = seg
+                u = DIRS[J.arms[ai]]
+                ts = np.linspace(0, 1, max(2, int(np.linalg.norm(pb - pa) / step)))
+                ds = np.arange(0.0, 0.4, step)
+                pts = pa[None, None] + ts[:, None, None] * (pb - pa)[None, None] + ds[None, :, None] * u[None, None]
+                self.put(pts.reshape(-1, 2), STOP_LINE, 0.0)
+
+    def kerbs(self) -> None:
+        """Sidewalk cells touching drivable surface become kerb."""
+        sem = self.sem
+        side = sem == SIDEWALK
+        road = (sem != SIDEWALK) & (sem != OFFROAD)
+        touch = np.zeros_like(road)
+        touch[1:] |= road[:-1]
+        touch[:-1] |= road[1:]
+        touch[:, 1:] |= road[:, :-1]
+        touch[:, :-1] |= road[:, 1:]
+        sem[side & touch] = KERB
 
 
 # --------------------------------------------------------------------------- routes
