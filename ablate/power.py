@@ -1,0 +1,186 @@
+"""`ablate power [SOURCES...] [--suite S] [--delta D] [--reference R] [--json]`: what a sweep resolves.
+
+From existing runs (``ablate.results.load_sources``): the variance components of a metric per
+method and per paired difference against the reference, the smallest paired difference the
+seed-aware test (``ablate.stats.paired_test``) detects at the requested power with the present
+seeds x routes x repeats, a grid of detectable differences for other designs, and the fewest
+seeds per repeat count that reach ``--delta``. The model is in ``docs/statistics.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+import numpy as np
+
+from ablate import stats as S
+
+GRID_SEEDS = (2, 3, 5, 8, 10, 20)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("sources", nargs="*", default=["results"],
+                        help="results dirs / run dirs / CARLA .json files (need per-route records); "
+                             "default: results")
+    parser.add_argument("--suite", action="append", default=None,
+                        help="suite (repeatable; default: every suite in the sources)")
+    parser.add_argument("--metric", default="DS", help="metric (default DS)")
+    parser.add_argument("--reference", default="spatial", help="reference method (default spatial)")
+    parser.add_argument("--delta", type=float, default=None, help="target paired difference")
+    parser.add_argument("--alpha", type=float, default=0.05, help="two-sided level (default 0.05)")
+    parser.add_argument("--power", type=float, default=0.8, help="power (default 0.8)")
+    parser.add_argument("--repeats", default="1,2,4,8", help="repeat counts to consider (default 1,2,4,8)")
+    parser.add_argument("--max-seeds", type=int, default=20, help="most seeds considered (default 20)")
+    parser.add_argument("--repeat-share", type=float, default=0.0,
+                        help="without repeat data: share of the residual taken as evaluation noise "
+                             "(default 0: repeats assumed not to help)")
+    parser.add_argument("--seeds", default="independent", choices=("independent", "label", "auto"),
+                        help="seed model of the test: independent (default), label = seed s of both methods "
+                             "paired (same evaluation traffic), auto = label when the labels match")
+    parser.add_argument("--json", action="store_true", help="print JSON")
+
+
+def _finite(x):
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def method_rows(routes, suite, metric) -> list[dict]:
+    rows = []
+    for m in sorted(routes.loc[routes["suite"] == suite, "method"].unique()):
+        c = S.method_components(routes, suite, m, metric)
+        rows.append({"method": m, "seeds": c.n_seeds, "repeats": c.n_repeats,
+                     **{f"{k}_sd": _finite(math.sqrt(getattr(c, f"{k}_var")))
+                        for k in ("route", "seed", "resid", "repeat")}})
+    return rows
+
+
+def pair_rows(routes, suite, metric, reference, design_of, alpha, power, seeds) -> tuple[list[dict], list]:
+    """One row per method against the reference, and the components of those estimated."""
+    rows, comps = [], []
+    for m in sorted(routes.loc[routes["suite"] == suite, "method"].unique()):
+        if m == reference:
+            continue
+        a, b = S.paired_cells(routes, suite, m, reference, metric)
+        mode = seeds if S.seeds_pairable(a, b) else "independent"     # one-seed rows cannot pair
+        comp = S.pair_components(routes, suite, m, reference, metric, mode)
+        row = {"method": m, "seeds": a.shape[0], "routes": a.shape[1], "pairing": "label" if comp.paired
+               else "independent", **{f"{k}_sd": _finite(math.sqrt(getattr(comp, f"{k}_var")))
+                                      for k in ("interaction", "seed", "resid", "repeat")}}
+        row["pair_resid_sd"] = _finite(math.sqrt(comp.pair_resid_var))
+        if S.estimated(comp) and min(a.shape[0], b.shape[0]) > 1:
+            comps.append(comp)
+            row["detectable"] = S.detectable_difference(comp, design_of(a, b), alpha, power)
+        else:
+            row["detectable"] = None
+            row["note"] = S.ONE_SEED
+        rows.append(row)
+    return rows, comps
+
+
+def suite_report(routes, suite, args) -> dict:
+    if suite not in set(routes["suite"]):
+        raise ValueError(f"no per-route records for suite {suite!r} "
+                         f"(available: {', '.join(sorted(set(routes['suite']))) or 'none'})")
+    if not ((routes["suite"] == suite) & (routes["method"] == args.reference)).any():
+        raise ValueError(f"reference {args.reference!r} has no per-route records on {suite!r}")
+    repeats = [int(k) for k in str(args.repeats).split(",") if k.strip()]
+
+    def design_of(a, b):
+        return S.Design(min(a.shape[0], b.shape[0]), a.shape[1], min(a.shape[2], b.shape[2]))
+
+    pairs, comps = pair_rows(routes, suite, args.metric, args.reference, design_of, args.alpha, args.power,
+                             args.seeds)
+    ref = S.cells(routes, suite, args.reference, args.metric)
+    out = {"suite": suite, "metric": args.metric, "reference": args.reference, "seeds": args.seeds,
+           "alpha": args.alpha,
+           "power": args.power, "methods": method_rows(routes, suite, args.metric), "pairs": pairs}
+    if not comps:
+        out["note"] = "no comparison with >= 2 seeds on both sides: power not estimated"
+        return out
+    measured = S.pooled(comps)
+    pool = S.with_repeat_share(measured, args.repeat_share)
+    present = S.Design(ref.shape[0], ref.shape[1], ref.shape[2])
+    out["pooled"] = {k: _finite(math.sqrt(getattr(measured, f"{k}_var")))
+                     for k in ("interaction", "seed", "resid", "repeat")}
+    out["pooled"].update(comparisons=len(comps), repeat_share=None if out["pooled"]["repeat"] is not None
+                         else args.repeat_share)
+    out["present"] = {"seeds": present.n_seeds, "routes": present.n_routes, "repeats": present.n_repeats,
+                      "detectable": S.detectable_difference(pool, present, args.alpha, args.power),
+                      "detectable_known_variance": S.detectable_difference(pool, present, args.alpha,
+                                                                           args.power, "normal")}
+    out["grid"] = [{"seeds": s, "repeats": k, "detectable": S.detectable_difference(
+        pool, S.Design(s, present.n_routes, k), args.alpha, args.power)} for s in GRID_SEEDS for k in repeats]
+    if args.delta is not None:
+        reach = S.designs_reaching(args.delta, pool, present.n_routes, range(2, args.max_seeds + 1), repeats,
+                                   args.alpha, args.power)
+        out["delta"] = args.delta
+        out["reaching"] = [{"seeds": d.n_seeds, "repeats": d.n_repeats, "detectable": v} for d, v in reach]
+    return out
+
+
+def _sd(x) -> str:
+    return "    --" if x is None else f"{x:6.1f}"
+
+
+def print_report(r: dict, file=None) -> None:
+    file = file or sys.stdout
+    p = lambda *a: print(*a, file=file)  # noqa: E731 - a local shorthand
+    p(f"{r['suite']}: {r['metric']}, paired against {r['reference']}, two-sided alpha {r['alpha']}, "
+      f"power {r['power']:.0%}")
+    p("  components per method (sd)          seeds repeats  route   seed  resid repeat")
+    for m in r["methods"]:
+        p(f"  {m['method']:<34} {m['seeds']:>5} {m['repeats']:>7} {_sd(m['route_sd'])} {_sd(m['seed_sd'])} "
+          f"{_sd(m['resid_sd'])} {_sd(m['repeat_sd'])}")
+    p(f"  paired differences vs {r['reference']} (sd)     pairing inter.   seed  resid detectable")
+    for m in r["pairs"]:
+        det = f"{m['detectable']:10.1f}" if m["detectable"] is not None else f"  ({m['note']})"
+        p(f"  {m['method']:<34} {m['pairing']:>11} {_sd(m['interaction_sd'])} {_sd(m['seed_sd'])} "
+          f"{_sd(m['resid_sd'])}{det}")
+    if "pooled" not in r:
+        p(f"  {r['note']}")
+        return
+    q, pr = r["pooled"], r["present"]
+    rep = _sd(q["repeat"]).strip() if q["repeat_share"] is None else \
+        f"not measured ({q['repeat_share']:.0%} of the residual assumed)"
+    p(f"  pooled over {q['comparisons']} comparisons (sd): interaction {_sd(q['interaction']).strip()}, "
+      f"seed {_sd(q['seed']).strip()}, residual {_sd(q['resid']).strip()}, evaluation repeat {rep}")
+    p(f"  detectable difference with {pr['seeds']} seeds x {pr['routes']} routes x {pr['repeats']} "
+      f"repeat(s): {pr['detectable']:.1f} (t-test; {pr['detectable_known_variance']:.1f} if the variance "
+      "were known)")
+    repeats = sorted({g["repeats"] for g in r["grid"]})
+    p("  detectable difference by seeds (rows) x repeats (columns): " + " ".join(f"{k:>6}" for k in repeats))
+    for s in GRID_SEEDS:
+        vals = {g["repeats"]: g["detectable"] for g in r["grid"] if g["seeds"] == s}
+        p(f"  {s:>58} " + " ".join(f"{vals[k]:6.1f}" for k in repeats))
+    if "delta" in r:
+        reach = ", ".join(f"{d['seeds']} seeds x {d['repeats']} repeat(s) ({d['detectable']:.1f})"
+                          for d in r["reaching"]) or "none within the seeds considered"
+        p(f"  reaching {r['delta']:g}: {reach}")
+
+
+def main(args) -> int:
+    from ablate.results import load_sources  # noqa: PLC0415 - the CLI stays lazy
+
+    try:
+        routes = load_sources(args.sources).routes
+        if routes.empty:
+            raise ValueError(f"no runs with per-route records in {', '.join(map(str, args.sources))}")
+        suites = args.suite or list(dict.fromkeys(routes["suite"]))
+        reports = [suite_report(routes, s, args) for s in suites]
+    except (ValueError, FileNotFoundError) as e:
+        print(f"ablate power: error: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(reports if len(reports) > 1 else reports[0], indent=1, default=_json_default))
+        return 0
+    for r in reports:
+        print_report(r)
+    return 0
+
+
+def _json_default(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
