@@ -22,7 +22,7 @@ def readme_example() -> tuple[str, str]:
 @pytest.fixture
 def example_fusion():
     code, name = readme_example()
-    exec(compile(code, str(README), "exec"), {"__name__": "readme_example"})  # noqa: S102 (our own README)
+    exec(compile(code, str(README), "exec"), {"__name__": "readme_example"})  # our own README
     yield name
     registry.unregister(name)
 
