@@ -92,7 +92,8 @@ def test_scene_is_in_ego_frame():
     e = env.ego
     ahead = e.position + 10.0 * np.array([np.cos(e.heading), np.sin(e.heading)])
     right = np.array([-np.sin(e.heading), np.cos(e.heading)])   # highway-env: +lateral is right
-    env.actors.statics.append(StaticObstacle(ahead + 3.0 * right, e.heading, (0.4, 0.4, 0.7), 777, (255, 120, 0)))
+    cone = StaticObstacle(ahead + 3.0 * right, e.heading, (0.4, 0.4, 0.7), 777, (255, 120, 0))
+    env.actors.statics.append(cone)
     env.actors._rebuild(e)
     sc = env.scene()
     assert isinstance(sc, Scene) and sc.map is env.world.raster
@@ -134,7 +135,8 @@ def test_green_light_crossing_is_fine():
     clear(env)
     s_stop, j, arm = env.route.stops[0]
     J = env.world.junctions[j]
-    env.t = float(next(t for t in np.arange(0, 400, 0.5) if J.state(arm, t) == 0 and J.state(arm, t + 3.0) == 0))
+    env.t = float(next(t for t in np.arange(0, 400, 0.5)
+                       if J.state(arm, t) == 0 and J.state(arm, t + 3.0) == 0))
     place_on_route(env, s_stop - E.EgoVehicle.LENGTH / 2 - 2.0, speed=6.0)
     for _ in range(10):
         _, _, _, _, info = env.step(np.array([0.0, 0.0], np.float32))
@@ -257,7 +259,8 @@ def test_world_to_ego_of_target_matches_obs():
     env = make(1)
     obs, _ = env.reset()
     s = min(env.progress + E.TARGET_AHEAD_M, env.route.length)
-    p = np.array([[np.interp(s, env.route.s, env.route.xy[:, 0]), np.interp(s, env.route.s, env.route.xy[:, 1])]])
+    r = env.route
+    p = np.array([[np.interp(s, r.s, r.xy[:, 0]), np.interp(s, r.s, r.xy[:, 1])]])
     tp = world_to_ego(p, env.ego.position, env.ego.heading)[0]
     assert np.allclose(obs["target_point"], tp, atol=1e-4)
 

@@ -50,7 +50,8 @@ def test_off_route_penalty_is_percentage_of_completed_route():
 def test_mixed_route_product():
     # vehicle 0.6 x red 0.7 x ped 0.5 x (1 - 20/100) ; RC 80
     s = score_route(rec(completion=0.8, off_route_m=160.0,
-                        events=[ev("Veh", actor=3), ev("Red", actor=9), ev("Ped", actor=5), ev("OR", value=160.0)]))
+                        events=[ev("Veh", actor=3), ev("Red", actor=9), ev("Ped", actor=5),
+                                ev("OR", value=160.0)]))
     is_ = 0.6 * 0.7 * 0.5 * 0.8
     assert s["IS"] == pytest.approx(is_)
     assert s["DS"] == pytest.approx(80 * is_)

@@ -20,7 +20,7 @@ def test_maps_build_and_connect(name):
     assert len(w.lanes) > 20
     # the lane graph (successors + lane changes) is connected; lanes end only on purpose
     # (acceleration lanes and the inner lanes of on-ramp arms), next to a lane that goes on
-    dead = {l.idx for l in w.lanes if not l.succ}
+    dead = {ln.idx for ln in w.lanes if not ln.succ}
     assert all(w.lanes[d].left >= 0 or w.lanes[d].right >= 0 for d in dead)
     def reach(start):
         seen, todo = {start}, [start]
@@ -34,7 +34,7 @@ def test_maps_build_and_connect(name):
 
     # towns are one component; a highway loop has one per carriageway (no U-turns); the mixed
     # map joins the town to the inner carriageway only
-    sizes = [len(reach(l.idx)) for l in w.lanes]
+    sizes = [len(reach(ln.idx)) for ln in w.lanes]
     assert min(sizes) >= {"town": 0.95, "highway": 0.45, "mixed": 0.15}[w.kind] * len(w.lanes)
     if w.kind == "mixed":
         assert max(sizes) > 0.75 * len(w.lanes)
@@ -42,20 +42,21 @@ def test_maps_build_and_connect(name):
         assert any(J.signalised for J in w.junctions)
         assert w.crosswalks
     if w.kind in ("highway", "mixed"):
-        assert any(l.kind == "ramp" for l in w.lanes)
-        assert any(l.bridge for l in w.lanes)
+        assert any(ln.kind == "ramp" for ln in w.lanes)
+        assert any(ln.bridge for ln in w.lanes)
 
 
 def test_raster_classes_and_size(town):
     r = town.raster
     assert r.res <= 0.3 and r.sem.size <= W.RASTER_MAX_CELLS
     present = set(np.unique(r.sem).tolist())
-    for cls in (SC.OFFROAD, SC.ROAD, SC.MARK_WHITE, SC.MARK_YELLOW, SC.STOP_LINE, SC.CROSSWALK, SC.SIDEWALK, SC.KERB):
+    for cls in (SC.OFFROAD, SC.ROAD, SC.MARK_WHITE, SC.MARK_YELLOW, SC.STOP_LINE, SC.CROSSWALK, SC.SIDEWALK,
+                SC.KERB):
         assert cls in present, SC.SURFACES[cls]
     assert r.height[r.sem == SC.SIDEWALK].min() > 0.1
     assert abs(r.height[r.sem == SC.ROAD]).max() < 1e-6
     # lane centres are road (or paint), far outside is off-road
-    ln = next(l for l in town.lanes if l.kind == "road")
+    ln = next(cand for cand in town.lanes if cand.kind == "road")
     s, p, _ = town.centre[ln.idx]
     sem, _ = r.lookup(p[5:-5])
     assert np.isin(sem, [SC.ROAD, SC.MARK_WHITE, SC.MARK_YELLOW, SC.STOP_LINE, SC.CROSSWALK]).all()
@@ -66,7 +67,7 @@ def test_raster_classes_and_size(town):
 
 def test_bridge_has_a_drop_and_railings():
     w = W.get_world("town04", 1)
-    ln = next(l for l in w.lanes if l.bridge and l.right == -1)
+    ln = next(cand for cand in w.lanes if cand.bridge and cand.right == -1)
     s, p, h = w.centre[ln.idx]
     mid = p[len(p) // 2]
     side = mid + 10.0 * np.array([-np.sin(h[len(p) // 2]), np.cos(h[len(p) // 2])])
@@ -140,7 +141,8 @@ def test_suites_deterministic_versioned_and_disjoint():
     assert len({(s.weather, s.daylight) for s in l6}) == 36
     for m in {s.map_name for s in l6}:
         mine = [s for s in l6 if s.map_name == m]
-        assert {s.weather for s in mine} == set(SC.WEATHERS) and {s.daylight for s in mine} == set(SC.DAYLIGHTS)
+        assert {s.weather for s in mine} == set(SC.WEATHERS)
+        assert {s.daylight for s in mine} == set(SC.DAYLIGHTS)
 
 
 def test_unknown_suite_route_and_version():

@@ -90,11 +90,13 @@ def main(args) -> int:
         print(json.dumps(out, indent=2))
         return 0
     print(f"{'env':<28}{'steps/s':>10}{'sim s/step':>12}{'real-time x':>13}")
-    print(f"{'highway-fast-v0 (stock)':<28}{stock['steps_per_s']:>10.1f}{stock['sim_s_per_step']:>12.2f}{stock['rtf']:>13.1f}")
+    print(f"{'highway-fast-v0 (stock)':<28}{stock['steps_per_s']:>10.1f}{stock['sim_s_per_step']:>12.2f}"
+          f"{stock['rtf']:>13.1f}")
     label = f"ours + expert ({args.preset})"
     print(f"{label:<28}{ours['steps_per_s']:>10.1f}{ours['sim_s_per_step']:>12.2f}{ours['rtf']:>13.1f}")
     for r in ours["per_route"]:
-        print(f"  route {r['route']:>2} {r['map']:<8} rtf {r['rtf']:>6.1f}  vehicles {r['mean_vehicles']:>5.1f}  "
+        print(f"  route {r['route']:>2} {r['map']:<8} rtf {r['rtf']:>6.1f}  "
+              f"vehicles {r['mean_vehicles']:>5.1f}  "
               f"pedestrians {r['mean_pedestrians']:>5.1f}  ({r['steps']} steps, {r['status']})")
     print(f"ratio ours/stock real-time factor: {out['rtf_ratio']:.2f}; target ours >= 10x real time: "
           f"{'met' if out['meets_target'] else 'NOT met'}")

@@ -90,7 +90,8 @@ class TrafficVehicle(IDMVehicle, Actor):
         self.lane_id, self.s, self.lat = lane, float(s), 0.0
         self.plan: list[int] = []
         self.actor_id = actor_id
-        self.color = tuple(int(c) for c in (color if color is not None else PALETTE[rng.integers(len(PALETTE))]))
+        color = color if color is not None else PALETTE[rng.integers(len(PALETTE))]
+        self.color = tuple(int(c) for c in color)
         self.factor = float(rng.uniform(0.85, 1.0))
         self.accel = 0.0
         self.lc_timer = float(rng.uniform(0, 1.0))
@@ -104,8 +105,8 @@ class TrafficVehicle(IDMVehicle, Actor):
     # -- route
     def ensure_plan(self, horizon: float = 70.0) -> None:
         ahead = self.world.lanes[self.lane_id].length - self.s
-        for l in self.plan:
-            ahead += self.world.lanes[l].length
+        for lane_id in self.plan:
+            ahead += self.world.lanes[lane_id].length
         last = self.plan[-1] if self.plan else self.lane_id
         while ahead < horizon:
             succ = self.world.lanes[last].succ
@@ -290,7 +291,8 @@ class ActorManager:
         for k, ds in enumerate(np.linspace(0, zone, 6)):
             lat = np.interp(ds, [0, 4, zone], [1.4, -1.2, -1.2]) if ln.right == -1 else 0.0
             p = lane.position(s + ds, float(lat) if ln.right == -1 else -1.2 + 2.4 * (k % 2))
-            self.add_static(StaticObstacle(p, lane.heading_at(s), (0.4, 0.4, CONE_H), self.new_id(), (255, 120, 0),
+            self.add_static(StaticObstacle(p, lane.heading_at(s), (0.4, 0.4, CONE_H), self.new_id(),
+                                           (255, 120, 0),
                                            ln.idx, s + ds, True, "cone"))
         p = lane.position(s + zone / 2, 0.0)
         self.add_static(StaticObstacle(p, lane.heading_at(s + zone / 2) + np.pi / 2, (0.4, 2.6, BARRIER_H),
@@ -299,8 +301,9 @@ class ActorManager:
     def _broken_car(self, ln, s: float) -> None:
         lane = ln.lane
         p = lane.position(s + 6.0, 0.3)
+        color = PALETTE[self.rng.integers(len(PALETTE))]
         self.add_static(StaticObstacle(p, lane.heading_at(s + 6.0), (4.5, 1.9, PARKED_H), self.new_id(),
-                                       PALETTE[self.rng.integers(len(PALETTE))], ln.idx, s + 6.0, True, "car"))
+                                       color, ln.idx, s + 6.0, True, "car"))
         for lat in (-0.8, 0.8):
             self.add_static(StaticObstacle(lane.position(s, lat), lane.heading_at(s), (0.4, 0.4, CONE_H),
                                            self.new_id(), (255, 120, 0), ln.idx, s, True, "cone"))
@@ -327,8 +330,8 @@ class ActorManager:
         samples = self._lane_samples_near(ego_xy, 0.0, self.SPAWN_R)
         if len(samples) == 0:
             return 0
-        kinds = np.array([w.lanes[l].kind == "road" for l in w.s_lane[samples]])
-        hwy = np.mean([w.lanes[l].speed > TOWN_SPEED + 0.1 for l in w.s_lane[samples]]) > 0.5
+        kinds = np.array([w.lanes[li].kind == "road" for li in w.s_lane[samples]])
+        hwy = np.mean([w.lanes[li].speed > TOWN_SPEED + 0.1 for li in w.s_lane[samples]]) > 0.5
         spacing = self.VEH_SPACING_HWY if hwy else self.VEH_SPACING_TOWN
         return int(min(self.MAX_VEHICLES, self.density * kinds.sum() / spacing))
 
@@ -346,7 +349,7 @@ class ActorManager:
         samples = self._lane_samples_near(ego.position, r_min, self.SPAWN_R)
         if len(samples) == 0:
             return
-        samples = samples[[w.lanes[l].kind == "road" for l in w.s_lane[samples]]]
+        samples = samples[[w.lanes[li].kind == "road" for li in w.s_lane[samples]]]
         if len(samples) == 0:
             return
         tries = 0
@@ -359,7 +362,8 @@ class ActorManager:
                 continue
             if not self._free(lane, s, 14.0):
                 continue
-            v = TrafficVehicle(w, lane, s, ln.speed * float(self.rng.uniform(0.5, 0.9)), self.rng, self.new_id())
+            speed = ln.speed * float(self.rng.uniform(0.5, 0.9))
+            v = TrafficVehicle(w, lane, s, speed, self.rng, self.new_id())
             v.ensure_plan()
             self.vehicles.append(v)
             bisect.insort(self.buckets.setdefault(lane, []), (s, v), key=lambda e: e[0])
@@ -433,8 +437,9 @@ class ActorManager:
         a = ln.lane.position(s, LANE_W / 2 + 1.5)
         # across both directions: n lanes this way + n the other
         b = ln.lane.position(s, LANE_W / 2 - 2 * n * LANE_W - 1.5)
-        return Pedestrian([a, b, b + (b - a) / np.linalg.norm(b - a)], self.rng.uniform(1.1, 1.5), self.new_id(),
-                          self.rng, wait=self.rng.uniform(0.0, 5.0), role="jaywalk")
+        path = [a, b, b + (b - a) / np.linalg.norm(b - a)]
+        return Pedestrian(path, self.rng.uniform(1.1, 1.5), self.new_id(), self.rng,
+                          wait=self.rng.uniform(0.0, 5.0), role="jaywalk")
 
     GRIDLOCK_S = 45.0       # ego and a nearby vehicle both stopped this long: the vehicle leaves
 
@@ -446,14 +451,17 @@ class ActorManager:
             # waiting for each other beside a blocked lane): long-stopped cars near the ego go
             self.vehicles = [v for v in self.vehicles if v.stopped_s <= self.GRIDLOCK_S
                              or (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 > 30.0 ** 2]
+        def d2(o):
+            return (o.position[0] - ex) ** 2 + (o.position[1] - ey) ** 2
+
         self.vehicles = [v for v in self.vehicles
-                         if (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 < R2
-                         and not (v.stopped_s > 45.0 and (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 > 50 ** 2)
+                         if d2(v) < R2
+                         and not (v.stopped_s > 45.0 and d2(v) > 50 ** 2)
                          and not (v.stopped_s > 20.0 and not self.world.lanes[v.lane_id].succ)]
         self.peds = [p for p in self.peds
                      if (p.role == "occluded" and not p.done) or (
-                         not (p.done and ((p.position[0] - ex) ** 2 + (p.position[1] - ey) ** 2 > 30 ** 2 or p.role == "walker"))
-                         and (p.position[0] - ex) ** 2 + (p.position[1] - ey) ** 2 < R2)]
+                         not (p.done and (d2(p) > 30 ** 2 or p.role == "walker"))
+                         and d2(p) < R2)]
 
     def populate(self, ego) -> None:
         self._rebuild(ego)
@@ -589,7 +597,8 @@ class ActorManager:
         near_peds = []
         if self._cp_xy is not None:
             d = self._cp_xy - v.position[None]
-            near_peds = [self.crossing_peds[i] for i in np.nonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < 28.0 ** 2)[0]]
+            near = np.nonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < 28.0 ** 2)[0]
+            near_peds = [self.crossing_peds[i] for i in near]
         for p in near_peds:
             for n, lid in enumerate(lanes[:2]):
                 ln = w.lanes[lid]
@@ -677,7 +686,8 @@ class ActorManager:
         for p in self.peds:
             if not p.walking and not p.done:
                 p.wait -= dt
-                if p.wait <= 0 and not p.forced and (self._steps + p.actor_id) % 5 == 0 and self._safe_to_cross(p, ego):
+                its_turn = (self._steps + p.actor_id) % 5 == 0     # checks staggered over steps
+                if p.wait <= 0 and not p.forced and its_turn and self._safe_to_cross(p, ego):
                     p.walking = True
             p.step(dt)
         for hook in self.scenario_hooks:

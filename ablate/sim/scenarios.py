@@ -78,8 +78,9 @@ class CutIn(Scenario):
             for side in (ln.left, ln.right):
                 if side < 0:
                     continue
-                for s2, o in actors.buckets.get(side, ()):
-                    if isinstance(o, TrafficVehicle) and -35.0 < float((o.position - ego.position) @ fwd) < -5.0:
+                for _, o in actors.buckets.get(side, ()):
+                    behind = float((o.position - ego.position) @ fwd)
+                    if isinstance(o, TrafficVehicle) and -35.0 < behind < -5.0:
                         v = o
             if v is None:
                 # ... or one appears 25 m behind in the adjacent lane

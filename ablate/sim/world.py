@@ -248,10 +248,10 @@ class World:
             if ln.kind == "road":
                 roads.setdefault(ln.road, []).append(ln)
         for group in roads.values():
-            group.sort(key=lambda l: l.pos)
+            group.sort(key=lambda ln: ln.pos)
             for a, b in zip(group, group[1:]):
                 a.right, b.left = b.idx, a.idx
-        self.roads = {k: [l.idx for l in v] for k, v in roads.items()}
+        self.roads = {k: [ln.idx for ln in v] for k, v in roads.items()}
         # dense samples (1 m) of every lane for the spatial index
         pts, lid, ss, hd = [], [], [], []
         self.centre = {}
@@ -323,7 +323,7 @@ def _make_junction_lanes(w: World, J: Junction, roads_in: dict, roads_out: dict,
         ua = DIRS[a]
         d_in = -ua
         lanes_in = roads_in.get(a, [])
-        for bi, b in enumerate(J.arms):
+        for b in J.arms:
             if b == a:
                 continue
             ub = DIRS[b]
@@ -353,6 +353,13 @@ def _make_junction_lanes(w: World, J: Junction, roads_in: dict, roads_out: dict,
                 w.connect(c, lo.idx)
 
 
+def _street_bend(rng, bend_prob: float, L: float) -> float:
+    """Lateral bend of a street, metres: some streets longer than 95 m are not straight."""
+    if rng.random() < bend_prob and L > 95:
+        return float(rng.choice([-1, 1]) * rng.uniform(5, 9))
+    return 0.0
+
+
 def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_col, bend_prob,
                extra_arms=None):
     """Build a grid of junctions. Returns (node centres dict, roads_in, roads_out per node,
@@ -365,11 +372,8 @@ def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_c
     for i in range(nx):
         for j in range(ny):
             nodes[(i, j)] = np.array([xs[i], ys[j]])
-            arms = []
-            if i < nx - 1: arms.append("E")
-            if j < ny - 1: arms.append("S")
-            if i > 0: arms.append("W")
-            if j > 0: arms.append("N")
+            sides = (("E", i < nx - 1), ("S", j < ny - 1), ("W", i > 0), ("N", j > 0))
+            arms = [arm for arm, ok in sides if ok]
             arms += extra_arms.get((i, j), [])
             arms_of[(i, j)] = arms
             lanes_of_arm[(i, j)] = {a: (lanes_row[j] if a in "EW" else lanes_col[i]) for a in arms}
@@ -414,12 +418,10 @@ def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_c
     for i in range(nx):
         for j in range(ny):
             if i < nx - 1:
-                L = xs[i + 1] - xs[i]
-                bend = float(rng.choice([-1, 1]) * rng.uniform(5, 9)) if (rng.random() < bend_prob and L > 95) else 0.0
+                bend = _street_bend(rng, bend_prob, xs[i + 1] - xs[i])
                 street((i, j), (i + 1, j), "E", lanes_row[j], bend)
             if j < ny - 1:
-                L = ys[j + 1] - ys[j]
-                bend = float(rng.choice([-1, 1]) * rng.uniform(5, 9)) if (rng.random() < bend_prob and L > 95) else 0.0
+                bend = _street_bend(rng, bend_prob, ys[j + 1] - ys[j])
                 street((i, j), (i, j + 1), "S", lanes_col[i], bend)
     return nodes, juncs, roads_in, roads_out
 
@@ -440,7 +442,8 @@ def _finish_junctions(w: World, juncs: dict, roads_in: dict, roads_out: dict) ->
             # crosswalk across the whole arm between the junction box and the stop line
             t = J.h - 0.5 - CROSSWALK_W / 2
             half = max(n_in, n_out) * LANE_W
-            w.crosswalks.append(Crosswalk(C + t * u - (half + 2.3) * r, C + t * u + (half + 2.3) * r, J.idx, ai))
+            mid = C + t * u
+            w.crosswalks.append(Crosswalk(mid - (half + 2.3) * r, mid + (half + 2.3) * r, J.idx, ai))
             # near-side head (right of the approaching traffic) and a far-side head
             opp = OPP[a]
             n_far = J.arm_lanes[opp][1] if opp in J.arm_lanes else n_in
@@ -461,7 +464,8 @@ def build_town(name: str, seed: int, lanes: str = "mixed", bend_prob: float = 0.
     pick = {"one": lambda n: [1] * n, "two": lambda n: [2] * n,
             "mixed": lambda n: list(rng.integers(1, 3, n))}[lanes]
     lanes_row, lanes_col = pick(ny), pick(nx)
-    nodes, juncs, rin, rout = _town_grid(w, rng, (0.0, 0.0), nx, ny, gaps_x, gaps_y, lanes_row, lanes_col, bend_prob)
+    nodes, juncs, rin, rout = _town_grid(w, rng, (0.0, 0.0), nx, ny, gaps_x, gaps_y, lanes_row, lanes_col,
+                                         bend_prob)
     _finish_junctions(w, juncs, rin, rout)
     return w.finalize()
 
@@ -655,7 +659,8 @@ def _bridge_boxes(w: World):
             a, b = ln.lane.position(s0, lat), ln.lane.position(s1, lat)
             c = (a + b) / 2
             yaw = float(np.arctan2(b[1] - a[1], b[0] - a[0]))
-            w.fixed_boxes.append((c, yaw, (float(np.linalg.norm(b - a)), 0.3, 1.0), 0.0, "static", (150, 150, 150)))
+            size = (float(np.linalg.norm(b - a)), 0.3, 1.0)
+            w.fixed_boxes.append((c, yaw, size, 0.0, "static", (150, 150, 150)))
 
 
 def build_highway(name: str, seed: int) -> World:
@@ -685,8 +690,8 @@ def build_mixed(name: str, seed: int) -> World:
     gx, gy = float(gaps_x.sum()), float(gaps_y.sum())
     margin = 175.0
     box = (-margin, -margin, gx + margin, gy + margin)
-    nodes, juncs, rin, rout = _town_grid(w, rng, (0.0, 0.0), nx, ny, gaps_x, gaps_y, lanes_row, lanes_col, 0.25,
-                                         extra_arms=extra)
+    nodes, juncs, rin, rout = _town_grid(w, rng, (0.0, 0.0), nx, ny, gaps_x, gaps_y, lanes_row, lanes_col,
+                                         0.25, extra_arms=extra)
     # the loop's cw carriageway has its right side inside: sides 0 (top, +x), 2 (right, +y),
     # 4 (bottom, -x), 6 (left, -y)
     yc = float(nodes[(0, 1)][1])
@@ -716,7 +721,8 @@ def build_mixed(name: str, seed: int) -> World:
             off = (k + 0.5) * LANE_W
             li = StraightLane(J.centre + reach * u - off * r, J.centre + J.h * u - off * r, width=LANE_W)
             ins.append(w.add_lane(f"X{J.idx}{dn}:out", f"J{J.idx}:i{dn}", li, "road", k, TOWN_SPEED,
-                                  junction=J.idx, arm=J.arms.index(dn), signal=True, outer_sidewalk=(k == n - 1)))
+                                  junction=J.idx, arm=J.arms.index(dn), signal=True,
+                                  outer_sidewalk=(k == n - 1)))
         rout[nd][dn] = outs
         rin[nd][dn] = ins
         # exit ramp: decel lane end -> outermost inbound arm lane; on-ramp: outermost outbound -> accel lane
@@ -728,8 +734,8 @@ def build_mixed(name: str, seed: int) -> World:
             w.connect(ex, k)
         a_out = w.lanes[outs[-1]]
         p_on = on_lane.lane.position(0.0, 0.0)
-        on = w.add_lane(f"X{J.idx}{dn}:in", f"X{J.idx}{dn}:ramp_on", PathLane(
-            bezier(a_out.lane.position(a_out.length, 0.0), u, p_on, hw_dir), width=LANE_W), "ramp", 0, RAMP_SPEED)
+        ramp = PathLane(bezier(a_out.lane.position(a_out.length, 0.0), u, p_on, hw_dir), width=LANE_W)
+        on = w.add_lane(f"X{J.idx}{dn}:in", f"X{J.idx}{dn}:ramp_on", ramp, "ramp", 0, RAMP_SPEED)
         w.connect(outs[-1], on)
         w.connect(on, on_lane.idx)
         J.arm_lanes[dn] = (n, n)
@@ -853,7 +859,8 @@ class _RasterPainter:
             if ln.bridge:
                 self.strip(ln, -hw - 12.0, hw + 14.0, OFFROAD, -4.0)
         for ln in world.lanes:
-            shoulder = world.kind != "town" and ln.right == -1 and ln.kind != "connector" and not ln.outer_sidewalk
+            shoulder = (world.kind != "town" and ln.right == -1 and ln.kind != "connector"
+                        and not ln.outer_sidewalk)
             self.strip(ln, -hw, hw + (1.5 if shoulder else 0.0), ROAD, 0.0)
         for J in world.junctions:
             if J.signalised:
@@ -918,7 +925,8 @@ class _RasterPainter:
                 u = DIRS[J.arms[ai]]
                 ts = np.linspace(0, 1, max(2, int(np.linalg.norm(pb - pa) / step)))
                 ds = np.arange(0.0, 0.4, step)
-                pts = pa[None, None] + ts[:, None, None] * (pb - pa)[None, None] + ds[None, :, None] * u[None, None]
+                along = ts[:, None, None] * (pb - pa)[None, None]
+                pts = pa[None, None] + along + ds[None, :, None] * u[None, None]
                 self.put(pts.reshape(-1, 2), STOP_LINE, 0.0)
 
     def kerbs(self) -> None:
@@ -960,8 +968,8 @@ def plan_route(world: World, seed: int, length: float) -> Route:
     """A random route of about `length` metres: a random walk over the lane graph preferring
     roads not yet visited, with lane changes where a turn needs another lane."""
     rng = np.random.default_rng(stable_seed("route", world.name, world.seed, seed))
-    starts = [l.idx for l in world.lanes if l.kind == "road" and l.length > 60 and l.succ]
-    for attempt in range(50):
+    starts = [ln.idx for ln in world.lanes if ln.kind == "road" and ln.length > 60 and ln.succ]
+    for _ in range(50):
         first = world.lanes[int(rng.choice(starts))]
         s_start = float(rng.uniform(5.0, max(6.0, first.length * 0.4)))
         segs = []    # (lane_in, lane_out, s_from) — lane change from lane_in to lane_out within a road
