@@ -212,41 +212,10 @@ class StaticObstacle(Actor):
 
 
 # --------------------------------------------------------------------------- manager
-class ActorManager:
-    """Owns every non-ego actor; spawns and removes them around the ego."""
+class _StaticPlacement:
+    """Static obstacles along the route, placed once at reset. A part of ActorManager (it
+    uses the manager's world, rng, density and statics)."""
 
-    SPAWN_R = 95.0          # actors are kept within this radius of the ego
-    NEAR_R = 55.0           # after the start, new vehicles appear only beyond this radius
-    VEH_SPACING_TOWN = 45.0  # metres of lane per vehicle at density 1
-    VEH_SPACING_HWY = 55.0
-    MAX_VEHICLES = 40
-    PEDS_TOWN = 14          # pedestrians near the ego at density 1 (towns)
-    JAYWALK_P = 0.08        # share of new pedestrians that jaywalk
-
-    def __init__(self, world: World, rng: np.random.Generator, density: float, dt: float):
-        self.world, self.rng, self.density, self.dt = world, rng, float(density), float(dt)
-        self.vehicles: list[TrafficVehicle] = []
-        self.peds: list[Pedestrian] = []
-        self.statics: list[StaticObstacle] = []
-        self.next_id = 1
-        self.t = 0.0
-        self.buckets: dict[int, list] = {}
-        self.static_buckets: dict[int, list] = {}
-        self.grid = DynamicGrid(16.0)
-        self._spawn_timer = 0.0
-        self._steps = 0
-        self.ego_lane = None
-        self.scenario_hooks = []
-        self.junction_occupants: dict[int, set] = {}
-        self._ego = None
-        self._near_ego = set()
-        self._ego_stopped = 0.0
-
-    def new_id(self) -> int:
-        self.next_id += 1
-        return self.next_id - 1
-
-    # ---------------------------------------------------------------- statics
     def add_static(self, ob: StaticObstacle) -> None:
         self.statics.append(ob)
         if ob.blocking and ob.lane_id >= 0:
@@ -315,7 +284,21 @@ class ActorManager:
         self.add_static(ob)
         return ob
 
-    # ---------------------------------------------------------------- spawning
+
+class _Population:
+    """How many vehicles and pedestrians there are and where: spawned in a ring around the ego
+    and removed beyond it. A part of ActorManager (it uses the manager's world, rng, density,
+    actor lists and buckets)."""
+
+    SPAWN_R = 95.0          # actors are kept within this radius of the ego
+    NEAR_R = 55.0           # after the start, new vehicles appear only beyond this radius
+    VEH_SPACING_TOWN = 45.0  # metres of lane per vehicle at density 1
+    VEH_SPACING_HWY = 55.0
+    MAX_VEHICLES = 40
+    PEDS_TOWN = 14          # pedestrians near the ego at density 1 (towns)
+    JAYWALK_P = 0.08        # share of new pedestrians that jaywalk
+    GRIDLOCK_S = 45.0       # ego and a nearby vehicle both stopped this long: the vehicle leaves
+
     def _lane_samples_near(self, xy, r_min: float, r_max: float):
         w = self.world
         cand = w.grid.near(xy, r_max)
@@ -441,19 +424,17 @@ class ActorManager:
         return Pedestrian(path, self.rng.uniform(1.1, 1.5), self.new_id(), self.rng,
                           wait=self.rng.uniform(0.0, 5.0), role="jaywalk")
 
-    GRIDLOCK_S = 45.0       # ego and a nearby vehicle both stopped this long: the vehicle leaves
-
     def _despawn(self, ego_xy) -> None:
         ex, ey = ego_xy
+
+        def d2(o):
+            return (o.position[0] - ex) ** 2 + (o.position[1] - ey) ** 2
+
         R2 = (self.SPAWN_R + 15.0) ** 2
         if self._ego_stopped > self.GRIDLOCK_S:
             # gridlock breaker (our traffic cannot negotiate every standoff, e.g. two cars
             # waiting for each other beside a blocked lane): long-stopped cars near the ego go
-            self.vehicles = [v for v in self.vehicles if v.stopped_s <= self.GRIDLOCK_S
-                             or (v.position[0] - ex) ** 2 + (v.position[1] - ey) ** 2 > 30.0 ** 2]
-        def d2(o):
-            return (o.position[0] - ex) ** 2 + (o.position[1] - ey) ** 2
-
+            self.vehicles = [v for v in self.vehicles if v.stopped_s <= self.GRIDLOCK_S or d2(v) > 30.0 ** 2]
         self.vehicles = [v for v in self.vehicles
                          if d2(v) < R2
                          and not (v.stopped_s > 45.0 and d2(v) > 50 ** 2)
@@ -463,57 +444,12 @@ class ActorManager:
                          not (p.done and (d2(p) > 30 ** 2 or p.role == "walker"))
                          and d2(p) < R2)]
 
-    def populate(self, ego) -> None:
-        self._rebuild(ego)
-        self.spawn_vehicles(ego, 0.0, self.target_vehicles(ego.position))
-        self.spawn_peds(ego, initial=True)
-        self._rebuild(ego)
 
-    # ---------------------------------------------------------------- per step
-    def _rebuild(self, ego) -> None:
-        b: dict[int, list] = {}
-        occ: dict[int, set] = {}
-        w = self.world
-        for v in self.vehicles:
-            b.setdefault(v.lane_id, []).append((v.s, v))
-            ln = w.lanes[v.lane_id]
-            if ln.kind == "connector" and ln.junction >= 0:
-                occ.setdefault(ln.junction, set()).add(ln.arm)
-        self.ego_lane = None
-        loc = w.locate(ego.position, ego.heading, radius=4.0)
-        if loc is not None:
-            lane, s, lat, dist = loc
-            if abs(lat) < LANE_W * 0.75:
-                self.ego_lane = (lane, s)
-                b.setdefault(lane, []).append((s, ego))
-                # straddling two lanes: traffic in the neighbour lane sees the ego too
-                ln0 = w.lanes[lane]
-                nbs = [ln0.right if lat > 0.5 else ln0.left if lat < -0.5 else -1]
-                # courtesy: the ego waits behind an obstacle blocking its lane -> traffic in the
-                # neighbour lanes lets it in (stops behind it) instead of streaming past forever
-                if ego.speed < 0.5 and any(s < s2 < s + 20.0 for s2, _ in self.static_buckets.get(lane, ())):
-                    nbs += [ln0.left, ln0.right]
-                for nb in set(nbs):
-                    if nb >= 0:
-                        s_nb, _ = w.lanes[nb].lane.local_coordinates(ego.position)
-                        b.setdefault(nb, []).append((s_nb, ego))
-                ln = w.lanes[lane]
-                if ln.kind == "connector" and ln.junction >= 0:
-                    occ.setdefault(ln.junction, set()).add(ln.arm)
-        for k in b:
-            b[k].sort(key=lambda e: e[0])
-        self.buckets = b
-        self.junction_occupants = occ
-        objs = self.vehicles + self.peds + self.statics
-        self.grid.rebuild(objs, [o.position for o in objs])
-        self._ego = ego
-        self._near_ego = {id(o) for o in self.grid.query(ego.position, 25.0) if isinstance(o, TrafficVehicle)}
-        self.crossing_peds = [p for p in self.peds if p.walking and p.crossing]
-        self._cp_xy = np.array([p.position for p in self.crossing_peds]) if self.crossing_peds else None
-        movers = self.vehicles + [ego]
-        self._mv_xy = np.array([o.position for o in movers])
-        self._mv_hd = np.array([o.heading for o in movers])
-        self._mv_v = np.array([o.speed for o in movers])
+class _TrafficRules:
+    """How traffic drives: IDM behind the nearest thing ahead (vehicles, the ego, statics,
+    stop lines, lane ends, occupied junctions, pedestrians), MOBIL lane changes, and when a
+    pedestrian may step onto the road. A part of ActorManager (it reads the manager's
+    buckets, junction occupancy and the per-step arrays of `_rebuild`)."""
 
     def _first_in(self, lane: int, s_min: float, exclude) -> tuple | None:
         best = None
@@ -533,79 +469,96 @@ class ActorManager:
         return best
 
     def leader(self, v: TrafficVehicle, lane: int, s: float, plan, horizon: float = 70.0):
-        """(gap, lead speed, obstacle) of the nearest thing ahead along lane + plan: vehicles
-        (incl. the ego), blocking statics, red/yellow stop lines, pedestrians in the path,
-        lane ends and occupied junctions."""
+        """(gap, lead speed) of the nearest thing ahead along lane + plan: vehicles (incl. the
+        ego), blocking statics, red/yellow stop lines, pedestrians in the path, lane ends and
+        occupied junctions."""
+        lanes = [lane] + list(plan)
+        best = self._leader_on_lanes(v, lanes, s, horizon)
+        best = self._ego_in_path(v, lanes, s, best)
+        return self._peds_in_path(v, lanes, s, best)
+
+    def _leader_on_lanes(self, v: TrafficVehicle, lanes: list, s: float, horizon: float):
+        """The first bucketed object, lane end or stop line along the lanes, as (gap, speed)."""
         w = self.world
         best_gap, best_v = None, 0.0
         dist = -s
-        lanes = [lane] + list(plan)
         half = v.LENGTH / 2
         for n, lid in enumerate(lanes):
             ln = w.lanes[lid]
-            s_min = s if n == 0 else -1e9
-            hit = self._first_in(lid, s_min, v)
+            hit = self._first_in(lid, s if n == 0 else -1e9, v)
             if hit is not None:
                 s2, o = hit
                 olen = o.size[0] if hasattr(o, "size") else 4.6
-                gap = dist + s2 - s - half - olen / 2 if n == 0 else dist + s2 - half - olen / 2
-                if n == 0:
-                    gap = s2 - s - half - olen / 2
+                gap = s2 - s - half - olen / 2 if n == 0 else dist + s2 - half - olen / 2
                 if best_gap is None or gap < best_gap:
                     best_gap, best_v = gap, float(getattr(o, "speed", 0.0))
                 break
             end_gap = dist + ln.length - half
             if end_gap > horizon:
                 break
-            # stop line / lane end
-            if not ln.succ:
+            if not ln.succ:         # lane end
                 if best_gap is None or end_gap < best_gap:
                     best_gap, best_v = end_gap, 0.0
                 break
-            if ln.signal and ln.junction >= 0 and not v.runner:
-                J = w.junctions[ln.junction]
-                st = J.state(ln.arm, self.t)
-                stop = st == RED or (st == YELLOW and end_gap > v.speed ** 2 / (2 * 3.5) + 1.0)
-                if not stop and end_gap < 15.0 and st == GREEN:
-                    occ = self.junction_occupants.get(ln.junction, set())
-                    if any(a != ln.arm for a in occ):
-                        stop = True
-                    elif n + 2 < len(lanes) or (n + 1 < len(lanes)):
-                        # don't block the box: the lane after the connector needs room
-                        nxt = lanes[n + 2] if n + 2 < len(lanes) else None
-                        if nxt is not None:
-                            first = self._first_in(nxt, -1e9, v)
-                            if first is not None and first[0] < 9.0 and getattr(first[1], "speed", 0.0) < 2.0:
-                                stop = True
-                if stop and end_gap > -1.0:
-                    if best_gap is None or end_gap < best_gap:
-                        best_gap, best_v = end_gap, 0.0
-                    break
+            if self._stops_at_line(v, ln, lanes, n, end_gap) and end_gap > -1.0:
+                if best_gap is None or end_gap < best_gap:
+                    best_gap, best_v = end_gap, 0.0
+                break
             dist += ln.length
-        # the ego, wherever it is (on a diverging connector, straddling lanes, off its lane)
+        return best_gap, best_v
+
+    def _stops_at_line(self, v: TrafficVehicle, ln, lanes: list, n: int, end_gap: float) -> bool:
+        """Whether v stops at the end of lanes[n] (= ln): a red light, a yellow it can stop
+        for, or a green into a junction held by another approach or without room after it."""
+        if not (ln.signal and ln.junction >= 0 and not v.runner):
+            return False
+        st = self.world.junctions[ln.junction].state(ln.arm, self.t)
+        stop = st == RED or (st == YELLOW and end_gap > v.speed ** 2 / (2 * 3.5) + 1.0)
+        if not stop and end_gap < 15.0 and st == GREEN:
+            occ = self.junction_occupants.get(ln.junction, set())
+            if any(a != ln.arm for a in occ):
+                stop = True
+            elif n + 2 < len(lanes):
+                # don't block the box: the lane after the connector needs room
+                first = self._first_in(lanes[n + 2], -1e9, v)
+                if first is not None and first[0] < 9.0 and getattr(first[1], "speed", 0.0) < 2.0:
+                    stop = True
+        return stop
+
+    def _ego_in_path(self, v: TrafficVehicle, lanes: list, s: float, best):
+        """The ego, wherever it is (on a diverging connector, straddling lanes, off its lane)."""
+        best_gap, best_v = best
         ego = self._ego
-        if ego is not None and id(v) in self._near_ego:
-            for n, lid in enumerate(lanes[:2]):
-                ln = w.lanes[lid]
-                se, le = ln.lane.local_coordinates(ego.position)
-                if abs(le) < (v.WIDTH + ego.WIDTH) / 2 + 0.4 and -1.0 < se < ln.length + 2.0:
-                    gap = (se - s if n == 0 else w.lanes[lane].length - s + se) - half - ego.LENGTH / 2
-                    if gap > -half and (best_gap is None or gap < best_gap):
-                        best_gap, best_v = max(gap, 0.0), float(ego.speed)
-                    break
-        # pedestrians in the path (current lane and next)
-        near_peds = []
-        if self._cp_xy is not None:
-            d = self._cp_xy - v.position[None]
-            near = np.nonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < 28.0 ** 2)[0]
-            near_peds = [self.crossing_peds[i] for i in near]
-        for p in near_peds:
+        if ego is None or id(v) not in self._near_ego:
+            return best
+        w = self.world
+        half = v.LENGTH / 2
+        for n, lid in enumerate(lanes[:2]):
+            ln = w.lanes[lid]
+            se, le = ln.lane.local_coordinates(ego.position)
+            if abs(le) < (v.WIDTH + ego.WIDTH) / 2 + 0.4 and -1.0 < se < ln.length + 2.0:
+                gap = (se - s if n == 0 else w.lanes[lanes[0]].length - s + se) - half - ego.LENGTH / 2
+                if gap > -half and (best_gap is None or gap < best_gap):
+                    best_gap, best_v = max(gap, 0.0), float(ego.speed)
+                break
+        return best_gap, best_v
+
+    def _peds_in_path(self, v: TrafficVehicle, lanes: list, s: float, best):
+        """Crossing pedestrians (now or in 1.5 s) on the current lane and the next."""
+        best_gap, best_v = best
+        if self._cp_xy is None:
+            return best
+        w = self.world
+        half = v.LENGTH / 2
+        d = self._cp_xy - v.position[None]
+        near = np.nonzero(d[:, 0] ** 2 + d[:, 1] ** 2 < 28.0 ** 2)[0]
+        for p in [self.crossing_peds[i] for i in near]:
             for n, lid in enumerate(lanes[:2]):
                 ln = w.lanes[lid]
                 for q in (p.position, p.position + p.velocity * 1.5):
                     sp, lp = ln.lane.local_coordinates(q)
                     if abs(lp) < LANE_W / 2 + 1.3 and -2 < sp < ln.length + 2:
-                        gap = (sp - s if n == 0 else w.lanes[lane].length - s + sp) - half - 1.5
+                        gap = (sp - s if n == 0 else w.lanes[lanes[0]].length - s + sp) - half - 1.5
                         if gap > -half and (best_gap is None or gap < best_gap):
                             best_gap, best_v = max(gap, 0.0), 0.0
                         break
@@ -625,7 +578,6 @@ class ActorManager:
         v0 = ln.speed * v.factor
         gap, lv = self.leader(v, v.lane_id, v.s, v.plan)
         a = idm(v.speed, v0, gap, v.speed - lv)
-        # MOBIL lane change on multi-lane roads
         v.lc_timer += dt
         if v.forced_lane is not None:
             v.change_lane(v.forced_lane)
@@ -633,34 +585,7 @@ class ActorManager:
         elif ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and v.lc_timer > v.LANE_CHANGE_DELAY \
                 and abs(v.lat) < 0.3 and (ln.length - v.s) > 20.0 and v.s > 12.0:
             v.lc_timer = 0.0
-            mandatory = not ln.succ
-            best, best_gain = None, v.LANE_CHANGE_MIN_ACC_GAIN if not mandatory else -1.0
-            for cand in (ln.left, ln.right):
-                if cand < 0:
-                    continue
-                cl = w.lanes[cand]
-                if not cl.succ and not mandatory:
-                    continue
-                s_c = v.s * cl.length / max(ln.length, 1e-6)
-                gf, fo = self._follower_gap(cand, s_c, v)
-                if gf is not None and gf < 4.0:
-                    continue
-                if ego is not None:
-                    # the ego may not be bucketed in that lane yet (straddling, leaving a junction)
-                    se, le = cl.lane.local_coordinates(ego.position)
-                    if abs(le) < 2.8 and -12.0 - 2.0 * max(0.0, ego.speed - v.speed) < se - s_c < 9.0:
-                        continue
-                gc, lvc = self.leader(v, cand, s_c, [])
-                if gc is not None and gc < 5.0:
-                    continue
-                a_new = idm(v.speed, cl.speed * v.factor, gc, v.speed - lvc)
-                if fo is not None:
-                    a_f = idm(fo.speed, getattr(fo, "target_speed", 9.0), gf, fo.speed - v.speed)
-                    if a_f < -v.LANE_CHANGE_MAX_BRAKING_IMPOSED:
-                        continue
-                gain = a_new - a + (2.0 if mandatory else 0.0)
-                if gain > best_gain:
-                    best, best_gain = cand, gain
+            best = self._mobil_choice(v, ln, a, ego)
             if best is not None:
                 v.change_lane(best)
         if v.forced_brake is not None:
@@ -672,6 +597,101 @@ class ActorManager:
         if v.crashed:
             a = -8.0
         v.accel = float(min(3.0, max(-8.0, a)))
+
+    def _mobil_choice(self, v: TrafficVehicle, ln, a: float, ego):
+        """MOBIL on a multi-lane road: the neighbour lane with the best acceleration gain over
+        a (mandatory where v's lane ends), or None."""
+        mandatory = not ln.succ
+        best, best_gain = None, v.LANE_CHANGE_MIN_ACC_GAIN if not mandatory else -1.0
+        for cand in (ln.left, ln.right):
+            if cand < 0:
+                continue
+            a_new = self._accel_after_change(v, ln, cand, mandatory, ego)
+            if a_new is None:
+                continue
+            gain = a_new - a + (2.0 if mandatory else 0.0)
+            if gain > best_gain:
+                best, best_gain = cand, gain
+        return best
+
+    def _accel_after_change(self, v: TrafficVehicle, ln, cand: int, mandatory: bool, ego):
+        """v's IDM acceleration in lane cand, or None where the change is unsafe (follower too
+        close or braking too hard, the ego beside it, a leader too close) or pointless."""
+        cl = self.world.lanes[cand]
+        if not cl.succ and not mandatory:
+            return None
+        s_c = v.s * cl.length / max(ln.length, 1e-6)
+        gf, fo = self._follower_gap(cand, s_c, v)
+        if gf is not None and gf < 4.0:
+            return None
+        if ego is not None:
+            # the ego may not be bucketed in that lane yet (straddling, leaving a junction)
+            se, le = cl.lane.local_coordinates(ego.position)
+            if abs(le) < 2.8 and -12.0 - 2.0 * max(0.0, ego.speed - v.speed) < se - s_c < 9.0:
+                return None
+        gc, lvc = self.leader(v, cand, s_c, [])
+        if gc is not None and gc < 5.0:
+            return None
+        a_new = idm(v.speed, cl.speed * v.factor, gc, v.speed - lvc)
+        if fo is not None:
+            a_f = idm(fo.speed, getattr(fo, "target_speed", 9.0), gf, fo.speed - v.speed)
+            if a_f < -v.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+                return None
+        return a_new
+
+    def _safe_to_cross(self, p: Pedestrian, ego) -> bool:
+        """A pedestrian steps onto the road only when no vehicle (traffic or ego) could fail
+        to stop for it (vectorised over all vehicles)."""
+        a, b = p.path[0], p.path[1]
+        ab = b - a
+        L = float(np.hypot(*ab))
+        u = ab / max(L, 1e-6)
+        rel = self._mv_xy - a[None]
+        along = rel @ u
+        nrm = np.array([-u[1], u[0]])
+        perp = rel @ nrm
+        hdn = np.cos(self._mv_hd) * nrm[0] + np.sin(self._mv_hd) * nrm[1]
+        closing = -np.sign(perp) * hdn
+        dist = np.abs(perp)
+        v = self._mv_v
+        inside = (along > -2.0) & (along < L + 2.0)
+        bad = inside & ((dist < 4.0) | ((closing > 0.3) & (dist < v * v / (2 * 2.5) + 2.0 * v + 8.0)))
+        return not bool(bad.any())
+
+
+class ActorManager(_StaticPlacement, _Population, _TrafficRules):
+    """Owns every non-ego actor: places the statics (_StaticPlacement), spawns and removes
+    traffic and pedestrians around the ego (_Population), drives the traffic (_TrafficRules)
+    and keeps the per-lane buckets and the spatial grid that they and the env query."""
+
+    def __init__(self, world: World, rng: np.random.Generator, density: float, dt: float):
+        self.world, self.rng, self.density, self.dt = world, rng, float(density), float(dt)
+        self.vehicles: list[TrafficVehicle] = []
+        self.peds: list[Pedestrian] = []
+        self.statics: list[StaticObstacle] = []
+        self.next_id = 1
+        self.t = 0.0
+        self.buckets: dict[int, list] = {}
+        self.static_buckets: dict[int, list] = {}
+        self.grid = DynamicGrid(16.0)
+        self._spawn_timer = 0.0
+        self._steps = 0
+        self.ego_lane = None
+        self.scenario_hooks = []
+        self.junction_occupants: dict[int, set] = {}
+        self._ego = None
+        self._near_ego = set()
+        self._ego_stopped = 0.0
+
+    def new_id(self) -> int:
+        self.next_id += 1
+        return self.next_id - 1
+
+    def populate(self, ego) -> None:
+        self._rebuild(ego)
+        self.spawn_vehicles(ego, 0.0, self.target_vehicles(ego.position))
+        self.spawn_peds(ego, initial=True)
+        self._rebuild(ego)
 
     def step(self, ego, t: float) -> None:
         """Advance every actor by one dt (the ego is stepped by the env)."""
@@ -703,21 +723,61 @@ class ActorManager:
             self.spawn_peds(ego, initial=False)
         self._rebuild(ego)
 
-    def _safe_to_cross(self, p: Pedestrian, ego) -> bool:
-        """A pedestrian steps onto the road only when no vehicle (traffic or ego) could fail
-        to stop for it (vectorised over all vehicles)."""
-        a, b = p.path[0], p.path[1]
-        ab = b - a
-        L = float(np.hypot(*ab))
-        u = ab / max(L, 1e-6)
-        rel = self._mv_xy - a[None]
-        along = rel @ u
-        nrm = np.array([-u[1], u[0]])
-        perp = rel @ nrm
-        hdn = np.cos(self._mv_hd) * nrm[0] + np.sin(self._mv_hd) * nrm[1]
-        closing = -np.sign(perp) * hdn
-        dist = np.abs(perp)
-        v = self._mv_v
-        inside = (along > -2.0) & (along < L + 2.0)
-        bad = inside & ((dist < 4.0) | ((closing > 0.3) & (dist < v * v / (2 * 2.5) + 2.0 * v + 8.0)))
-        return not bool(bad.any())
+    # ---------------------------------------------------------------- indexes
+    def _rebuild(self, ego) -> None:
+        """Per-lane buckets (sorted by s, the ego included), junction occupancy, the spatial
+        grid and the arrays the traffic rules read, from the actors' current state."""
+        b, occ = self._vehicle_buckets()
+        self._bucket_ego(ego, b, occ)
+        for k in b:
+            b[k].sort(key=lambda e: e[0])
+        self.buckets = b
+        self.junction_occupants = occ
+        objs = self.vehicles + self.peds + self.statics
+        self.grid.rebuild(objs, [o.position for o in objs])
+        self._ego = ego
+        self._near_ego = {id(o) for o in self.grid.query(ego.position, 25.0) if isinstance(o, TrafficVehicle)}
+        self.crossing_peds = [p for p in self.peds if p.walking and p.crossing]
+        self._cp_xy = np.array([p.position for p in self.crossing_peds]) if self.crossing_peds else None
+        movers = self.vehicles + [ego]
+        self._mv_xy = np.array([o.position for o in movers])
+        self._mv_hd = np.array([o.heading for o in movers])
+        self._mv_v = np.array([o.speed for o in movers])
+
+    def _vehicle_buckets(self):
+        b: dict[int, list] = {}
+        occ: dict[int, set] = {}
+        w = self.world
+        for v in self.vehicles:
+            b.setdefault(v.lane_id, []).append((v.s, v))
+            ln = w.lanes[v.lane_id]
+            if ln.kind == "connector" and ln.junction >= 0:
+                occ.setdefault(ln.junction, set()).add(ln.arm)
+        return b, occ
+
+    def _bucket_ego(self, ego, b: dict, occ: dict) -> None:
+        """The ego's lane (ego_lane) and its entries in the buckets: its own lane, and the
+        neighbour lane it straddles or, waiting behind a blocked lane, both neighbours."""
+        w = self.world
+        self.ego_lane = None
+        loc = w.locate(ego.position, ego.heading, radius=4.0)
+        if loc is None:
+            return
+        lane, s, lat, dist = loc
+        if abs(lat) >= LANE_W * 0.75:
+            return
+        self.ego_lane = (lane, s)
+        b.setdefault(lane, []).append((s, ego))
+        # straddling two lanes: traffic in the neighbour lane sees the ego too
+        ln0 = w.lanes[lane]
+        nbs = [ln0.right if lat > 0.5 else ln0.left if lat < -0.5 else -1]
+        # courtesy: the ego waits behind an obstacle blocking its lane -> traffic in the
+        # neighbour lanes lets it in (stops behind it) instead of streaming past forever
+        if ego.speed < 0.5 and any(s < s2 < s + 20.0 for s2, _ in self.static_buckets.get(lane, ())):
+            nbs += [ln0.left, ln0.right]
+        for nb in set(nbs):
+            if nb >= 0:
+                s_nb, _ = w.lanes[nb].lane.local_coordinates(ego.position)
+                b.setdefault(nb, []).append((s_nb, ego))
+        if ln0.kind == "connector" and ln0.junction >= 0:
+            occ.setdefault(ln0.junction, set()).add(ln0.arm)
