@@ -12,9 +12,9 @@ kinematic bicycle (acceleration and front-wheel angle are commanded directly, no
 engine), so the gains are retuned for it and the speed loop may command a mild deceleration
 (a symmetric error clip) instead of only coasting, because nothing slows a kinematic car down.
 
-Action: (acceleration, steering) in [-1, 1]^2, scaled by the env (see `ablate.sim.env`);
-this module works in physical units (m/s^2, wheel angle in rad, left positive in the ego
-frame) and converts in `to_env_action`.
+Action: (acceleration, steering) in [-1, 1]^2 as fractions of the env's limits (see
+`ablate.sim.env`); the controller computes both as fractions and flips the steering sign to
+the env's convention (positive = right, as in CARLA).
 """
 
 from __future__ import annotations
@@ -24,22 +24,11 @@ from collections import deque
 
 import numpy as np
 
-from ablate.data import LIDAR_MAX, WAYPOINT_DT
+from ablate.config import WAYPOINT_DT
+from ablate.sim.sensors import BEV_CLIP
 
-# Fallbacks if the env does not export its action scaling (highway-env ContinuousAction's own).
-ACC_MAX = 5.0                 # m/s^2 at action[0] = +-1
-STEER_MAX = math.pi / 4       # rad at action[1] = +-1
-
-
-def env_action_scaling():
-    """(acc_max m/s^2, brake_max m/s^2, steer_max rad, steer_sign) of the env's action.
-    steer_sign = +1 if a positive action steers LEFT in the ego frame; our env follows CARLA
-    (positive = right), so it is -1."""
-    try:
-        from ablate.sim.actors import EgoVehicle
-    except Exception:                      # noqa: BLE001 - the env may be absent in unit tests
-        return ACC_MAX, ACC_MAX, STEER_MAX, -1.0
-    return float(EgoVehicle.MAX_ACCEL), float(EgoVehicle.MAX_BRAKE), float(EgoVehicle.MAX_STEER), -1.0
+#: Sign of a left turn in the env's steering action: our env follows CARLA (positive = right).
+STEER_SIGN = -1.0
 
 
 class PID:
@@ -68,7 +57,6 @@ class PIDController:
         self.dt = 1.0 / float(sim_hz)
         self.turn = PID(a.turn_kp, a.turn_ki, a.turn_kd, a.turn_n)
         self.speed_pid = PID(a.speed_kp, a.speed_ki, a.speed_kd, a.speed_n)
-        self.acc_max, self.brake_max, self.steer_max, self.steer_sign = env_action_scaling()
 
     def reset(self) -> None:
         self.turn.reset()
@@ -105,7 +93,7 @@ class PIDController:
             # a full stop request brakes hard; an overspeed only as hard as brake_decel
             throttle = -1.0 if desired_speed < a.brake_speed else -float(a.brake_decel)
         acc_cmd = float(np.clip(throttle, -1.0, 1.0))
-        action = np.array([acc_cmd, self.steer_sign * steer], np.float32)
+        action = np.array([acc_cmd, STEER_SIGN * steer], np.float32)
         return action, {"desired_speed": desired_speed, "brake": bool(brake), "steer": steer,
                         "angle": angle, "aim": aim.tolist()}
 
@@ -150,7 +138,7 @@ class ModelAgent:
         if self._box is None:
             return False
         lidar = np.asarray(obs["lidar"], np.float32)
-        return float(lidar[1][self._box].sum() * LIDAR_MAX) >= 3.0
+        return float(lidar[1][self._box].sum() * BEV_CLIP) >= 3.0
 
     def needs_sensors_next(self) -> bool:
         """Whether the next act() runs the network (the evaluation loop renders sensors only then)."""

@@ -26,6 +26,8 @@ COMMANDS = {
     "render": ("ablate.render", "camera, LiDAR BEV and map of a route as PNG/GIF"),
     "bench": ("ablate.perf", "speed benchmarks: model, env, sensors"),
     "config": ("ablate.listing_config", "print every config field with its default and help"),
+    "export": ("ablate.export", "an evaluation as CARLA leaderboard 1.0 result files + routes XML"),
+    "power": ("ablate.power", "variance components and detectable paired differences from runs"),
 }
 
 

@@ -7,139 +7,235 @@ strict: an unknown key or a value of the wrong type raises ConfigError naming th
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
+import math
 import typing
 from dataclasses import dataclass, field
+from typing import ClassVar
 from pathlib import Path
 
 PRESETS = ("tiny", "quick", "paper")
+#: Seconds between the waypoints a model predicts and the expert's labels (TransFuser's 0.5 s).
+#: The label format, not a setting: the controller and the dataset must agree on it.
+WAYPOINT_DT = 0.5
 
 
 class ConfigError(ValueError):
     """A config key or value that cannot be used; the message names the key."""
 
 
-def opt(default, help: str):
-    """A dataclass field with a help line (lists/tuples are copied per instance)."""
+#: The stages of a run, in order. A field's `stage` is the first whose output it changes (so it
+#: changes every later one too); `None` marks a field that never changes a result (speed,
+#: placement, directories). The dataset key, the training hash, the run name and the method id of
+#: a table are all derived from these tags, nowhere else.
+STAGES = ("collect", "train", "evaluate")
+_SECTION = object()        # "the stage of the field's section" (its STAGE class attribute)
+
+
+def opt(default, help: str, *, stage=_SECTION, named: bool = False, choices=None, ge=None, gt=None,
+        le=None, length: int | None = None, codec: dict | None = None):
+    """A dataclass field with a help line and what validation and run identity need:
+    `stage` (see STAGES), `named` (spelled out in the readable run name), `choices` (a tuple, or
+    a zero-argument callable for vocabularies owned elsewhere), bounds `ge`/`gt`/`le` (applied to
+    each item of a list), a list `length`, and a `codec` {value in code: serialised form} for a
+    field whose config.json spelling differs from its Python value. Lists are copied per instance."""
+    meta = {"help": help, "stage": stage, "named": named, "choices": choices, "ge": ge, "gt": gt, "le": le,
+            "length": length, "codec": codec}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata={"help": help})
-    return field(default=default, metadata={"help": help})
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+#: `model.sensor_enc` in code (True / False / None = the fusion's own) and in config.json.
+ON_OFF = {True: "on", False: "off", None: "default"}
+
+
+def parse_on_off(key: str, value):
+    """An ON_OFF value from either spelling ("on" / True ...); ConfigError naming the key otherwise."""
+    for code, text in ON_OFF.items():
+        if value is code or value == text:
+            return code
+    raise ConfigError(f"config key '{key}': expected {' | '.join(ON_OFF.values())}, got {value!r}")
+
+
+def _registered_fusions():
+    from fusions.registry import list_fusions
+    return list_fusions()
+
+
+def _pos_encodings():
+    from fusions.encodings import POS_ENCODINGS
+    return (*POS_ENCODINGS, "default")
+
+
+def _backbones():
+    from fusions.backbones import REGNETY
+    return tuple(REGNETY)
+
+
+def _stems():
+    from fusions.backbones import STEMS
+    return STEMS
+
+
+def _schedules():
+    from ablate.schedules import SCHEDULES
+    return tuple(SCHEDULES)
+
+
+def _eval_suites():
+    from ablate.sim.suites import SUITES
+    return tuple(s for s in SUITES if s != "train")
+
+
+POS = {"ge": 0}            # a count that may be zero
+ONE = {"ge": 1}            # a count of at least one
+FRACTION = {"ge": 0.0, "le": 1.0}
+SEED_MAX = 2 ** 32 - 1     # numpy and torch seeds
 
 
 @dataclass
 class ModelConfig:
-    camera_backbone: str = opt("regnety_002", "RegNetY configuration of the camera branch")
-    lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch")
+    STAGE: ClassVar[str] = "train"
+    camera_backbone: str = opt("regnety_002", "RegNetY configuration of the camera branch", choices=_backbones)
+    lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch", choices=_backbones)
     width_mult: float = opt(0.375, "multiplier on backbone stage widths (1.0 = the published model; "
-                                   "0.375 meets the CPU speed targets, docs/models.md)")
+                                   "0.375 meets the CPU speed targets, docs/models.md)", gt=0.0)
     stem: str = opt("regnet", "backbone stem: regnet (3x3 conv, stride 2, the published one) | patch4 (4x4 "
-                              "conv, stride 4, needs sizes divisible by 4; quick and tiny); docs/models.md")
-    n_layers: int = opt(1, "transformer layers per fusion stage (TransFuser: 4)")
-    n_heads: int = opt(4, "attention heads (TransFuser: 4)")
-    token_width: int = opt(0, "token channels c of the 1x1 conv; 0 = the stage's own width")
-    camera_tokens: list = opt([2, 6], "token grid (h, w) of the camera at the last stage (TransFuser: 5x22)")
-    lidar_tokens: list = opt([4, 4], "token grid (h, w) of the LiDAR at the last stage (TransFuser: 8x8)")
-    dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)")
-    n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder")
+                              "conv, stride 4, needs sizes divisible by 4; quick and tiny); docs/models.md",
+                    choices=_stems)
+    n_layers: int = opt(1, "transformer layers per fusion stage (TransFuser: 4)", **ONE)
+    n_heads: int = opt(4, "attention heads (TransFuser: 4)", **ONE)
+    token_width: int = opt(0, "token channels c of the 1x1 conv; 0 = the stage's own width", **POS)
+    camera_tokens: list = opt([2, 6], "token grid (h, w) of the camera at the last stage (TransFuser: 5x22)",
+                              length=2, **ONE)
+    lidar_tokens: list = opt([4, 4], "token grid (h, w) of the LiDAR at the last stage (TransFuser: 8x8)",
+                             length=2, **ONE)
+    dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)", ge=0.0, le=0.9)
+    n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder", stage="collect", ge=2)
     use_speed: bool = opt(False, "feed the ego speed to the waypoint decoder")
-    pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default (the fusion's own)")
-    sensor_enc: str = opt("default", "learnable sensor encoding: on | off | default (the fusion's own)")
+    pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default (the fusion's own)",
+                       named=True, choices=_pos_encodings)
+    sensor_enc: bool | None = opt(None, "learnable sensor encoding: on | off | default (the fusion's own)",
+                                  named=True, codec=ON_OFF)
 
 
 @dataclass
 class SensorConfig:
-    camera_hw: list = opt([48, 192], "camera image size (H, W) in pixels (TransFuser: 160x704)")
-    camera_hfov_deg: float = opt(100.0, "camera horizontal field of view in degrees")
-    camera_pose: list = opt([1.3, 0.0, 2.3, 0.0], "camera pose in the ego frame: x, y, z (m), pitch down (deg)")
-    bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)")
-    bev_x_range: list = opt([-8.0, 40.0], "BEV extent along ego x (forward), metres")
-    bev_y_range: list = opt([-24.0, 24.0], "BEV extent along ego y (left), metres")
-    lidar_channels: int = opt(32, "LiDAR elevation channels, evenly spaced over lidar_elev_deg")
-    lidar_elev_deg: list = opt([-25.0, 5.0], "LiDAR elevation of the lowest and highest channel, degrees")
-    lidar_azimuths: int = opt(360, "LiDAR rays per channel over 360 degrees")
-    lidar_range: float = opt(50.0, "LiDAR maximum range in clear weather, metres")
-    lidar_height: float = opt(2.5, "LiDAR mount height above ground, metres")
+    STAGE: ClassVar[str] = "collect"
+    camera_hw: list = opt([48, 192], "camera image size (H, W) in pixels (TransFuser: 160x704)", length=2, ge=8)
+    camera_hfov_deg: float = opt(100.0, "camera horizontal field of view in degrees", gt=0.0, le=170.0)
+    camera_pose: list = opt([1.3, 0.0, 2.3, 0.0], "camera pose in the ego frame: x, y, z (m), pitch down (deg)",
+                            length=4)
+    bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)", length=2, ge=8)
+    bev_x_range: list = opt([-8.0, 40.0], "BEV extent along ego x (forward), metres", length=2)
+    bev_y_range: list = opt([-24.0, 24.0], "BEV extent along ego y (left), metres", length=2)
+    lidar_channels: int = opt(32, "LiDAR elevation channels, evenly spaced over lidar_elev_deg", ge=2)
+    lidar_elev_deg: list = opt([-25.0, 5.0], "LiDAR elevation of the lowest and highest channel, degrees",
+                               length=2, ge=-90.0, le=90.0)
+    lidar_azimuths: int = opt(360, "LiDAR rays per channel over 360 degrees", ge=8)
+    lidar_range: float = opt(50.0, "LiDAR maximum range in clear weather, metres", gt=0.0)
+    lidar_height: float = opt(2.5, "LiDAR mount height above ground, metres", gt=0.0)
 
 
 @dataclass
 class WorldConfig:
-    route_length_m: float = opt(400.0, "target length of an evaluation route, metres (paper: ~1500)")
-    longest6_routes: int = opt(36, "routes in the longest6 suite (6 maps x 6)")
-    town05_routes: int = opt(10, "routes in the town05long suite")
-    town05_length_factor: float = opt(2.0, "town05long routes are this many times route_length_m")
-    train_routes: int = opt(48, "training routes (seeds disjoint from the evaluation suites)")
-    density: float = opt(1.0, "traffic / pedestrian density multiplier (1.0 = Longest6-like)")
-    sim_hz: int = opt(10, "simulation and control frequency, Hz")
-    suite_version: str = opt("v1", "version tag of the route suites")
+    STAGE: ClassVar[str] = "collect"
+    route_length_m: float = opt(400.0, "target length of an evaluation route, metres (paper: ~1500)", gt=0.0)
+    longest6_routes: int = opt(36, "routes in the longest6 suite (6 maps x 6)", stage="evaluate", **ONE)
+    town05_routes: int = opt(10, "routes in the town05long suite", stage="evaluate", **ONE)
+    town05_length_factor: float = opt(2.0, "town05long routes are this many times route_length_m",
+                                      stage="evaluate", gt=0.0)
+    train_routes: int = opt(48, "training routes (seeds disjoint from the evaluation suites)", **ONE)
+    density: float = opt(1.0, "traffic / pedestrian density multiplier (1.0 = Longest6-like)", ge=0.0)
+    sim_hz: int = opt(10, "simulation and control frequency, Hz", ge=1, le=100)
+    suite_version: str = opt("v1", "version tag of the route suites (checked by ablate.sim.suites)")
 
 
 @dataclass
 class DataConfig:
-    frame_hz: float = opt(2.0, "frames recorded per simulated second during collection")
-    shard_frames: int = opt(256, "frames per shard file")
-    workers: int = opt(2, "parallel collection workers")
-    augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels")
-    aug_yaw_deg: float = opt(5.0, "max yaw of the augmentation, degrees (bounded so the camera shift fits)")
-    aug_prob: float = opt(0.9, "probability a training frame is augmented (TransFuser: 0.9)")
-    perturb_every_s: float = opt(0.0, "mean seconds between steering perturbations of the expert (0 = off)")
-    perturb_steer: float = opt(0.3, "size of a perturbation: added steering, fraction of the max angle")
-    perturb_s: float = opt(0.8, "duration of a perturbation, seconds")
-    data_dir: str = opt("data", "root of the cached datasets (one directory per data config)")
+    STAGE: ClassVar[str] = "collect"
+    frame_hz: float = opt(2.0, "frames recorded per simulated second during collection", gt=0.0)
+    shard_frames: int = opt(256, "frames per shard file", **ONE)
+    workers: int = opt(2, "parallel collection workers", stage=None, **ONE)
+    augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels", stage="train")
+    aug_yaw_deg: float = opt(5.0, "max yaw of the augmentation, degrees (bounded so the camera shift fits)",
+                             stage="train", ge=0.0, le=30.0)
+    aug_prob: float = opt(0.9, "probability a training frame is augmented (TransFuser: 0.9)", stage="train",
+                          **FRACTION)
+    perturb_every_s: float = opt(0.0, "mean seconds between steering perturbations of the expert (0 = off)",
+                                 ge=0.0)
+    perturb_steer: float = opt(0.3, "size of a perturbation: added steering, fraction of the max angle",
+                               **FRACTION)
+    perturb_s: float = opt(0.8, "duration of a perturbation, seconds", gt=0.0)
+    data_dir: str = opt("data", "root of the cached datasets (one directory per data config)", stage=None)
 
 
 @dataclass
 class TrainConfig:
-    epochs: int = opt(12, "training epochs")
-    batch_size: int = opt(64, "batch size")
-    lr: float = opt(1e-3, "AdamW learning rate")
-    weight_decay: float = opt(1e-2, "AdamW weight decay")
-    val_fraction: float = opt(0.1, "fraction of routes held out for validation")
+    STAGE: ClassVar[str] = "train"
+    epochs: int = opt(12, "training epochs", **ONE)
+    batch_size: int = opt(64, "batch size", **ONE)
+    lr: float = opt(1e-3, "AdamW learning rate", gt=0.0, le=1.0)
+    weight_decay: float = opt(1e-2, "AdamW weight decay", ge=0.0)
+    val_fraction: float = opt(0.1, "fraction of routes held out for validation", ge=0.0, le=0.5)
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
-    device: str = opt("cpu", "cpu | cuda")
-    threads: int = opt(0, "torch intra-op threads; 0 = the cores idle at the start of each epoch")
-    loader_workers: int = opt(0, "DataLoader worker processes")
-    schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the epochs)")
-    grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping")
+    device: str = opt("cpu", "cpu | cuda", stage=None, choices=("cpu", "cuda"))
+    threads: int = opt(0, "torch intra-op threads; 0 = the cores idle at the start of each epoch", stage=None,
+                       **POS)
+    loader_workers: int = opt(0, "DataLoader worker processes", stage=None, **POS)
+    schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the "
+                        "epochs) | constant", choices=_schedules)
+    grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping", ge=0.0)
 
 
 @dataclass
 class AgentConfig:
+    STAGE: ClassVar[str] = "evaluate"
     creep: bool = opt(True, "TransFuser's stuck/creep rule: after a long stop, creep forward")
-    max_speed: float = opt(20.0, "speed cap of the controller, m/s (highway limit: 18)")
+    max_speed: float = opt(20.0, "speed cap of the controller, m/s (highway limit: 18)", gt=0.0)
     turn_kp: float = opt(2.0, "turn PID P gain (error: aim-point bearing / 90 deg; output: fraction of max steer)")
     turn_ki: float = opt(0.3, "turn PID I gain (integral = mean of the last turn_n errors)")
     turn_kd: float = opt(0.5, "turn PID D gain (per control step difference)")
-    turn_n: int = opt(20, "turn PID window, steps")
+    turn_n: int = opt(20, "turn PID window, steps", **ONE)
     speed_kp: float = opt(0.5, "speed PID P gain (error m/s; output: fraction of max acceleration)")
     speed_ki: float = opt(0.1, "speed PID I gain")
     speed_kd: float = opt(0.0, "speed PID D gain")
-    speed_n: int = opt(20, "speed PID window, steps")
-    clip_delta: float = opt(2.0, "speed error clip, m/s (TransFuser: 0.25, one-sided)")
-    max_throttle: float = opt(0.75, "max acceleration command (TransFuser: 0.75)")
-    max_decel: float = opt(0.4, "max deceleration command of the speed loop without the brake rule")
-    brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s (TransFuser: 0.4)")
-    brake_ratio: float = opt(1.1, "speed / desired speed above which the brake rule brakes (TransFuser: 1.1)")
-    brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)")
-    creep_after_s: float = opt(40.0, "stopped this long, the creep rule starts (TransFuser: 55 s; Block: 90 s)")
-    creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)")
-    creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)")
-    model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)")
+    speed_n: int = opt(20, "speed PID window, steps", **ONE)
+    clip_delta: float = opt(2.0, "speed error clip, m/s (TransFuser: 0.25, one-sided)", gt=0.0)
+    max_throttle: float = opt(0.75, "max acceleration command (TransFuser: 0.75)", **FRACTION)
+    max_decel: float = opt(0.4, "max deceleration command of the speed loop without the brake rule", **FRACTION)
+    brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s (TransFuser: 0.4)",
+                             ge=0.0)
+    brake_ratio: float = opt(1.1, "speed / desired speed above which the brake rule brakes (TransFuser: 1.1)",
+                             gt=0.0)
+    brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)", **FRACTION)
+    creep_after_s: float = opt(40.0, "stopped this long, the creep rule starts (TransFuser: 55 s; Block: 90 s)",
+                               gt=0.0)
+    creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)", ge=0.0)
+    creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)", ge=0.0)
+    model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)", **ONE)
     aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point when it needs less steering")
 
 
 @dataclass
 class EvalConfig:
-    suites: list = opt(["longest6", "town05long"], "suites to evaluate")
-    workers: int = opt(2, "parallel route workers")
+    STAGE: ClassVar[str] = "evaluate"
+    suites: list = opt(["longest6", "town05long"], "suites to evaluate", stage=None, choices=_eval_suites)
+    workers: int = opt(2, "parallel route workers", stage=None, **ONE)
 
 
 @dataclass
 class RunConfig:
-    fusion: str = opt("spatial", "registered fusion name (see `ablate list`)")
-    preset: str = opt("quick", "preset the config started from: tiny | quick | paper")
-    seed: int = opt(0, "seed of model init, data order and evaluation traffic")
-    results_dir: str = opt("results", "root of the run directories")
+    STAGE: ClassVar[str] = "train"
+    fusion: str = opt("spatial", "registered fusion name (see `ablate list`)", named=True,
+                      choices=_registered_fusions)
+    preset: str = opt("quick", "preset the config started from: tiny | quick | paper", named=True,
+                      choices=PRESETS)
+    seed: int = opt(0, "seed of model init, data order and evaluation traffic", named=True, ge=0, le=SEED_MAX)
+    results_dir: str = opt("results", "root of the run directories", stage=None)
     model: ModelConfig = field(default_factory=ModelConfig, metadata={"help": "driving model"})
     sensors: SensorConfig = field(default_factory=SensorConfig, metadata={"help": "camera and LiDAR"})
     world: WorldConfig = field(default_factory=WorldConfig, metadata={"help": "surrogate benchmark"})
@@ -189,30 +285,112 @@ def _check_type(key: str, value, typ):
     return float(value) if typ is float else list(value) if typ is list else value
 
 
+def _check_bounds(key: str, v, meta: dict) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"config key '{key}': must be a finite number, got {v!r}")
+    for bound, fails, words in (("ge", lambda b: v < b, ">="), ("gt", lambda b: v <= b, ">"),
+                                ("le", lambda b: v > b, "<=")):
+        if meta.get(bound) is not None and fails(meta[bound]):
+            raise ConfigError(f"config key '{key}': must be {words} {meta[bound]}, got {v!r}")
+
+
+def _check_value(key: str, value, meta: dict) -> None:
+    """The field's declared range, list length and choices (see `opt`)."""
+    items = value if isinstance(value, list) else [value]
+    if isinstance(value, list) and meta.get("length") is not None and len(value) != meta["length"]:
+        raise ConfigError(f"config key '{key}': expected {meta['length']} values, got {value!r}")
+    choices = meta.get("choices")
+    if callable(choices):
+        choices = tuple(choices())
+    for v in items:
+        _check_bounds(key, v, meta)
+        if choices is not None and v not in choices:
+            noun = key.rpartition(".")[2].removesuffix("s") if isinstance(value, list) else key.rpartition(".")[2]
+            raise ConfigError(f"config key '{key}': unknown {noun} '{v}' (known: {', '.join(map(str, choices))})")
+
+
 def from_dict(cls, data: dict, prefix: str = ""):
-    """Build dataclass `cls` from a (possibly partial) nested dict, strictly."""
+    """Build dataclass `cls` from a (possibly partial) nested dict, strictly: unknown keys, wrong
+    types and values outside a field's declared range or choices raise ConfigError naming the key."""
     if not isinstance(data, dict):
         raise ConfigError(f"config key '{prefix.rstrip('.') or '<root>'}': expected a mapping, got {data!r}")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}' (known: {', '.join(sorted(names))})")
+        raise ConfigError(f"unknown config key '{prefix}{unknown[0]}' (known: {', '.join(sorted(fields))})")
     kwargs = {}
     for name, value in data.items():
         typ = hints[name]
         if dataclasses.is_dataclass(typ):
             kwargs[name] = from_dict(typ, value, f"{prefix}{name}.")
+        elif fields[name].metadata.get("codec"):
+            kwargs[name] = parse_on_off(prefix + name, value)
         else:
             kwargs[name] = _check_type(prefix + name, value, typ)
-    base = cls()
-    return dataclasses.replace(base, **kwargs)
+            _check_value(prefix + name, kwargs[name], fields[name].metadata)
+    cfg = dataclasses.replace(cls(), **kwargs)
+    if cls is RunConfig:
+        _check_across_fields(cfg)
+    return cfg
 
 
-def _merge(base: dict, over: dict) -> dict:
+def _check_across_fields(cfg: RunConfig) -> None:
+    """Constraints that tie several fields together."""
+    from fusions.backbones import check_stem
+    for key in ("camera_hw", "bev_hw"):
+        try:
+            check_stem(cfg.model.stem, getattr(cfg.sensors, key))
+        except ValueError as e:
+            raise ConfigError(f"config key 'model.stem': {e} (sensors.{key})") from e
+    for key in ("bev_x_range", "bev_y_range", "lidar_elev_deg"):
+        lo, hi = getattr(cfg.sensors, key)
+        if lo >= hi:
+            raise ConfigError(f"config key 'sensors.{key}': expected low < high, got {[lo, hi]}")
+
+
+# ---------------------------------------------------------------------------------------------
+# field metadata: which settings change which stage's results
+# ---------------------------------------------------------------------------------------------
+@functools.cache
+def field_meta(cls=RunConfig, prefix: str = "") -> dict:
+    """Dotted key -> metadata of every leaf field, with `stage` resolved to the section's."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        typ = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(typ):
+            out.update(field_meta(typ, f"{prefix}{f.name}."))
+        else:
+            meta = dict(f.metadata)
+            if meta.get("stage", _SECTION) is _SECTION:
+                meta["stage"] = cls.STAGE
+            out[prefix + f.name] = meta
+    return out
+
+
+def keys_where(pred, section: str | None = None) -> tuple[str, ...]:
+    """Leaf keys whose metadata satisfies `pred`; with `section`, bare names inside it."""
+    meta = field_meta()
+    if section is None:
+        return tuple(k for k, m in meta.items() if pred(m))
+    head = section + "."
+    return tuple(k[len(head):] for k, m in meta.items() if k.startswith(head) and pred(m))
+
+
+def never_changes_results(m: dict) -> bool:
+    return m["stage"] is None
+
+
+def changes_dataset(m: dict) -> bool:
+    return m["stage"] == "collect"
+
+
+def merge(base: dict, over: dict) -> dict:
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
 
 
@@ -220,13 +398,23 @@ def preset(name: str, overrides: dict | None = None) -> RunConfig:
     """The RunConfig of a preset, with optional nested overrides applied strictly."""
     if name not in PRESETS:
         raise ConfigError(f"unknown preset '{name}' (known: {', '.join(PRESETS)})")
-    tree = _merge(to_dict(RunConfig()), _PRESET_OVERRIDES[name])
-    tree = _merge(tree, {"preset": name})
-    return from_dict(RunConfig, _merge(tree, overrides or {}))
+    tree = merge(to_dict(RunConfig()), _PRESET_OVERRIDES[name])
+    tree = merge(tree, {"preset": name})
+    return from_dict(RunConfig, merge(tree, overrides or {}))
 
 
 def to_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
+    """The serialised form of a config (section): what config.json holds and hashes are taken of."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif f.metadata.get("codec"):
+            out[f.name] = f.metadata["codec"][value]
+        else:
+            out[f.name] = list(value) if isinstance(value, (list, tuple)) else value
+    return out
 
 
 def config_hash(section) -> str:
@@ -255,7 +443,7 @@ def parse_set(items: list[str]) -> dict:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        out = _merge(out, nested(key, value))
+        out = merge(out, nested(key, value))
     return out
 
 
@@ -274,9 +462,9 @@ def add_config_arguments(parser) -> None:
 
 def from_args(args, **extra) -> RunConfig:
     """RunConfig from --preset/--config/--set, then `extra` nested overrides (e.g. from flags)."""
-    over = _merge(parse_set(args.overrides), extra)
+    over = merge(parse_set(args.overrides), extra)
     if args.config:
-        return from_dict(RunConfig, _merge(to_dict(load(args.config)), over))
+        return from_dict(RunConfig, merge(to_dict(load(args.config)), over))
     return preset(args.preset, over)
 
 
@@ -289,5 +477,6 @@ def describe(cfg=None, prefix: str = "") -> list[str]:
         if dataclasses.is_dataclass(value):
             lines += describe(value, f"{prefix}{f.name}.")
         else:
-            lines.append(f"{prefix}{f.name} = {value!r}  # {f.metadata['help']}")
+            shown = f.metadata["codec"][value] if f.metadata.get("codec") else value
+            lines.append(f"{prefix}{f.name} = {shown!r}  # {f.metadata['help']}")
     return lines

@@ -25,7 +25,6 @@ finished routes are kept (after their checksums verify), a half-written one is r
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -38,13 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config as C
+from ablate.config import WAYPOINT_DT
+from ablate.files import FileError, read_json, sha256_file, sweep_temp_files, write_json_atomic
+from ablate.identity import DATA_VERSION, dataset_dir, dataset_spec
+from ablate.sim.sensors import BEV_CLIP
 
-DATA_VERSION = 1
-LIDAR_MAX = 5                    # BEV counts are clipped at 5; the model gets counts / 5
-WAYPOINT_DT = 0.5                # seconds between label waypoints (TransFuser)
 ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
-#: DataConfig fields that do not change the recorded content (excluded from the cache key).
-_NON_CONTENT = ("workers", "augment", "data_dir", "aug_yaw_deg", "aug_prob", "verify")
 
 
 class DataError(RuntimeError):
@@ -52,47 +50,8 @@ class DataError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------------------
-# keys and small io helpers
+# shards
 # ---------------------------------------------------------------------------------------------
-#: WorldConfig fields that only shape the evaluation suites (the training routes ignore them).
-_EVAL_ONLY_WORLD = ("longest6_routes", "town05_routes", "town05_length_factor")
-
-
-def dataset_spec(cfg) -> dict:
-    """The config subset that determines the recorded data."""
-    data = {k: v for k, v in C.to_dict(cfg.data).items() if k not in _NON_CONTENT}
-    world = {k: v for k, v in C.to_dict(cfg.world).items() if k not in _EVAL_ONLY_WORLD}
-    return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors), "world": world,
-            "data": data, "n_waypoints": int(cfg.model.n_waypoints)}
-
-
-def dataset_key(cfg) -> str:
-    blob = json.dumps(dataset_spec(cfg), sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:10]
-
-
-def dataset_dir(cfg) -> Path:
-    return Path(cfg.data.data_dir) / dataset_key(cfg)
-
-
-def sha256_file(path: Path, bufsize: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(bufsize):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _write_shard(root: Path, name: str, arrays: dict) -> dict:
     """Write one shard atomically; returns its manifest entry."""
     final = root / "shards" / name
@@ -134,7 +93,7 @@ def verify_shard(root: Path, entry: dict) -> None:
 # ---------------------------------------------------------------------------------------------
 def lidar_to_counts(lidar: np.ndarray) -> np.ndarray:
     """float32 counts/5 -> uint8 counts 0..5."""
-    return np.clip(np.rint(np.asarray(lidar, np.float32) * LIDAR_MAX), 0, LIDAR_MAX).astype(np.uint8)
+    return np.clip(np.rint(np.asarray(lidar, np.float32) * BEV_CLIP), 0, BEV_CLIP).astype(np.uint8)
 
 
 def future_waypoints(poses: np.ndarray, k: int, step: int, n: int) -> np.ndarray | None:
@@ -152,18 +111,6 @@ def _pose(info) -> tuple[float, float, float]:
     return float(p[0]), float(p[1]), float(p[2])
 
 
-def set_sensor_rendering(env, on: bool) -> None:
-    """Render camera/LiDAR only on the steps whose observation is used (collection records at
-    frame_hz, not sim_hz). Uses the env's public toggle if it has one, else its SensorRig slot."""
-    if hasattr(env, "set_sensors"):
-        env.set_sensors(on)
-        return
-    if not hasattr(env, "_ablate_rig"):
-        env._ablate_rig = getattr(env, "rig", None)
-    if env._ablate_rig is not None:
-        env.rig = env._ablate_rig if on else None
-
-
 STUCK_MARGIN_S = 2.0     # frames this long after the last progress of a blocked route are kept
 
 
@@ -178,113 +125,136 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     from ablate.sim.env import DrivingEnv
     from ablate.sim.expert import Expert
 
-    root = Path(root)
-    rid = int(route.index)
+    root, rid = Path(root), int(route.index)
     seed = 1000 + rid if seed is None else seed
     sim_hz = float(cfg.world.sim_hz)
     frame_every = max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
-    wp_step = max(1, int(round(WAYPOINT_DT * sim_hz)))
-    T = int(cfg.model.n_waypoints)
-    shard_frames = int(cfg.data.shard_frames)
-
+    perturb = Perturbations(cfg.data, seed, sim_hz)
+    frames = RouteFrames(root, rid, cfg, perturb)
     env = DrivingEnv(route, cfg, sensors=True, seed=seed)
-    t0 = time.time()
+    t0, n_steps, status = time.time(), 0, "Completed"
     try:
         obs, info = env.reset(seed=seed)
         expert = Expert(env)
-        poses = [_pose(info)]
-        progress = [float(info.get("progress_m", 0.0))]
-        pending: list[tuple[int, dict]] = []       # (step, frame) awaiting their future labels
-        labelled: list[tuple[int, dict]] = []      # awaiting progress after them
-        shards, buf = [], []
-        n_steps, status = 0, "Completed"
-        n_dropped = n_perturbed = 0
-        # steering perturbations (off unless data.perturb_every_s > 0): the expert recovers
-        # from them; frames whose label window contains a perturbation are not recorded
-        every = float(cfg.data.perturb_every_s)
-        prng = np.random.default_rng([int(seed), 4242])
-        bursts: list[tuple[int, int]] = []
-        next_burst = 3.0 + prng.exponential(every) if every > 0 else float("inf")
-        burst_end, burst_off = -1, 0.0
-
-        def flush(final: bool):
-            nonlocal buf
-            while len(buf) >= shard_frames or (final and buf):
-                chunk, buf = buf[:shard_frames], buf[shard_frames:]
-                arrays = {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}
-                shards.append(_write_shard(root, f"r{rid:04d}_{len(shards):03d}", arrays))
-
-        def perturbed(k: int) -> bool:
-            """Whether frame k's input or label window [k, k + T*wp_step] meets a perturbation."""
-            return any(k < b and k + wp_step * T > a for a, b in bursts)
-
-        def label_ready():
-            nonlocal n_perturbed
-            P = np.asarray(poses, np.float64)
-            while pending and pending[0][0] + wp_step * T < len(P):
-                k, fr = pending.pop(0)
-                if perturbed(k):
-                    n_perturbed += 1
-                    continue
-                fr["waypoints"] = future_waypoints(P, k, wp_step, T)
-                labelled.append((k, fr))
-            # progress made after a frame: it is not part of a terminal standstill
-            while labelled and progress[-1] - progress[labelled[0][0]] >= 1.0:
-                buf.append(labelled.pop(0)[1])
-
-        set_sensor_rendering(env, True)
+        frames.move(info)
+        env.set_sensors(True)
         while True:
             if n_steps % frame_every == 0:
-                pending.append((n_steps, {
-                    "camera": np.asarray(obs["camera"], np.uint8),
-                    "lidar": lidar_to_counts(obs["lidar"]),
-                    "target_point": np.asarray(obs["target_point"], np.float32).reshape(2),
-                    "speed": np.float32(np.asarray(obs["speed"]).reshape(())),
-                    "pose": np.asarray(poses[-1], np.float32),
-                    "t": np.float32(n_steps / sim_hz),
-                    "route": np.int32(rid),
-                }))
-            action = np.array(expert.act(), np.float32)
-            t_now = n_steps / sim_hz
-            if t_now >= next_burst and float(np.asarray(obs["speed"])) > 2.0:
-                burst_end = n_steps + max(1, int(round(cfg.data.perturb_s * sim_hz)))
-                burst_off = float(prng.choice([-1.0, 1.0]) * prng.uniform(0.5, 1.0) * cfg.data.perturb_steer)
-                bursts.append((n_steps, burst_end))
-                next_burst = burst_end / sim_hz + prng.exponential(every)
-            if n_steps < burst_end:
-                action[1] = float(np.clip(action[1] + burst_off, -1.0, 1.0))
-            set_sensor_rendering(env, (n_steps + 1) % frame_every == 0)
+                frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid))
+            action = perturb.apply(n_steps, float(np.asarray(obs["speed"])), np.array(expert.act(), np.float32))
+            env.set_sensors((n_steps + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
-            poses.append(_pose(info))
-            progress.append(float(info.get("progress_m", progress[-1])))
-            label_ready()
-            flush(final=False)
+            frames.move(info)
             if terminated or truncated:
-                rec = info.get("record")
-                if rec is not None:
-                    status = getattr(rec, "status", status)
+                status = getattr(info.get("record"), "status", status)
                 break
-        # the rest: keep unless it is the final standstill of a blocked route
-        P = np.asarray(progress)
-        moved = np.nonzero(np.diff(P) > 1e-3)[0]
-        last_move = (moved[-1] + 1) if len(moved) else 0
-        for k, fr in labelled:
-            if "Block" in status and k > last_move + STUCK_MARGIN_S * sim_hz:
-                n_dropped += 1
-                continue
-            buf.append(fr)
-        flush(final=True)     # frames without a full future (the last T*0.5 s) are dropped
+        frames.finish(blocked="Block" in status, margin_steps=STUCK_MARGIN_S * sim_hz)
     finally:
         env.close()
     marker = {"route": rid, "map_name": route.map_name, "weather": route.weather,
               "daylight": route.daylight, "length_m": float(route.length_m), "status": status,
-              "n_steps": n_steps, "n_frames": int(sum(s["n_frames"] for s in shards)),
-              "n_dropped_stuck": n_dropped, "n_perturbations": len(bursts), "n_dropped_perturbed": n_perturbed,
-              "wall_s": round(time.time() - t0, 2), "shards": shards}
-    (root / "routes").mkdir(parents=True, exist_ok=True)
+              "n_steps": n_steps, "n_frames": int(sum(s["n_frames"] for s in frames.shards)),
+              "n_dropped_stuck": frames.n_dropped, "n_perturbations": len(perturb.bursts),
+              "n_dropped_perturbed": frames.n_perturbed, "wall_s": round(time.time() - t0, 2),
+              "shards": frames.shards}
     write_json_atomic(root / "routes" / f"r{rid:04d}.json", marker)
     return marker
+
+
+def _frame(obs, pose, t: float, rid: int) -> dict:
+    """One recorded frame (its waypoints are added once its future poses exist)."""
+    return {"camera": np.asarray(obs["camera"], np.uint8), "lidar": lidar_to_counts(obs["lidar"]),
+            "target_point": np.asarray(obs["target_point"], np.float32).reshape(2),
+            "speed": np.float32(np.asarray(obs["speed"]).reshape(())), "pose": np.asarray(pose, np.float32),
+            "t": np.float32(t), "route": np.int32(rid)}
+
+
+class Perturbations:
+    """Steering perturbations of the expert (off unless `data.perturb_every_s > 0`): bursts of
+    added steering at exponential intervals while moving; the expert recovers from them."""
+
+    def __init__(self, data_cfg, seed: int, sim_hz: float):
+        self.every, self.cfg, self.sim_hz = float(data_cfg.perturb_every_s), data_cfg, sim_hz
+        self.rng = np.random.default_rng([int(seed), 4242])
+        self.bursts: list[tuple[int, int]] = []          # (first step, end step)
+        self.next_t = 3.0 + self.rng.exponential(self.every) if self.every > 0 else float("inf")
+        self.end, self.offset = -1, 0.0
+
+    def apply(self, step: int, speed: float, action: np.ndarray) -> np.ndarray:
+        if step / self.sim_hz >= self.next_t and speed > 2.0:
+            self.end = step + max(1, int(round(self.cfg.perturb_s * self.sim_hz)))
+            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.5, 1.0) * self.cfg.perturb_steer)
+            self.bursts.append((step, self.end))
+            self.next_t = self.end / self.sim_hz + self.rng.exponential(self.every)
+        if step < self.end:
+            action[1] = float(np.clip(action[1] + self.offset, -1.0, 1.0))
+        return action
+
+    def touches(self, k: int, span: int) -> bool:
+        """Whether steps [k, k + span) meet a perturbation."""
+        return any(k < b and k + span > a for a, b in self.bursts)
+
+
+class RouteFrames:
+    """The frames of one route on their way into shards: pending (until their T future poses
+    exist) -> labelled (until the ego makes progress after them) -> buffered -> written."""
+
+    def __init__(self, root: Path, rid: int, cfg, perturb: Perturbations):
+        self.root, self.rid, self.perturb = root, rid, perturb
+        self.wp_step = max(1, int(round(WAYPOINT_DT * float(cfg.world.sim_hz))))
+        self.T, self.shard_frames = int(cfg.model.n_waypoints), int(cfg.data.shard_frames)
+        self.poses: list = []
+        self.progress: list[float] = []
+        self.pending: list[tuple[int, dict]] = []
+        self.labelled: list[tuple[int, dict]] = []
+        self.buf: list[dict] = []
+        self.shards: list[dict] = []
+        self.n_dropped = self.n_perturbed = 0
+
+    def add(self, step: int, frame: dict) -> None:
+        self.pending.append((step, frame))
+
+    def move(self, info) -> None:
+        """The ego's pose and route progress after a step; labels and writes what it can."""
+        self.poses.append(_pose(info))
+        self.progress.append(float(info.get("progress_m", self.progress[-1] if self.progress else 0.0)))
+        if len(self.poses) > 1:
+            self._label()
+            self._flush(final=False)
+
+    def _label(self) -> None:
+        P = np.asarray(self.poses, np.float64)
+        span = self.wp_step * self.T
+        while self.pending and self.pending[0][0] + span < len(P):
+            k, fr = self.pending.pop(0)
+            if self.perturb.touches(k, span):      # its input or label window meets a perturbation
+                self.n_perturbed += 1
+                continue
+            fr["waypoints"] = future_waypoints(P, k, self.wp_step, self.T)
+            self.labelled.append((k, fr))
+        # progress made after a frame: it is not part of a terminal standstill
+        while self.labelled and self.progress[-1] - self.progress[self.labelled[0][0]] >= 1.0:
+            self.buf.append(self.labelled.pop(0)[1])
+
+    def _flush(self, final: bool) -> None:
+        while len(self.buf) >= self.shard_frames or (final and self.buf):
+            chunk, self.buf = self.buf[:self.shard_frames], self.buf[self.shard_frames:]
+            arrays = {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}
+            self.shards.append(_write_shard(self.root, f"r{self.rid:04d}_{len(self.shards):03d}", arrays))
+
+    def finish(self, blocked: bool, margin_steps: float) -> None:
+        """Keep the rest unless it is the final standstill of a blocked route; frames without a
+        full future (the last T x 0.5 s) are dropped."""
+        P = np.asarray(self.progress)
+        moved = np.nonzero(np.diff(P) > 1e-3)[0]
+        last_move = (moved[-1] + 1) if len(moved) else 0
+        for k, fr in self.labelled:
+            if blocked and k > last_move + margin_steps:
+                self.n_dropped += 1
+                continue
+            self.buf.append(fr)
+        self._flush(final=True)
 
 
 def _worker_init():
@@ -327,8 +297,8 @@ def collect(cfg, progress: bool = True, workers: int | None = None) -> Path:
         return root
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
-    for stale in (root / "shards").glob(".*.tmp*"):
-        shutil.rmtree(stale, ignore_errors=True)
+    for sub in ("shards", "routes", "."):
+        sweep_temp_files(root / sub)
     write_json_atomic(root / "dataset.json", dataset_spec(cfg))
 
     routes = list(get_suite("train", cfg.world))
@@ -404,7 +374,7 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
                       -1).astype(np.float32)
         arrays = {
             "camera": rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8),
-            "lidar": rng.integers(0, LIDAR_MAX + 1, (n, 2, hb, wb), dtype=np.uint8),
+            "lidar": rng.integers(0, BEV_CLIP + 1, (n, 2, hb, wb), dtype=np.uint8),
             "target_point": (wp[:, -1] * 2.0).astype(np.float32),
             "speed": speed, "waypoints": wp,
             "pose": np.zeros((n, 3), np.float32), "t": np.arange(n, dtype=np.float32) * 0.5,
@@ -425,9 +395,9 @@ def load_manifest(root: Path) -> dict:
     if not p.exists():
         raise DataError(f"no dataset at {root} (missing manifest.json); run `ablate collect` first")
     try:
-        return json.loads(p.read_text())
-    except ValueError as e:
-        raise DataError(f"corrupted dataset manifest {p}: {e}") from e
+        return read_json(p, "dataset manifest")
+    except FileError as e:
+        raise DataError(f"corrupted dataset manifest {p}: {e}; delete it and rerun `ablate collect`") from e
 
 
 # ---------------------------------------------------------------------------------------------
@@ -564,7 +534,7 @@ class ShardDataset:
             s = self.augment(s, self.augment.sample(rng))
         return {
             "camera": torch.from_numpy(np.ascontiguousarray(s["camera"])),
-            "lidar": torch.from_numpy(np.ascontiguousarray(s["lidar"], dtype=np.float32) / LIDAR_MAX),
+            "lidar": torch.from_numpy(np.ascontiguousarray(s["lidar"], dtype=np.float32) / BEV_CLIP),
             "target_point": torch.from_numpy(np.asarray(s["target_point"], np.float32)),
             "speed": torch.tensor(float(s["speed"]), dtype=torch.float32),
             "waypoints": torch.from_numpy(np.asarray(s["waypoints"], np.float32)),

@@ -13,14 +13,14 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 import sys
 import time
 import traceback
 from pathlib import Path
 
 from ablate import config as C
-from ablate.data import set_sensor_rendering, write_json_atomic
+from ablate.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
+from ablate.files import atomic_write, read_json, write_json_atomic
 
 EXPERT = "expert"
 
@@ -33,7 +33,6 @@ def make_agent(agent_spec, cfg):
     from ablate.agent import ExpertAgent, ModelAgent
     if str(agent_spec) == EXPERT:
         return ExpertAgent(), False
-    from ablate.train import model_from_checkpoint
     model, ckpt_cfg = model_from_checkpoint(agent_spec)
     # the controller settings come from the evaluation config, the model from the checkpoint
     return ModelAgent(model, _with_agent(ckpt_cfg, cfg)), True
@@ -66,7 +65,7 @@ def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | No
         while True:
             action = agent.act(obs)
             if gate:
-                set_sensor_rendering(env, agent.needs_sensors_next())
+                env.set_sensors(agent.needs_sensors_next())
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
             if terminated or truncated:
@@ -176,11 +175,9 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
         bar.close()
         plog.close()
     ordered = [records[r.index] for r in specs_all if r.index in records]
-    tmp = out_dir / "routes" / f".{suite}.jsonl.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
+    with atomic_write(out_dir / "routes" / f"{suite}.jsonl") as f:
         for rec in ordered:
             f.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
-    os.replace(tmp, out_dir / "routes" / f"{suite}.jsonl")
     metrics = aggregate(ordered)
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
@@ -196,7 +193,6 @@ def eval_key(cfg, agent_spec, suite: str) -> str:
     if str(agent_spec) == EXPERT:
         who = EXPERT
     else:
-        from ablate.train import read_sidecar
         who = read_sidecar(Path(agent_spec)).get("sha256", "")
     spec = {"agent_spec": who, "suite": suite, "agent": C.to_dict(cfg.agent), "world": C.to_dict(cfg.world),
             "seed": cfg.seed}
@@ -206,7 +202,7 @@ def eval_key(cfg, agent_spec, suite: str) -> str:
 def merge_metrics(out_dir, update: dict) -> dict:
     """Merge `update` into out_dir/metrics.json (the `suites` and `timings` maps key-wise)."""
     p = Path(out_dir) / "metrics.json"
-    cur = json.loads(p.read_text()) if p.exists() else {}
+    cur = read_json(p, "run metrics") if p.exists() else {}
     for k, v in update.items():
         if k in ("suites", "timings") and isinstance(v, dict):
             cur.setdefault(k, {}).update(v)
@@ -259,18 +255,19 @@ def add_arguments(p) -> None:
                    "dir, or results/expert-<preset>-s<seed>)")
     p.add_argument("--workers", type=int, default=None, help="parallel route workers (default: eval.workers)")
     p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the config's)")
+    p.add_argument("--export", choices=["carla"], default=None,
+                   help="also write each suite as CARLA leaderboard 1.0 files into OUT/carla")
     p.add_argument("--no-progress", action="store_true")
 
 
 def main(args) -> int:
-    from ablate.train import CheckpointError, load_checkpoint
     extra = {"seed": args.seed} if args.seed is not None else {}
     if args.run:
         run = Path(args.run)
         if not (run / "config.json").exists():
             raise C.ConfigError(f"--run {run}: no config.json there")
-        cfg = C.from_dict(C.RunConfig, C._merge(C.to_dict(C.load(run / "config.json")),
-                                                C._merge(C.parse_set(args.overrides), extra)))
+        cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(C.load(run / "config.json")),
+                                                C.merge(C.parse_set(args.overrides), extra)))
         spec, out = run / "checkpoint.pt", Path(args.out) if args.out else run
     elif args.checkpoint:
         try:
@@ -278,7 +275,7 @@ def main(args) -> int:
         except CheckpointError as e:
             print(f"ablate evaluate: error: {e}", file=sys.stderr)
             return 1
-        cfg = C.from_dict(C.RunConfig, C._merge(state["config"], C._merge(C.parse_set(args.overrides), extra)))
+        cfg = C.from_dict(C.RunConfig, C.merge(state["config"], C.merge(C.parse_set(args.overrides), extra)))
         spec = Path(args.checkpoint)
         out = Path(args.out) if args.out else spec.parent
     else:
@@ -300,6 +297,9 @@ def main(args) -> int:
     results = {}
     for s in suites:
         results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress)
+        if args.export == "carla":
+            from ablate.export import export_carla
+            export_carla(out, s, out / "carla", world_cfg=cfg.world)
     print(summary_table(results, title=f"{spec if spec == EXPERT else Path(spec).parent.name} ({cfg.preset}, seed {cfg.seed})"))
     print(f"wrote {out / 'metrics.json'}")
     return 0

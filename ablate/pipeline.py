@@ -14,134 +14,38 @@ do not count).
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import hashlib
-import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+from fusions.encodings import POS_ENCODINGS
+
+from ablate import checkpoint as ck
 from ablate import config as C
-from ablate.data import write_json_atomic
-
-#: (section, field) pairs that never change a run's results (left out of its name hash).
-NON_RESULT = {("", "results_dir"), ("data", "workers"), ("data", "data_dir"), ("eval", "workers"),
-              ("eval", "suites"), ("train", "device"), ("train", "threads"), ("train", "loader_workers")}
-#: Committed output directories: changes there are results, not code.
-OUTPUT_DIRS = ("results", "paper_tables")
-NAME_FIELDS = {("", "fusion"), ("", "seed"), ("", "preset"), ("model", "pos_enc"), ("model", "sensor_enc")}
-
-
-# ---------------------------------------------------------------------------------------------
-# fusions, encodings, names
-# ---------------------------------------------------------------------------------------------
-def known_fusions() -> list[str]:
-    from fusions.registry import list_fusions
-    return list_fusions()
-
-
-def check_fusion(cfg) -> None:
-    names = known_fusions()
-    if cfg.fusion not in names:
-        raise C.ConfigError(f"unknown fusion '{cfg.fusion}' (known: {', '.join(names)})")
-
-
-def check_stem(cfg) -> None:
-    from fusions.backbones import check_stem as _check
-    try:
-        for hw in (cfg.sensors.camera_hw, cfg.sensors.bev_hw):
-            _check(cfg.model.stem, hw)
-    except ValueError as e:
-        raise C.ConfigError(f"config key 'model.stem': {e}") from e
-
-
-def resolve_encodings(cfg):
-    """cfg with model.pos_enc / model.sensor_enc made concrete ('default' -> the fusion's own);
-    also where a run's model config is checked, before any data is collected."""
-    from fusions.model import resolve_encodings as _resolve
-    from fusions.registry import get_fusion
-    check_fusion(cfg)
-    check_stem(cfg)
-    try:
-        pos, sen = _resolve(cfg.model, get_fusion(cfg.fusion))
-    except ValueError as e:
-        raise C.ConfigError(str(e)) from e
-    model = dataclasses.replace(cfg.model, pos_enc=pos, sensor_enc="on" if sen else "off")
-    return dataclasses.replace(cfg, model=model)
+from ablate import data, evaluate as ev, train as tr
+from ablate.files import FileError, read_json, write_json_atomic
+from ablate.identity import dataset_key, git_revision, resolve_encodings, run_name, train_hash
 
 
 def inapplicable_flags(fusion: str, pos_enc_given: bool, sensor_enc_given: bool) -> list[str]:
-    """Messages for encoding flags that do not apply to `fusion` (by its declared inputs)."""
-    from fusions.registry import fusion_defaults
-    d = fusion_defaults(fusion)
-    msgs = []
-    single = d.get("camera_input") == "none" or d.get("lidar_input") == "none"
-    if sensor_enc_given and (single or d.get("sensor_enc_applicable") is False):
-        msgs.append(f"--sensor-enc/--no-sensor-enc does not apply to fusion '{fusion}': it has a single "
-                    f"sensor branch, so a per-sensor encoding cannot distinguish anything")
-    if pos_enc_given and d.get("pos_enc_applicable") is False:
-        msgs.append(f"--pos-enc/--no-pos-enc does not apply to fusion '{fusion}'")
-    return msgs
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _key(path: str) -> tuple[str, str]:
-    sec, _, name = path.rpartition(".")
-    return sec, name
-
-
-def differing_fields(cfg) -> dict:
-    """Result-relevant fields of cfg that differ from its preset (dotted key -> value)."""
-    base = _flat(C.to_dict(C.preset(cfg.preset)))
-    cur = _flat(C.to_dict(cfg))
-    return {k: v for k, v in sorted(cur.items())
-            if _key(k) not in NON_RESULT and _key(k) not in NAME_FIELDS and base.get(k) != v}
-
-
-def run_name(cfg) -> str:
-    """Readable run name, e.g. `spatial-pe_sinusoidal-se_off-quick-s0` (+ `-<hash>` if other
-    result-relevant fields differ from the preset)."""
-    r = resolve_encodings(cfg)
-    name = f"{r.fusion}-pe_{r.model.pos_enc}-se_{r.model.sensor_enc}-{r.preset}-s{r.seed}"
-    diff = differing_fields(r)
-    if diff:
-        name += "-" + hashlib.sha256(json.dumps(diff, sort_keys=True).encode()).hexdigest()[:6]
-    return name
-
-
-def git_revision() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
-                             text=True, timeout=10).stdout.strip()
-        # edits to the committed outputs (results/, paper_tables/) do not make the code dirty
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                *(f":(exclude){d}" for d in OUTPUT_DIRS)], cwd=root,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return (rev or "unknown") + ("-dirty" if dirty else "")
+    """Messages for encoding flags that do not apply to `fusion`: a single-sensor fusion has
+    nothing for a per-sensor encoding to distinguish."""
+    from fusions.registry import get_fusion
+    cls = get_fusion(fusion)
+    if sensor_enc_given and "none" in (cls.camera_input, cls.lidar_input):
+        return [f"--sensor-enc/--no-sensor-enc does not apply to fusion '{fusion}': it has a single "
+                f"sensor branch, so a per-sensor encoding cannot distinguish anything"]
+    return []
 
 
 # ---------------------------------------------------------------------------------------------
 # stages
 # ---------------------------------------------------------------------------------------------
 def _stages(run_dir: Path) -> dict:
-    p = run_dir / "stages.json"
     try:
-        return json.loads(p.read_text()) if p.exists() else {}
-    except ValueError:
-        return {}
+        return read_json(run_dir / "stages.json", "stage markers") if (run_dir / "stages.json").exists() else {}
+    except FileError:
+        return {}      # markers only skip work: unreadable ones mean every stage is redone
 
 
 def _mark(run_dir: Path, stage: str, key: str, seconds: float) -> None:
@@ -150,9 +54,57 @@ def _mark(run_dir: Path, stage: str, key: str, seconds: float) -> None:
     write_json_atomic(run_dir / "stages.json", st)
 
 
+def _collect(cfg, run_dir: Path, stages: dict, progress: bool, log) -> float:
+    dkey, ds_dir = dataset_key(cfg), data.dataset_dir(cfg)
+    if stages.get("collect", {}).get("key") == dkey and (ds_dir / "manifest.json").exists():
+        log(f"[{run_dir.name}] collect: done (dataset {ds_dir})")
+        return stages["collect"]["s"]
+    fresh = not (ds_dir / "manifest.json").exists()
+    log(f"[{run_dir.name}] collect: {'collecting' if fresh else 'reusing cached'} dataset {ds_dir}")
+    t0 = time.time()
+    data.collect(cfg, progress=progress)
+    seconds = round(time.time() - t0, 2)
+    _mark(run_dir, "collect", dkey, seconds)
+    return seconds
+
+
+def _train(cfg, run_dir: Path, stages: dict, progress: bool, log) -> dict:
+    thash = train_hash(cfg)
+    done_before = stages.get("train", {}).get("key") == thash
+    if done_before and ck.checkpoint_complete(run_dir, cfg):
+        ck.verify_checkpoint(run_dir / ck.CKPT)       # a corrupted one is named, never reused
+        log(f"[{run_dir.name}] train: done ({run_dir / ck.CKPT})")
+        return {"train_s": stages["train"]["s"]}
+    log(f"[{run_dir.name}] train: {cfg.train.epochs} epochs on {cfg.train.device}")
+    resumed = done_before and (run_dir / ck.CKPT).exists()      # an interrupted training of this model
+    t0 = time.time()
+    tr.train(cfg, data.dataset_dir(cfg), run_dir, progress=progress)
+    timings = {"train_s": round(time.time() - t0, 2)}
+    _mark(run_dir, "train", thash, timings["train_s"])
+    if resumed and stages["train"].get("s"):
+        timings["train_s_before_resume"] = stages["train"]["s"]
+    return timings
+
+
+def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log) -> tuple[dict, float]:
+    ckpt = run_dir / ck.CKPT
+    key, marker = ev.eval_key(cfg, ckpt, suite), f"evaluate:{suite}"
+    metrics_p = run_dir / "metrics.json"
+    cur = read_json(metrics_p, "run metrics") if metrics_p.exists() else {}
+    if (stages.get(marker, {}).get("key") == key and (run_dir / "routes" / f"{suite}.jsonl").exists()
+            and suite in cur.get("suites", {})):
+        log(f"[{run_dir.name}] evaluate {suite}: done")
+        return cur["suites"][suite], stages[marker]["s"]
+    log(f"[{run_dir.name}] evaluate {suite}")
+    t0 = time.time()
+    result = ev.evaluate(cfg, ckpt, suite, run_dir, progress=progress)
+    seconds = round(time.time() - t0, 2)
+    _mark(run_dir, marker, key, seconds)
+    return result, seconds
+
+
 def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -> Path:
     """collect -> train -> evaluate one run; returns its run directory. Idempotent."""
-    from ablate import data, evaluate as ev, train as tr
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
     cfg = resolve_encodings(cfg)
     suites = list(cfg.eval.suites if suites is None else suites)
@@ -163,70 +115,21 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     stages = _stages(run_dir)
-    timings: dict = {}
     t_all = time.time()
-
-    # -- collect --------------------------------------------------------------------------
-    dkey = data.dataset_key(cfg)
-    ds_dir = data.dataset_dir(cfg)
-    if stages.get("collect", {}).get("key") == dkey and (ds_dir / "manifest.json").exists():
-        log(f"[{name}] collect: done (dataset {ds_dir})")
-        timings["collect_s"] = stages["collect"]["s"]
-    else:
-        fresh = not (ds_dir / "manifest.json").exists()
-        log(f"[{name}] collect: {'collecting' if fresh else 'reusing cached'} dataset {ds_dir}")
-        t0 = time.time()
-        data.collect(cfg, progress=progress)
-        timings["collect_s"] = round(time.time() - t0, 2)
-        _mark(run_dir, "collect", dkey, timings["collect_s"])
-
-    # -- train ----------------------------------------------------------------------------
-    thash = tr.train_hash(cfg)
-    if stages.get("train", {}).get("key") == thash and tr.checkpoint_complete(run_dir, cfg):
-        tr.verify_checkpoint(run_dir / tr.CKPT)       # a corrupted one is named, never reused
-        log(f"[{name}] train: done ({run_dir / tr.CKPT})")
-        timings["train_s"] = stages["train"]["s"]
-    else:
-        log(f"[{name}] train: {cfg.train.epochs} epochs on {cfg.train.device}")
-        t0 = time.time()
-        prev = stages.get("train", {}).get("s", 0.0) if stages.get("train", {}).get("key") == thash else 0.0
-        tr.train(cfg, ds_dir, run_dir, progress=progress)
-        timings["train_s"] = round(time.time() - t0, 2)
-        _mark(run_dir, "train", thash, timings["train_s"])
-        if prev:
-            timings["train_s_before_resume"] = prev
-
-    # -- evaluate -------------------------------------------------------------------------
-    ckpt = run_dir / tr.CKPT
-    sha = tr.read_sidecar(ckpt)["sha256"]
+    timings = {"collect_s": _collect(cfg, run_dir, stages, progress, log)}
+    timings.update(_train(cfg, run_dir, stages, progress, log))
     results = {}
-    eval_s = 0.0
     for s in suites:
-        key = ev.eval_key(cfg, ckpt, s)
-        st = f"evaluate:{s}"
-        metrics_p = run_dir / "metrics.json"
-        cur = json.loads(metrics_p.read_text()) if metrics_p.exists() else {}
-        if (stages.get(st, {}).get("key") == key and (run_dir / "routes" / f"{s}.jsonl").exists()
-                and s in cur.get("suites", {})):
-            log(f"[{name}] evaluate {s}: done")
-            results[s] = cur["suites"][s]
-            timings[f"evaluate_{s}_s"] = stages[st]["s"]
-        else:
-            log(f"[{name}] evaluate {s}")
-            t0 = time.time()
-            results[s] = ev.evaluate(cfg, ckpt, s, run_dir, progress=progress)
-            timings[f"evaluate_{s}_s"] = round(time.time() - t0, 2)
-            _mark(run_dir, st, key, timings[f"evaluate_{s}_s"])
-        eval_s += timings[f"evaluate_{s}_s"]
+        results[s], timings[f"evaluate_{s}_s"] = _evaluate(cfg, run_dir, s, stages, progress, log)
+    eval_s = sum(timings[f"evaluate_{s}_s"] for s in suites)
     timings["evaluate_s"] = round(eval_s, 2)
     timings["total_s"] = round(timings["collect_s"] + timings["train_s"] + eval_s, 2)
     timings["this_invocation_s"] = round(time.time() - t_all, 2)
-
     ev.merge_metrics(run_dir, {
         "run": name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
-        "sensor_enc": cfg.model.sensor_enc == "on", "seed": cfg.seed, "preset": cfg.preset,
-        "git_rev": git_revision(), "dataset": dkey, "train_hash": thash, "checkpoint_sha256": sha,
-        "timings": timings})
+        "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
+        "git_rev": git_revision(), "dataset": dataset_key(cfg), "train_hash": train_hash(cfg),
+        "checkpoint_sha256": ck.read_sidecar(run_dir / ck.CKPT)["sha256"], "timings": timings})
     print(ev.summary_table(results, title=f"{name}"), flush=True)
     print("timings: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)
     return run_dir
@@ -238,7 +141,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
 def add_arguments(p) -> None:
     C.add_config_arguments(p)
     p.add_argument("--fusion", default=None, help="registered fusion (see `ablate list`; default: spatial)")
-    p.add_argument("--pos-enc", choices=["sinusoidal", "learned", "none"], default=None,
+    p.add_argument("--pos-enc", choices=POS_ENCODINGS, default=None,
                    help="positional encoding (default: the fusion's own)")
     p.add_argument("--no-pos-enc", action="store_true", help="same as --pos-enc none")
     p.add_argument("--sensor-enc", action=argparse.BooleanOptionalAction, default=None,
@@ -271,7 +174,7 @@ def config_from_args(args):
     if args.no_pos_enc or args.pos_enc is not None:
         model["pos_enc"] = "none" if args.no_pos_enc else args.pos_enc
     if args.sensor_enc is not None:
-        model["sensor_enc"] = "on" if args.sensor_enc else "off"
+        model["sensor_enc"] = args.sensor_enc
     if model:
         extra["model"] = model
     train = {k: v for k, v in (("device", args.device), ("epochs", args.epochs),
@@ -286,15 +189,9 @@ def config_from_args(args):
     if args.suite:
         extra.setdefault("eval", {})["suites"] = list(args.suite)
     cfg = C.from_args(args, **extra)
-    check_fusion(cfg)
     msgs = inapplicable_flags(cfg.fusion, args.pos_enc is not None or args.no_pos_enc, args.sensor_enc is not None)
     if msgs:
         raise C.ConfigError("; ".join(msgs))
-    from ablate.evaluate import check_suite
-    for suite in cfg.eval.suites:
-        check_suite(suite, cfg)
-    if cfg.train.epochs < 1:
-        raise C.ConfigError(f"config key 'train.epochs': must be >= 1, got {cfg.train.epochs}")
     if cfg.train.device == "cuda":
         import torch
         if not torch.cuda.is_available():
@@ -304,15 +201,13 @@ def config_from_args(args):
 
 
 def main(args) -> int:
-    from ablate.data import DataError
-    from ablate.train import CheckpointError, TrainingDiverged
     cfg = config_from_args(args)
     if args.print_name:
         print(run_name(cfg))
         return 0
     try:
         run_dir = run(cfg, progress=not args.no_progress)
-    except (DataError, CheckpointError, TrainingDiverged) as e:
+    except (data.DataError, ck.CheckpointError, tr.TrainingDiverged, FileError) as e:
         print(f"ablate run: error: {e}", file=sys.stderr)
         return 1
     print(f"results: {run_dir}")

@@ -20,17 +20,20 @@ Sources: run directories (``results/<run>/{config.json, metrics.json, routes/<su
 a summary CSV (``method,suite,seed,DS,RC,IS,Ped,Veh,Stat,Red,OR,Dev,TO,Block``) and CARLA
 leaderboard 1.0 result JSON files. See ``docs/results.md``.
 
-Statistics (all with scipy.stats.bootstrap, percentile intervals):
+Statistics (percentile intervals with scipy.stats.bootstrap; docs/statistics.md):
 
 * ``summarize`` — mean and sample std (ddof=1) over seeds of each suite-level metric.
 * ``bootstrap_ci`` — a crossed ("two-way") bootstrap over routes *and* seeds: each resample
   draws seeds with replacement and, independently, routes with replacement, and recomputes
   the suite statistic (mean over the drawn seed x route cells for DS/RC/IS; total events /
   total km for the per-km rates). With one seed it is a bootstrap over routes.
-* ``paired_compare`` — a method against a reference on the same routes: per route, each
-  side is averaged over its own seeds, then routes are resampled jointly (paired). Returns
-  the difference, its CI and a two-sided bootstrap p-value
-  ``(1 + #{|d* - d| >= |d|}) / (B + 1)`` (the shifted bootstrap distribution as the null).
+* ``paired_compare`` — a method against a reference on the same routes, seed-aware
+  (``ablate.stats.paired_test``): each method's training seeds are resampled independently
+  and the routes jointly (paired), evaluation repeats inside; the p-value is a t-test on the
+  variance components with Satterthwaite degrees of freedom.
+* ``route_bootstrap_compare`` — the route-only paired bootstrap (each side averaged over its
+  seeds first), which leaves training-seed variance out; kept as the baseline the seed-aware
+  test is checked against.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from ablate import config as C
 from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, aggregate, off_route_m, score_route
 from fusions import registry
 
@@ -54,26 +58,10 @@ METRICS = SCORES + RATES
 CSV_COLUMNS = ("method", "suite", "seed") + METRICS
 HIGHER_IS_BETTER = {m: m in SCORES for m in METRICS}
 
-#: Config fields that never make two runs different methods.
-_IGNORED_FIELDS = {
-    "seed", "fusion", "results_dir", "model.pos_enc", "model.sensor_enc", "data.workers",
-    "data.data_dir", "eval.workers", "eval.suites", "train.device", "train.threads",
-    "train.loader_workers",
-}
-
-
-# --------------------------------------------------------------------------- method names
-def _as_bool(v) -> bool | None:
-    if isinstance(v, bool):
-        return v
-    if v is None:
-        return None
-    s = str(v).lower()
-    if s in ("on", "true", "1", "yes"):
-        return True
-    if s in ("off", "false", "0", "no"):
-        return False
-    return None  # "default"
+#: Config fields that never make two runs different methods: those that change no result, and
+#: the named ones a method id spells itself (fusion, encodings) or pools over (seed). Runs of
+#: different presets stay different methods.
+_IGNORED_FIELDS = frozenset(C.keys_where(lambda m: C.never_changes_results(m) or m["named"])) - {"preset"}
 
 
 def fusion_defaults(fusion: str) -> tuple[str, bool]:
@@ -91,7 +79,7 @@ def method_id(fusion: str, pos_enc=None, sensor_enc=None, extra: dict | None = N
     parts = [fusion]
     if pos_enc not in (None, "", "default") and str(pos_enc) != d_pe:
         parts.append(f"pos_enc={pos_enc}")
-    se = _as_bool(sensor_enc)
+    se = C.parse_on_off("sensor_enc", sensor_enc)
     if se is not None and se != d_se:
         parts.append(f"sensor_enc={'on' if se else 'off'}")
     for k, v in sorted((extra or {}).items()):
@@ -518,7 +506,21 @@ def _route_sums(routes, suite, method, metric):
 
 def paired_compare(routes: pd.DataFrame, suite: str, method: str, reference: str, metric: str = "DS", *,
                    confidence=0.95, n_resamples=4000, seed=0) -> dict:
-    """Paired bootstrap of ``metric(method) - metric(reference)`` on the routes both drove.
+    """The seed-aware paired test of ``metric(method) - metric(reference)`` (ablate.stats,
+    docs/statistics.md): training seeds, routes and evaluation repeats all enter its variance.
+    Returns the keys of `route_bootstrap_compare` plus the seed and repeat counts and a
+    ``message`` when a side has one seed (its seed variance is not estimated)."""
+    from ablate import stats as ST
+    return ST.paired_test(routes, suite, method, reference, metric, confidence=confidence,
+                          n_resamples=n_resamples, seed=seed).as_dict()
+
+
+def route_bootstrap_compare(routes: pd.DataFrame, suite: str, method: str, reference: str, metric: str = "DS",
+                            *, confidence=0.95, n_resamples=4000, seed=0) -> dict:
+    """Paired bootstrap over routes only of ``metric(method) - metric(reference)``, each side
+    averaged over its seeds first. It leaves out training-seed variance, so it overstates
+    significance when seeds differ (tests/test_stats.py shows it); kept as the reference the
+    seed-aware test is checked against.
 
     Returns ``{"metric", "method", "reference", "estimate", "reference_value", "diff",
     "ci_low", "ci_high", "p_value", "n_routes"}``."""

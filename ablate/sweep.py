@@ -38,12 +38,13 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
+from ablate.identity import dataset_key, is_finished, run_dir
+from fusions import registry
 
 #: Default unit of work and dataset collector; tests and labs may replace them.
 RUNNER = "ablate.pipeline:run"
 COLLECTOR = "ablate.data:collect"
 ERROR_FILE = "error.txt"
-PAPER_FUSIONS = ("latent", "late", "geometric", "transfuser", "spatial")
 
 
 # --------------------------------------------------------------------------- naming
@@ -70,58 +71,6 @@ def _spec_of(fn):
         except Exception:  # noqa: BLE001
             pass
     return fn
-
-
-def run_name(cfg) -> str:
-    """The run directory name: ``ablate.pipeline.run_name`` when it exists, else a fallback
-    ``<fusion>[-pe<X>][-se<X>]-s<seed>-<hash of the rest of the config>``."""
-    try:
-        from ablate.pipeline import run_name as pipeline_run_name  # noqa: PLC0415
-    except ImportError:
-        pipeline_run_name = None
-    if pipeline_run_name is not None:
-        return pipeline_run_name(cfg)
-    d = C.to_dict(cfg)
-    for k in ("seed", "results_dir"):
-        d.pop(k, None)
-    for k in ("workers", "data_dir"):
-        d["data"].pop(k, None)
-    d["eval"].pop("workers", None)
-    import hashlib  # noqa: PLC0415
-    h = hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:8]
-    parts = [cfg.fusion]
-    if cfg.model.pos_enc != "default":
-        parts.append(f"pe{cfg.model.pos_enc}")
-    if cfg.model.sensor_enc != "default":
-        parts.append(f"se{cfg.model.sensor_enc}")
-    return "-".join(parts + [f"s{cfg.seed}", h])
-
-
-def run_dir(cfg) -> Path:
-    return Path(cfg.results_dir) / run_name(cfg)
-
-
-def dataset_key(cfg) -> str:
-    try:
-        from ablate.data import dataset_key as key  # noqa: PLC0415
-        return key(cfg)
-    except ImportError:
-        return C.config_hash({"sensors": C.to_dict(cfg.sensors), "world": C.to_dict(cfg.world),
-                              "data": C.to_dict(cfg.data)})
-
-
-def is_finished(cfg, rd: Path | None = None) -> bool:
-    """metrics.json exists, holds every suite the config evaluates, and its model was trained
-    under the config's current training hash."""
-    from ablate.pipeline import resolve_encodings
-    from ablate.train import train_hash
-    rd = Path(rd or run_dir(cfg))
-    try:
-        m = json.loads((rd / "metrics.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return False
-    trained_here = m.get("train_hash") == train_hash(resolve_encodings(cfg))   # as pipeline.run records it
-    return trained_here and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
 
 
 # --------------------------------------------------------------------------- the grid
@@ -179,18 +128,19 @@ def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("defa
                                                           *[v for _, v in axes]):
         over = {"fusion": fusion, "seed": int(seed), "model": {"pos_enc": pe, "sensor_enc": se}}
         for (key, _), v in zip(axes, vals):
-            over = C._merge(over, C.nested(key, v))
-        cfgs.append(C.from_dict(C.RunConfig, C._merge(base_tree, over)))
+            over = C.merge(over, C.nested(key, v))
+        cfgs.append(C.from_dict(C.RunConfig, C.merge(base_tree, over)))
     return cfgs
 
 
 def reference_sweep(base) -> list:
-    """The committed reference sweep: five fusions x 3 seeds; spatial without sensor encoding
-    and without positional encoding x 3 seeds; camera-only and LiDAR-only x 1 seed."""
-    return (expand(base, PAPER_FUSIONS, seeds=(0, 1, 2))
-            + expand(base, ("spatial",), sensor_encs=("off",), seeds=(0, 1, 2))
-            + expand(base, ("spatial",), pos_encs=("none",), seeds=(0, 1, 2))
-            + expand(base, ("camera_only", "lidar_only"), seeds=(0,)))
+    """The committed reference sweep: the baselines and ours x 3 seeds; ours without sensor
+    encoding and without positional encoding x 3 seeds; the single-sensor controls x 1 seed."""
+    ours = registry.list_fusions("ours", table=True)
+    return (expand(base, registry.paper_fusions(), seeds=(0, 1, 2))
+            + expand(base, ours, sensor_encs=("off",), seeds=(0, 1, 2))
+            + expand(base, ours, pos_encs=("none",), seeds=(0, 1, 2))
+            + expand(base, registry.list_fusions("control"), seeds=(0,)))
 
 
 # --------------------------------------------------------------------------- one run
@@ -446,8 +396,8 @@ def _csv(text):
 
 def add_arguments(parser) -> None:
     C.add_config_arguments(parser)
-    parser.add_argument("--fusions", default=",".join(PAPER_FUSIONS),
-                        help=f"comma-separated fusions (default: {','.join(PAPER_FUSIONS)})")
+    paper = ",".join(registry.paper_fusions())
+    parser.add_argument("--fusions", default=paper, help=f"comma-separated fusions (default: {paper})")
     parser.add_argument("--pos-enc", default="default",
                         help="comma-separated positional encodings: default,sinusoidal,learned,none")
     parser.add_argument("--sensor-enc", default="default", help="comma-separated sensor encodings: default,on,off")

@@ -204,7 +204,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--format", dest="fmt", default="latex", choices=("latex", "markdown"))
     parser.add_argument("--no-header", action="store_true", help="omit the generated-by comment line")
     parser.add_argument("--compare", default=None, metavar="REFERENCE",
-                        help="also print paired bootstrap comparisons of every row against REFERENCE "
+                        help="also print seed-aware paired comparisons of every row against REFERENCE "
                              "(needs per-route records) to stderr")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
@@ -254,14 +254,16 @@ def _comparison(res, suite, method, reference, metrics) -> str:
             parts.append(f"{k} n/a ({e})")
             break
         parts.append(f"{k} {c['diff']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}] p={c['p_value']:.3f}")
-    return "; ".join(parts)
+    note = c.get("message") if parts and "n/a" not in parts[-1] else ""
+    return "; ".join(parts) + (f"  ({note})" if note else "")
 
 
 def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, file=None) -> None:
     file = file or sys.stderr
     res = R.load_sources(sources, suite=suite)
     methods = rows or res.methods(suite)
-    print(f"paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI], p):", file=file)
+    print(f"seed-aware paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI over seeds, "
+          f"routes and repeats], p of the seed-aware t-test; docs/statistics.md):", file=file)
     for m in methods:
         if m != reference:
             print(f"  {R.method_label(m)}: " + _comparison(res, suite, m, reference, metrics), file=file)

@@ -12,9 +12,6 @@ checkpoint. Checkpoints hold tensors and plain containers only and load with
 from __future__ import annotations
 
 import csv
-import hashlib
-import io
-import json
 import math
 import os
 import random
@@ -25,122 +22,17 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config as C
-from ablate.data import (DataError, ShardDataset, YawAugment, dataset_key, load_manifest, sha256_file,
-                         split_routes, write_json_atomic)
+from ablate.checkpoint import CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint, save_checkpoint
+from ablate.data import DataError, ShardDataset, YawAugment, load_manifest, split_routes
+from ablate.files import atomic_write, write_json_atomic
+from ablate.identity import dataset_dir, resolve_encodings, run_name, train_hash
+from ablate.schedules import lr_factor
 
-CKPT = "checkpoint.pt"
-SIDECAR = "checkpoint.json"
 CURVES = "curves.csv"
-CKPT_FORMAT = 1
-#: TrainConfig fields that change speed or placement but not the result.
-_NON_RESULT_TRAIN = ("device", "threads", "loader_workers")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used (corrupted, unverifiable, or from another config)."""
 
 
 class TrainingDiverged(RuntimeError):
     """The loss became NaN/inf; the message names the last good checkpoint."""
-
-
-# ---------------------------------------------------------------------------------------------
-# checkpoints
-# ---------------------------------------------------------------------------------------------
-def train_spec(cfg) -> dict:
-    """What determines a trained model: fusion, seed, model, sensors, trainer, data."""
-    tr = {k: v for k, v in C.to_dict(cfg.train).items() if k not in _NON_RESULT_TRAIN}
-    return {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
-            "sensors": C.to_dict(cfg.sensors), "train": tr, "data": dataset_key(cfg),
-            "augment": [cfg.data.augment, cfg.data.aug_yaw_deg, cfg.data.aug_prob]}
-
-
-def train_hash(cfg) -> str:
-    return hashlib.sha256(json.dumps(train_spec(cfg), sort_keys=True).encode()).hexdigest()[:12]
-
-
-def save_checkpoint(path: Path, state: dict, sidecar: dict) -> None:
-    """torch.save to a temp file, fsync, os.replace; then the sha256 sidecar (same way)."""
-    import torch
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    sha = sha256_file(tmp)
-    os.replace(tmp, path)
-    write_json_atomic(path.with_suffix(".json"), dict(sidecar, sha256=sha, file=path.name))
-
-
-def read_sidecar(path: Path) -> dict:
-    side = Path(path).with_suffix(".json")
-    if not side.exists():
-        raise CheckpointError(f"checkpoint {path} has no sidecar {side.name} with its sha256; "
-                              f"refusing to use an unverifiable checkpoint")
-    try:
-        return json.loads(side.read_text())
-    except ValueError as e:
-        raise CheckpointError(f"corrupted checkpoint sidecar {side}: {e}") from e
-
-
-def verify_checkpoint(path) -> dict:
-    """Raise CheckpointError (naming the file) unless its sha256 matches its sidecar; returns
-    the sidecar."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"no checkpoint at {path}")
-    side = read_sidecar(path)
-    got = sha256_file(path)
-    if got != side.get("sha256"):
-        raise CheckpointError(f"corrupted checkpoint {path}: sha256 {got[:12]}... does not match its sidecar "
-                              f"({str(side.get('sha256'))[:12]}...); delete {path.name} and "
-                              f"{path.with_suffix('.json').name} to retrain, it will not be used")
-    return side
-
-
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """Verify the sha256 against the sidecar, then torch.load(weights_only=True)."""
-    import torch
-    path = Path(path)
-    verify_checkpoint(path)
-    try:
-        with open(path, "rb") as f:
-            state = torch.load(io.BytesIO(f.read()), map_location=map_location, weights_only=True)
-    except Exception as e:   # noqa: BLE001 - any unpickling failure means unusable
-        raise CheckpointError(f"checkpoint {path} cannot be loaded safely: {e}") from e
-    if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
-        raise CheckpointError(f"checkpoint {path} is not an ablate checkpoint (format {CKPT_FORMAT})")
-    return state
-
-
-def checkpoint_complete(run_dir, cfg=None) -> bool:
-    """True if run_dir holds a finished checkpoint (of cfg's training spec, if given)."""
-    p = Path(run_dir) / CKPT
-    if not p.exists() or not p.with_suffix(".json").exists():
-        return False
-    try:
-        side = read_sidecar(p)
-    except CheckpointError:
-        return False
-    if cfg is not None and side.get("train_hash") != train_hash(cfg):
-        return False
-    return bool(side.get("complete"))
-
-
-def model_from_checkpoint(path, device="cpu"):
-    """(model in eval mode, RunConfig) from a verified checkpoint."""
-    state = load_checkpoint(path)
-    cfg = C.from_dict(C.RunConfig, state["config"])
-    model = build_model(cfg)
-    model.load_state_dict(state["model"])
-    return model.to(device).eval(), cfg
-
-
-def build_model(cfg):
-    from fusions.calibration import Calibration
-    from fusions.model import build_model as _build
-    return _build(cfg.model, Calibration.from_sensor_config(cfg.sensors), cfg.fusion)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,35 +98,21 @@ def to_device(batch: dict, device) -> dict:
     return {k: (v.to(device, non_blocking=True) if hasattr(v, "to") else v) for k, v in batch.items()}
 
 
-def lr_factor(schedule: str, step: int, total: int, epoch: int, epochs: int) -> float:
-    if schedule == "cosine":
-        return 0.5 * (1.0 + math.cos(math.pi * min(step, total) / max(total, 1)))
-    if schedule == "step":
-        return 0.1 if epoch >= int(math.ceil(0.75 * epochs)) else 1.0
-    if schedule == "constant":
-        return 1.0
-    raise C.ConfigError(f"config key 'train.schedule': unknown schedule {schedule!r} (known: cosine, step, constant)")
-
-
 def write_curves(path: Path, history: list[dict]) -> None:
     cols = ["epoch", "train_loss", "val_loss", "lr", "samples_per_s", "epoch_s", "threads"]
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, cols, extrasaction="ignore")
+    with atomic_write(path) as f:
+        w = csv.DictWriter(f, cols, extrasaction="ignore", lineterminator="\r\n")
         w.writeheader()
         for row in history:
             w.writerow(row)
-    os.replace(tmp, path)
 
 
 def resolve_device(name: str):
     import torch
     if name == "cuda":
         if not torch.cuda.is_available():
-            raise C.ConfigError("config key 'train.device': cuda requested but torch.cuda.is_available() is False")
+            raise C.ConfigError("config key 'train.device': cuda requested but CUDA is not available here")
         return torch.device("cuda")
-    if name != "cpu":
-        raise C.ConfigError(f"config key 'train.device': expected cpu or cuda, got {name!r}")
     return torch.device("cpu")
 
 
@@ -262,144 +140,185 @@ def make_optimizer(params, lr: float, weight_decay: float, device):
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
 
 
+class Trainer:
+    """One training run of `cfg` on a dataset into `run_dir`: built by `train`, in pieces so that
+    each step (data, resume, one epoch, the checkpoint) reads on its own."""
+
+    def __init__(self, cfg, dataset_dir, run_dir, model=None, progress: bool = True):
+        import torch
+        self.cfg, self.progress = resolve_encodings(cfg), progress
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.ckpt = self.run_dir / CKPT
+        self.device = resolve_device(cfg.train.device)
+        self.thash = train_hash(cfg)
+        self.epochs = int(cfg.train.epochs)
+        seed_everything(int(cfg.seed))
+        self.model = (build_model(self.cfg) if model is None else model).to(self.device)
+        if self.device.type == "cpu":
+            # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
+            self.model.to(memory_format=torch.channels_last)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = make_optimizer(self.params, cfg.train.lr, cfg.train.weight_decay, self.device)
+        self._load_data(Path(dataset_dir))
+        self.history: list[dict] = []
+        self.start_epoch = 0
+
+    def _load_data(self, root: Path) -> None:
+        from fusions.calibration import Calibration
+        cfg = self.cfg
+        self.train_routes, self.val_routes = split_routes(load_manifest(root), cfg.train.val_fraction)
+        aug = (YawAugment(Calibration.from_sensor_config(cfg.sensors), cfg.data.aug_yaw_deg, cfg.data.aug_prob)
+               if cfg.data.augment else None)
+        self.train_ds = ShardDataset(root, routes=self.train_routes, augment=aug, seed=int(cfg.seed))
+        self.val_ds = ShardDataset(root, routes=self.val_routes, verify=True) if self.val_routes else None
+        if len(self.train_ds) == 0:
+            raise DataError(f"dataset {root} has no training frames")
+        n, bs = len(self.train_ds), int(cfg.train.batch_size)
+        self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)
+        self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
+
+    def _loader(self, ds, **kw):
+        from torch.utils.data import DataLoader
+        return DataLoader(ds, batch_size=int(self.cfg.train.batch_size),
+                          num_workers=int(self.cfg.train.loader_workers), persistent_workers=False,
+                          pin_memory=self.device.type == "cuda", **kw)
+
+    def resume(self) -> None:
+        """Continue from the run's checkpoint, if it has one of this training hash."""
+        import torch
+        if not self.ckpt.exists():
+            return
+        state = load_checkpoint(self.ckpt)
+        if state.get("train_hash") != self.thash:
+            raise CheckpointError(
+                f"checkpoint {self.ckpt} was trained with a different config (train hash "
+                f"{state.get('train_hash')} != {self.thash}); use another run directory or delete it")
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.history = list(state["history"])
+        self.start_epoch = int(state["epoch"])
+        torch.set_rng_state(state["rng_torch"])
+        if self.start_epoch < self.epochs:
+            print(f"ablate train: resuming {self.ckpt} after epoch {self.start_epoch}/{self.epochs}",
+                  file=sys.stderr, flush=True)
+
+    def fit(self, stop_after_epoch: int | None = None) -> Path:
+        val_loader = self._loader(self.val_ds, shuffle=False) if self.val_ds is not None else None
+        end = self.epochs if stop_after_epoch is None else min(self.epochs, stop_after_epoch)
+        for epoch in range(self.start_epoch, end):
+            self._set_threads()
+            loss, lr, n, dt = self.train_epoch(epoch)
+            val = evaluate_loss(self.model, val_loader, self.cfg, self.device) if val_loader else float("nan")
+            self._record(epoch, loss, val, lr, n, dt)
+        write_curves(self.run_dir / CURVES, self.history)
+        return self.ckpt
+
+    def _set_threads(self) -> None:
+        import torch
+        if self.cfg.train.threads > 0 and self.device.type == "cpu":
+            torch.set_num_threads(int(self.cfg.train.threads))
+        elif self.device.type == "cpu":
+            torch.set_num_threads(auto_threads())
+
+    def train_epoch(self, epoch: int):
+        """One pass over the training frames; returns (mean loss, last lr, frames, seconds)."""
+        import torch
+        from tqdm import tqdm
+        cfg = self.cfg
+        self.train_ds.set_epoch(epoch)
+        g = torch.Generator().manual_seed(int(cfg.seed) * 100003 + epoch)
+        order = torch.randperm(len(self.train_ds), generator=g).tolist()
+        loader = self._loader(self.train_ds, sampler=order, drop_last=self.drop_last)
+        self.model.train()
+        step, total = epoch * self.steps_per_epoch, self.steps_per_epoch * self.epochs
+        t0, tot, n, lr = time.time(), 0.0, 0, cfg.train.lr
+        stall = StallGuard(enabled=cfg.train.threads == 0 and self.device.type == "cpu")
+        bar = tqdm(loader, total=self.steps_per_epoch, desc=f"epoch {epoch + 1}/{self.epochs}", unit="batch",
+                   disable=not self.progress, dynamic_ncols=True, leave=False)
+        for bi, batch in enumerate(bar):
+            lr = cfg.train.lr * lr_factor(cfg.train.schedule, step + bi, total, epoch, self.epochs)
+            loss = self.step(to_device(batch, self.device), lr, epoch, bi)
+            k = len(batch["speed"])
+            tot, n = tot + loss * k, n + k
+            stall.tick()
+            bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
+        bar.close()
+        return tot / max(n, 1), lr, n, time.time() - t0
+
+    def step(self, b: dict, lr: float, epoch: int, bi: int) -> float:
+        """One optimiser step on batch `b`; a non-finite loss stops training with a message."""
+        import torch
+        for group in self.opt.param_groups:
+            group["lr"] = lr
+        with autocast_ctx(self.cfg, self.device):
+            pred = self.model(b)
+        loss = waypoint_loss(pred, b["waypoints"])
+        if not torch.isfinite(loss):
+            last = self.history[-1]["epoch"] if self.history else 0
+            where = (f"the last good checkpoint (epoch {last}) is kept at {self.ckpt}" if self.ckpt.exists()
+                     else "no checkpoint was written yet")
+            raise TrainingDiverged(f"training diverged: loss is {loss.item()} at epoch {epoch + 1}, "
+                                   f"batch {bi + 1}; stopped, {where}. Try a lower train.lr")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.train.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
+        self.opt.step()
+        return loss.item()
+
+    def _record(self, epoch: int, loss: float, val: float, lr: float, n: int, dt: float) -> None:
+        """Append the epoch to the history and write the checkpoint and curves.csv."""
+        import torch
+        row = {"epoch": epoch + 1, "train_loss": round(loss, 6),
+               "val_loss": round(val, 6) if math.isfinite(val) else "", "lr": lr,
+               "samples_per_s": round(n / max(dt, 1e-6), 2), "epoch_s": round(dt, 2),
+               "threads": torch.get_num_threads()}
+        self.history.append(row)
+        cfg, done = self.cfg, epoch + 1 >= self.epochs
+        state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": self.epochs, "fusion": cfg.fusion,
+                 "train_hash": self.thash, "config": C.to_dict(cfg), "model": self.model.state_dict(),
+                 "optimizer": self.opt.state_dict(), "history": self.history, "rng_torch": torch.get_rng_state(),
+                 "train_routes": self.train_routes, "val_routes": self.val_routes}
+        save_checkpoint(self.ckpt, state, {"epoch": epoch + 1, "epochs": self.epochs, "complete": done,
+                                           "train_hash": self.thash, "fusion": cfg.fusion,
+                                           "train_loss": row["train_loss"], "val_loss": row["val_loss"]})
+        write_curves(self.run_dir / CURVES, self.history)
+        if self.progress:
+            print(f"epoch {epoch + 1}/{self.epochs}: train L1 {row['train_loss']:.4f}  val L1 {val:.4f}  "
+                  f"lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
+
+
+class StallGuard:
+    """With `train.threads = 0`: another job took a core mid-epoch, and spinning OpenMP threads
+    stall each other (10x); when the last 5 steps ran 2.5x slower than the best 5, drop to 1."""
+
+    def __init__(self, enabled: bool):
+        self.enabled, self.recent, self.best, self.t_last = enabled, [], float("inf"), time.time()
+
+    def tick(self) -> None:
+        import torch
+        if not self.enabled or torch.get_num_threads() <= 1:
+            return
+        now = time.time()
+        self.recent.append(now - self.t_last)
+        self.t_last = now
+        if len(self.recent) == 5:
+            avg = sum(self.recent) / 5
+            self.best = min(self.best, avg)
+            self.recent.clear()
+            if avg > 2.5 * self.best:
+                torch.set_num_threads(1)
+
+
 def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_after_epoch: int | None = None) -> Path:
     """Train (or resume training) `cfg` on the dataset; returns the checkpoint path.
 
     `model` overrides the model built from the config (tests); `stop_after_epoch` stops
     early after that many epochs in this call (tests of resume)."""
-    import torch
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt = run_dir / CKPT
-    device = resolve_device(cfg.train.device)
-    if cfg.train.threads > 0 and device.type == "cpu":
-        torch.set_num_threads(int(cfg.train.threads))
-    thash = train_hash(cfg)
-    epochs = int(cfg.train.epochs)
-
-    seed_everything(int(cfg.seed))
-    model = build_model(cfg) if model is None else model
-    model.to(device)
-    if device.type == "cpu":
-        # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
-        model.to(memory_format=torch.channels_last)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = make_optimizer(params, cfg.train.lr, cfg.train.weight_decay, device)
-
-    manifest = load_manifest(dataset_dir)
-    train_routes, val_routes = split_routes(manifest, cfg.train.val_fraction)
-    from fusions.calibration import Calibration
-    aug = (YawAugment(Calibration.from_sensor_config(cfg.sensors), cfg.data.aug_yaw_deg, cfg.data.aug_prob)
-           if cfg.data.augment else None)
-    train_ds = ShardDataset(dataset_dir, routes=train_routes, augment=aug, seed=int(cfg.seed))
-    val_ds = ShardDataset(dataset_dir, routes=val_routes, verify=True) if val_routes else None
-    if len(train_ds) == 0:
-        raise DataError(f"dataset {dataset_dir} has no training frames")
-    bs = int(cfg.train.batch_size)
-    drop_last = len(train_ds) > bs and len(train_ds) % bs == 1     # avoid a batch of one (BatchNorm)
-    steps_per_epoch = len(train_ds) // bs if drop_last else math.ceil(len(train_ds) / bs)
-    total_steps = steps_per_epoch * epochs
-
-    history: list[dict] = []
-    start_epoch = 0
-    if ckpt.exists():
-        state = load_checkpoint(ckpt)
-        if state.get("train_hash") != thash:
-            raise CheckpointError(
-                f"checkpoint {ckpt} was trained with a different config (train hash {state.get('train_hash')} "
-                f"!= {thash}); use another run directory or delete it")
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        history = list(state["history"])
-        start_epoch = int(state["epoch"])
-        torch.set_rng_state(state["rng_torch"])
-        if start_epoch >= epochs:
-            write_curves(run_dir / CURVES, history)
-            return ckpt
-        print(f"ablate train: resuming {ckpt} after epoch {start_epoch}/{epochs}", file=sys.stderr, flush=True)
-
-    loader_kw = dict(batch_size=bs, num_workers=int(cfg.train.loader_workers),
-                     persistent_workers=False, pin_memory=device.type == "cuda")
-    val_loader = DataLoader(val_ds, shuffle=False, **loader_kw) if val_ds is not None else None
-    step = start_epoch * steps_per_epoch
-    last_good = start_epoch
-    for epoch in range(start_epoch, epochs):
-        if stop_after_epoch is not None and epoch >= stop_after_epoch:
-            break
-        train_ds.set_epoch(epoch)
-        if cfg.train.threads == 0 and device.type == "cpu":
-            torch.set_num_threads(auto_threads())
-        g = torch.Generator().manual_seed(int(cfg.seed) * 100003 + epoch)
-        order = torch.randperm(len(train_ds), generator=g).tolist()
-        loader = DataLoader(train_ds, sampler=order, drop_last=drop_last, **loader_kw)
-        model.train()
-        t0 = time.time()
-        tot, n = 0.0, 0
-        bar = tqdm(loader, total=steps_per_epoch, desc=f"epoch {epoch + 1}/{epochs}", unit="batch",
-                   disable=not progress, dynamic_ncols=True, leave=False)
-        lr = cfg.train.lr
-        recent: list[float] = []
-        best = float("inf")
-        t_last = time.time()
-        for bi, batch in enumerate(bar):
-            lr = cfg.train.lr * lr_factor(cfg.train.schedule, step, total_steps, epoch, epochs)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            b = to_device(batch, device)
-            with autocast_ctx(cfg, device):
-                pred = model(b)
-            loss = waypoint_loss(pred, b["waypoints"])
-            if not torch.isfinite(loss):
-                bar.close()
-                where = (f"the last good checkpoint (epoch {last_good}) is kept at {ckpt}" if ckpt.exists()
-                         else "no checkpoint was written yet")
-                raise TrainingDiverged(f"training diverged: loss is {loss.item()} at epoch {epoch + 1}, "
-                                       f"batch {bi + 1}; stopped, {where}. Try a lower train.lr")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.train.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
-            opt.step()
-            step += 1
-            k = len(b["speed"])
-            if cfg.train.threads == 0 and device.type == "cpu" and torch.get_num_threads() > 1:
-                # another job took a core mid-epoch: spinning OpenMP threads stall (10x); drop to 1
-                now = time.time()
-                recent.append(now - t_last)
-                t_last = now
-                if len(recent) == 5:
-                    avg = sum(recent) / 5
-                    best = min(best, avg)
-                    recent.clear()
-                    if avg > 2.5 * best:
-                        torch.set_num_threads(1)
-            tot += loss.item() * k
-            n += k
-            bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
-        bar.close()
-        dt = time.time() - t0
-        val = evaluate_loss(model, val_loader, cfg, device) if val_loader is not None else float("nan")
-        row = {"epoch": epoch + 1, "train_loss": round(tot / max(n, 1), 6),
-               "val_loss": round(val, 6) if math.isfinite(val) else "", "lr": lr,
-               "samples_per_s": round(n / max(dt, 1e-6), 2), "epoch_s": round(dt, 2),
-               "threads": torch.get_num_threads()}
-        history.append(row)
-        state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": epochs, "fusion": cfg.fusion,
-                 "train_hash": thash, "config": C.to_dict(cfg), "model": model.state_dict(),
-                 "optimizer": opt.state_dict(), "history": history, "rng_torch": torch.get_rng_state(),
-                 "train_routes": train_routes, "val_routes": val_routes}
-        save_checkpoint(ckpt, state, {"epoch": epoch + 1, "epochs": epochs, "complete": epoch + 1 >= epochs,
-                                      "train_hash": thash, "fusion": cfg.fusion,
-                                      "train_loss": row["train_loss"], "val_loss": row["val_loss"]})
-        write_curves(run_dir / CURVES, history)
-        last_good = epoch + 1
-        if progress:
-            print(f"epoch {epoch + 1}/{epochs}: train L1 {row['train_loss']:.4f}  val L1 "
-                  f"{val:.4f}  lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
-    return ckpt
+    trainer = Trainer(cfg, dataset_dir, run_dir, model=model, progress=progress)
+    trainer.resume()
+    return trainer.fit(stop_after_epoch)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -426,12 +345,9 @@ def main(args) -> int:
     tr = {k: v for k, v in (("device", args.device), ("epochs", args.epochs)) if v is not None}
     if tr:
         extra["train"] = tr
-    cfg = C.from_args(args, **extra)
-    from ablate import pipeline
-    pipeline.check_fusion(cfg)
-    from ablate.data import dataset_dir
+    cfg = resolve_encodings(C.from_args(args, **extra))
     ds = Path(args.dataset) if args.dataset else dataset_dir(cfg)
-    run_dir = Path(args.run_dir) if args.run_dir else Path(cfg.results_dir) / pipeline.run_name(cfg)
+    run_dir = Path(args.run_dir) if args.run_dir else Path(cfg.results_dir) / run_name(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     try:

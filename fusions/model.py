@@ -24,7 +24,6 @@ from fusions.registry import get_fusion
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-SENSOR_ENC = {"on": True, "off": False}
 
 
 def coordinate_image(hw) -> torch.Tensor:
@@ -95,19 +94,16 @@ class DrivingModel(nn.Module):
 
 
 def resolve_encodings(model_cfg, fusion_cls) -> tuple[str, bool]:
-    """ModelConfig.pos_enc / sensor_enc ('default' = the fusion's own) -> (pos_enc, sensor_enc)."""
-    pos = fusion_cls.default_pos_enc if model_cfg.pos_enc == "default" else model_cfg.pos_enc
-    if model_cfg.sensor_enc == "default":
-        sen = fusion_cls.default_sensor_enc
-    elif model_cfg.sensor_enc in SENSOR_ENC:
-        sen = SENSOR_ENC[model_cfg.sensor_enc]
-    else:
-        raise ValueError(f"config key 'model.sensor_enc': expected on | off | default, "
-                         f"got {model_cfg.sensor_enc!r}")
+    """ModelConfig.pos_enc ('default' = the fusion's own) and sensor_enc (None = the fusion's
+    own) -> (pos_enc, sensor_enc)."""
     from fusions.encodings import POS_ENCODINGS
+    pos = fusion_cls.default_pos_enc if model_cfg.pos_enc == "default" else model_cfg.pos_enc
+    sen = fusion_cls.default_sensor_enc if model_cfg.sensor_enc is None else model_cfg.sensor_enc
     if pos not in POS_ENCODINGS:
         raise ValueError(f"config key 'model.pos_enc': expected {' | '.join(POS_ENCODINGS)} | default, "
                          f"got {model_cfg.pos_enc!r}")
+    if not isinstance(sen, bool):
+        raise ValueError(f"config key 'model.sensor_enc': expected True, False or None, got {sen!r}")
     return pos, sen
 
 

@@ -11,7 +11,7 @@ from ablate import config as C
 from ablate.agent import PID, ExpertAgent, ModelAgent, PIDController
 from ablate.sim.actors import EgoVehicle
 from ablate.sim.frames import world_to_ego
-from ablate.data import WAYPOINT_DT
+from ablate.config import WAYPOINT_DT
 
 DT = 0.1
 
@@ -40,7 +40,7 @@ def follow(path, agent_cfg, v_des=6.0, y0=0.0, h0=0.0, seconds=30.0, n_wp=4):
     ds = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
     ego = EgoVehicle(np.array([0.0, y0]), h0, 0.0)
     ctl = PIDController(agent_cfg, 1 / DT)
-    acc_max, brake_max, steer_max, _ = ctl.acc_max, ctl.brake_max, ctl.steer_max, None
+    acc_max, brake_max, steer_max = EgoVehicle.MAX_ACCEL, EgoVehicle.MAX_BRAKE, EgoVehicle.MAX_STEER
     errs, speeds, arcs = [], [], []
     for _ in range(int(seconds / DT)):
         i = int(np.argmin(np.linalg.norm(path - ego.position, axis=1)))
@@ -150,7 +150,7 @@ def test_creep_rule_after_a_long_stop():
 
 def test_model_agent_drives_the_real_model_deterministically():
     import torch
-    from ablate.train import build_model
+    from ablate.checkpoint import build_model
     cfg = C.preset("tiny", {"fusion": "spatial"})
     torch.manual_seed(0)
     model = build_model(cfg)

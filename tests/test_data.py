@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from ablate import config as C
-from ablate import data
+from ablate import data, identity
+from ablate.sim.sensors import BEV_CLIP
 from ablate.sim.frames import world_to_ego
 from fusions.calibration import Calibration
 
@@ -30,7 +31,7 @@ def collected(tmp_path_factory):
 def test_collect_writes_shards_with_checksums(collected):
     cfg, root = collected
     man = data.load_manifest(root)
-    assert root.name == data.dataset_key(cfg)
+    assert root.name == identity.dataset_key(cfg)
     assert len(man["routes"]) == 2 and man["n_frames"] > 10
     assert all(r["status"] for r in man["routes"])
     H, W = cfg.sensors.camera_hw
@@ -41,9 +42,9 @@ def test_collect_writes_shards_with_checksums(collected):
         cam = np.load(d / "camera.npy", mmap_mode="r")
         lid = np.load(d / "lidar.npy", mmap_mode="r")
         assert cam.dtype == np.uint8 and cam.shape[1:] == (3, H, W)
-        assert lid.dtype == np.uint8 and lid.shape[1:] == (2, hb, wb) and lid.max() <= data.LIDAR_MAX
+        assert lid.dtype == np.uint8 and lid.shape[1:] == (2, hb, wb) and lid.max() <= BEV_CLIP
         assert np.load(d / "waypoints.npy").shape[1:] == (cfg.model.n_waypoints, 2)
-    assert json.loads((root / "dataset.json").read_text()) == data.dataset_spec(cfg)
+    assert json.loads((root / "dataset.json").read_text()) == identity.dataset_spec(cfg)
 
 
 def test_labels_are_the_experts_own_future_positions(collected):
@@ -81,11 +82,11 @@ def test_dataset_items_are_batches_from_memmaps(collected):
 
 def test_cache_key_ignores_workers_but_not_content():
     base = C.preset("tiny")
-    key = data.dataset_key(base)
-    assert data.dataset_key(C.preset("tiny", {"data": {"workers": 7, "augment": False}})) == key
-    assert data.dataset_key(C.preset("tiny", {"fusion": "late", "seed": 3})) == key
-    assert data.dataset_key(C.preset("tiny", {"data": {"frame_hz": 4.0}})) != key
-    assert data.dataset_key(C.preset("tiny", {"model": {"n_waypoints": 6}})) != key
+    key = identity.dataset_key(base)
+    assert identity.dataset_key(C.preset("tiny", {"data": {"workers": 7, "augment": False}})) == key
+    assert identity.dataset_key(C.preset("tiny", {"fusion": "late", "seed": 3})) == key
+    assert identity.dataset_key(C.preset("tiny", {"data": {"frame_hz": 4.0}})) != key
+    assert identity.dataset_key(C.preset("tiny", {"model": {"n_waypoints": 6}})) != key
 
 
 def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):

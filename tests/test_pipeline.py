@@ -8,7 +8,7 @@ import sys
 import pytest
 
 from ablate import config as C
-from ablate import pipeline
+from ablate import identity
 
 SMALL = ["--preset", "tiny", "--set", "world.train_routes=2", "--set", "world.longest6_routes=2",
          "--set", "world.route_length_m=60", "--set", "train.threads=1", "--epochs", "1",
@@ -50,7 +50,7 @@ def test_run_end_to_end_writes_the_run_directory(smoke):
     lines = (run / "routes" / "longest6.jsonl").read_text().splitlines()
     assert [json.loads(x)["route_id"] for x in lines] == [0, 1]
     cfg = C.load(run / "config.json")
-    assert cfg.model.sensor_enc == "off" and cfg.model.pos_enc == "sinusoidal"
+    assert cfg.model.sensor_enc is False and cfg.model.pos_enc == "sinusoidal"
     assert "DS" in r.stdout and "longest6" in r.stdout          # the summary table
 
 
@@ -72,15 +72,15 @@ def test_another_fusion_reuses_the_dataset(smoke):
 
 def test_run_name_is_readable_and_hashes_only_result_fields():
     cfg = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}})
-    assert pipeline.run_name(cfg) == "spatial-pe_sinusoidal-se_off-quick-s0"
-    assert pipeline.run_name(C.preset("quick", {"fusion": "transfuser", "seed": 2})) == \
+    assert identity.run_name(cfg) == "spatial-pe_sinusoidal-se_off-quick-s0"
+    assert identity.run_name(C.preset("quick", {"fusion": "transfuser", "seed": 2})) == \
         "transfuser-pe_learned-se_off-quick-s2"
     same = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"},
                               "data": {"workers": 8}, "eval": {"workers": 3}, "train": {"device": "cpu"}})
-    assert pipeline.run_name(same) == pipeline.run_name(cfg)
+    assert identity.run_name(same) == identity.run_name(cfg)
     other = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}, "train": {"epochs": 3}})
-    assert pipeline.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-s0-")
-    assert pipeline.run_name(other) != pipeline.run_name(cfg)
+    assert identity.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-s0-")
+    assert identity.run_name(other) != identity.run_name(cfg)
 
 
 @pytest.mark.parametrize("args, needle", [

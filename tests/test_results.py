@@ -129,22 +129,22 @@ def test_bootstrap_ci_of_a_rate_is_total_over_km():
 def test_paired_compare_hand_computed():
     a = _routes([[3.0, 5.0, 7.0]], method="a")
     b = _routes([[1.0, 3.0, 5.0]], method="b")
-    c = R.paired_compare(pd.concat([a, b]), "x", "a", "b", "DS", n_resamples=999)
+    c = R.route_bootstrap_compare(pd.concat([a, b]), "x", "a", "b", "DS", n_resamples=999)
     assert c["diff"] == pytest.approx(2.0)
     assert (c["ci_low"], c["ci_high"]) == (pytest.approx(2.0), pytest.approx(2.0))
     assert c["p_value"] == pytest.approx(1 / 1000)           # no resample is as far from 2 as 0 is
     assert c["n_routes"] == 3
-    same = R.paired_compare(pd.concat([a, _routes([[3.0, 5.0, 7.0]], method="b")]), "x", "a", "b", "DS")
+    same = R.route_bootstrap_compare(pd.concat([a, _routes([[3.0, 5.0, 7.0]], method="b")]), "x", "a", "b", "DS")
     assert same["diff"] == 0.0 and same["p_value"] == 1.0
     # differences 0 and 2: the bootstrap means are 0, 1, 1, 2 (each resample equally likely),
     # shifted by the observed 1: |d* - 1| >= 1 for half of them -> p ~ 0.5
-    d = R.paired_compare(pd.concat([_routes([[1.0, 3.0]], method="a"), _routes([[1.0, 1.0]], method="b")]),
+    d = R.route_bootstrap_compare(pd.concat([_routes([[1.0, 3.0]], method="a"), _routes([[1.0, 1.0]], method="b")]),
                          "x", "a", "b", "DS", n_resamples=8000)
     assert d["diff"] == pytest.approx(1.0) and d["p_value"] == pytest.approx(0.5, abs=0.03)
     # averaged over each side's own seeds first
     a2 = _routes([[2.0, 4.0], [4.0, 6.0]], method="a")
     b2 = _routes([[1.0, 3.0]], method="b")
-    assert R.paired_compare(pd.concat([a2, b2]), "x", "a", "b", "DS")["diff"] == pytest.approx(2.0)
+    assert R.route_bootstrap_compare(pd.concat([a2, b2]), "x", "a", "b", "DS")["diff"] == pytest.approx(2.0)
 
 
 def test_seed_ci():

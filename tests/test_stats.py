@@ -51,7 +51,7 @@ def with_seed_effects(rng, effects_a, effects_b, n_routes=36, resid_sd=5.0):
 # --------------------------------------------------------------------------- old vs new
 def test_large_seed_variance_route_only_test_claims_significance_and_new_test_does_not():
     df = with_seed_effects(np.random.default_rng(0), [20.0, -5.0, 3.0], [-4.0, 8.0, -10.0])
-    old = R.paired_compare(df, "longest6", "a", "b", "DS", n_resamples=2000)
+    old = R.route_bootstrap_compare(df, "longest6", "a", "b", "DS", n_resamples=2000)
     new = S.paired_test(df, "longest6", "a", "b", "DS", n_resamples=2000)
     assert old["diff"] == pytest.approx(new.diff)
     assert old["p_value"] < 0.01                   # the seed offsets read as a method effect
@@ -65,7 +65,7 @@ def test_no_seed_variance_both_tests_agree(seeds):
     for delta, significant in ((0.0, False), (15.0, True)):
         ya, yb = simulate(rng, 1, 3, 36, seed_sd=0.0, resid_sd=15.0, delta=delta)
         df = tidy({"a": ya[0], "b": yb[0]})
-        old = R.paired_compare(df, "longest6", "a", "b", "DS", n_resamples=2000)
+        old = R.route_bootstrap_compare(df, "longest6", "a", "b", "DS", n_resamples=2000)
         new = S.paired_test(df, "longest6", "a", "b", "DS", seeds=seeds, n_resamples=2000)
         assert new.diff == pytest.approx(old["diff"])
         assert (old["p_value"] < 0.05) == (new.p_value < 0.05) == significant

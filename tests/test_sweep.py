@@ -9,8 +9,7 @@ import pytest
 
 from ablate import config as C
 from ablate import sweep as S
-from ablate.pipeline import resolve_encodings
-from ablate.train import train_hash
+from ablate.identity import train_hash
 
 
 def fake_runner(cfg):
@@ -31,7 +30,7 @@ def fake_runner(cfg):
         raise RuntimeError("interrupted mid-run")
     suites = {s: {"DS": 10.0 * (cfg.seed + 1), "RC": 50.0, "IS": 0.5} for s in cfg.eval.suites}
     (rd / "metrics.json").write_text(json.dumps({"run": rd.name, "fusion": cfg.fusion, "seed": cfg.seed,
-                                                 "train_hash": train_hash(resolve_encodings(cfg)),
+                                                 "train_hash": train_hash(cfg),
                                                  "suites": suites}))
     return rd
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from ablate import config as C
-from ablate import data, train
+from ablate import checkpoint, data, train
 
 
 def tiny_cfg(tmp_path, **train_over):
@@ -28,7 +28,7 @@ def synth(cfg, tmp_path, routes=2, frames=16):
 def test_overfits_a_handful_of_frames(tmp_path):
     cfg = tiny_cfg(tmp_path, epochs=8, batch_size=8, lr=3e-3, val_fraction=0.0, schedule="constant",
                    weight_decay=0.0)
-    cfg = C.from_dict(C.RunConfig, C._merge(C.to_dict(cfg), {"data": {"augment": False}}))
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"data": {"augment": False}}))
     ds = data.synthetic_dataset(cfg, tmp_path / "ds", routes=1, frames=8, repeat=6)   # 8 frames, 48 items
     train.train(cfg, ds, tmp_path / "run", progress=False)
     rows = list(csv.DictReader(open(tmp_path / "run" / "curves.csv")))
@@ -45,10 +45,10 @@ def test_resume_after_interruption_is_exact(tmp_path):
     part = tmp_path / "part"
     train.train(cfg, ds, part, progress=False, stop_after_epoch=1)
     assert json.loads((part / "checkpoint.json").read_text())["epoch"] == 1
-    assert not train.checkpoint_complete(part, cfg)
+    assert not checkpoint.checkpoint_complete(part, cfg)
     train.train(cfg, ds, part, progress=False)
-    assert train.checkpoint_complete(part, cfg)
-    a, b = train.load_checkpoint(full / "checkpoint.pt"), train.load_checkpoint(part / "checkpoint.pt")
+    assert checkpoint.checkpoint_complete(part, cfg)
+    a, b = checkpoint.load_checkpoint(full / "checkpoint.pt"), checkpoint.load_checkpoint(part / "checkpoint.pt")
     assert a["epoch"] == b["epoch"] == 3
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), f"resumed run differs from the uninterrupted one at {k}"
@@ -86,7 +86,7 @@ def test_killed_training_resumes_from_the_last_epoch(tmp_path):
     p.wait()
     done = json.loads(side.read_text())["epoch"]
     assert 2 <= done < 5
-    train.load_checkpoint(run / "checkpoint.pt")           # the kill left a valid checkpoint
+    checkpoint.load_checkpoint(run / "checkpoint.pt")           # the kill left a valid checkpoint
     cfg2 = cfg
     calls = []
     orig = train.load_checkpoint
@@ -113,18 +113,18 @@ def test_corrupted_checkpoint_is_named_and_never_used(tmp_path, capsys):
     with open(ck, "r+b") as f:
         f.seek(os.path.getsize(ck) // 2)
         f.write(b"\x00\x01\x02\x03")
-    with pytest.raises(train.CheckpointError, match=r"corrupted checkpoint .*checkpoint\.pt"):
-        train.load_checkpoint(ck)
-    with pytest.raises(train.CheckpointError, match="corrupted"):
+    with pytest.raises(checkpoint.CheckpointError, match=r"corrupted checkpoint .*checkpoint\.pt"):
+        checkpoint.load_checkpoint(ck)
+    with pytest.raises(checkpoint.CheckpointError, match="corrupted"):
         train.train(cfg, ds, run, progress=False)       # no silent retrain over it either
-    assert not train.checkpoint_complete(run, cfg) or True
+    assert not checkpoint.checkpoint_complete(run, cfg) or True
     from ablate.cli import main
     assert main(["evaluate", "--checkpoint", str(ck), "--suite", "longest6", "--no-progress"]) == 1
     assert str(ck) in capsys.readouterr().err
     # a checkpoint without its sidecar cannot be verified -> refused
     (run / "checkpoint.json").unlink()
-    with pytest.raises(train.CheckpointError, match="sidecar"):
-        train.load_checkpoint(ck)
+    with pytest.raises(checkpoint.CheckpointError, match="sidecar"):
+        checkpoint.load_checkpoint(ck)
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
@@ -144,7 +144,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch
         train.train(cfg, ds, run, progress=False)
     side = json.loads((run / "checkpoint.json").read_text())
     assert 1 <= side["epoch"] < 3
-    train.load_checkpoint(run / "checkpoint.pt")         # still valid
+    checkpoint.load_checkpoint(run / "checkpoint.pt")         # still valid
 
 
 def test_bf16_autocast_trains(tmp_path):
@@ -160,5 +160,5 @@ def test_other_config_refuses_to_resume(tmp_path):
     ds = synth(cfg, tmp_path)
     train.train(cfg, ds, tmp_path / "run", progress=False)
     other = tiny_cfg(tmp_path, epochs=1, lr=5e-4)
-    with pytest.raises(train.CheckpointError, match="different config"):
+    with pytest.raises(checkpoint.CheckpointError, match="different config"):
         train.train(other, ds, tmp_path / "run", progress=False)

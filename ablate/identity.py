@@ -1,0 +1,145 @@
+"""Run identity: what names a run, its dataset and its trained model, and what counts as done.
+
+Every command derives these from here, so the same settings give the same name and hashes
+whichever command computed them. Which fields enter which key comes from the config's field
+metadata (`ablate.config.opt`: `stage`, `named`), not from lists kept here.
+
+- dataset key: the fields whose stage is `collect` (plus the data format version);
+- training hash: fusion, seed, model, sensors, the trainer fields that change results, the
+  dataset key and the augmentation;
+- run name: `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>-s<seed>`, with `-<hash>` appended when
+  any other result-relevant field differs from the preset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import subprocess
+from pathlib import Path
+
+from ablate import config as C
+from ablate.files import FileError, read_json
+
+DATA_VERSION = 1
+#: Committed output directories: changes there are results, not code.
+OUTPUT_DIRS = ("results", "paper_tables")
+
+
+def short_hash(obj, n: int) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:n]
+
+
+# ---------------------------------------------------------------------------------------------
+# encodings: the one place 'default' becomes the fusion's own
+# ---------------------------------------------------------------------------------------------
+def resolve_encodings(cfg):
+    """cfg with model.pos_enc / model.sensor_enc made concrete ('default' -> the fusion's own)."""
+    from fusions.model import resolve_encodings as resolve
+    from fusions.registry import get_fusion
+    try:
+        pos, sen = resolve(cfg.model, get_fusion(cfg.fusion))
+    except ValueError as e:
+        raise C.ConfigError(str(e)) from e
+    model = dataclasses.replace(cfg.model, pos_enc=pos, sensor_enc=sen)
+    return dataclasses.replace(cfg, model=model)
+
+
+# ---------------------------------------------------------------------------------------------
+# the dataset
+# ---------------------------------------------------------------------------------------------
+def _section(cfg, name: str, pred) -> dict:
+    keep = set(C.keys_where(pred, name))
+    return {k: v for k, v in C.to_dict(getattr(cfg, name)).items() if k in keep}
+
+
+def dataset_spec(cfg) -> dict:
+    """The config subset that determines the recorded data."""
+    return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors),
+            "world": _section(cfg, "world", C.changes_dataset), "data": _section(cfg, "data", C.changes_dataset),
+            "n_waypoints": int(cfg.model.n_waypoints)}
+
+
+def dataset_key(cfg) -> str:
+    return short_hash(dataset_spec(cfg), 10)
+
+
+def dataset_dir(cfg) -> Path:
+    return Path(cfg.data.data_dir) / dataset_key(cfg)
+
+
+# ---------------------------------------------------------------------------------------------
+# the trained model
+# ---------------------------------------------------------------------------------------------
+def train_spec(cfg) -> dict:
+    """What determines a trained model: fusion, seed, model, sensors, trainer, data. Takes the
+    config as given; `train_hash` resolves the encodings first."""
+    trainer = _section(cfg, "train", lambda m: not C.never_changes_results(m))
+    return {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
+            "sensors": C.to_dict(cfg.sensors), "train": trainer, "data": dataset_key(cfg),
+            "augment": [cfg.data.augment, cfg.data.aug_yaw_deg, cfg.data.aug_prob]}
+
+
+def train_hash(cfg) -> str:
+    """The training hash of cfg with its encodings resolved: the same from every command."""
+    return short_hash(train_spec(resolve_encodings(cfg)), 12)
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+# ---------------------------------------------------------------------------------------------
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def differing_fields(cfg) -> dict:
+    """Result-relevant, unnamed fields of cfg that differ from its preset (dotted key -> value)."""
+    skip = set(C.keys_where(lambda m: C.never_changes_results(m) or m["named"]))
+    base = _flat(C.to_dict(C.preset(cfg.preset)))
+    cur = _flat(C.to_dict(cfg))
+    return {k: v for k, v in sorted(cur.items()) if k not in skip and base.get(k) != v}
+
+
+def run_name(cfg) -> str:
+    """Readable run name, e.g. `spatial-pe_sinusoidal-se_off-quick-s0` (+ `-<hash>` if other
+    result-relevant fields differ from the preset)."""
+    r = resolve_encodings(cfg)
+    name = f"{r.fusion}-pe_{r.model.pos_enc}-se_{C.ON_OFF[r.model.sensor_enc]}-{r.preset}-s{r.seed}"
+    diff = differing_fields(r)
+    return name + ("-" + short_hash(diff, 6) if diff else "")
+
+
+def run_dir(cfg) -> Path:
+    return Path(cfg.results_dir) / run_name(cfg)
+
+
+def is_finished(cfg, rd: Path | None = None) -> bool:
+    """metrics.json exists, holds every suite the config evaluates, and its model was trained
+    under the config's current training hash."""
+    rd = Path(rd or run_dir(cfg))
+    try:
+        m = read_json(rd / "metrics.json", "run metrics")
+    except FileError:
+        return False
+    return m.get("train_hash") == train_hash(cfg) and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
+
+
+def git_revision() -> str:
+    """The code revision: HEAD, with `-dirty` when tracked code (not results) has edits."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                *(f":(exclude){d}" for d in OUTPUT_DIRS)], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (rev or "unknown") + ("-dirty" if dirty else "")
