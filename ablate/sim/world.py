@@ -362,9 +362,9 @@ def _street_bend(rng, bend_prob: float, L: float) -> float:
 
 def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_col, bend_prob,
                extra_arms=None):
-    """Build a grid of junctions. Returns (node centres dict, roads_in, roads_out per node,
-    junction objects per node). extra_arms: {(i, j): [dir, ...]} arms leaving the grid (their
-    roads are added by the caller)."""
+    """Build a grid of junctions. Returns (node centres dict, junction objects per node,
+    roads_in, roads_out per node). extra_arms: {(i, j): [dir, ...]} arms leaving the grid
+    (their roads are added by the caller)."""
     xs = origin[0] + np.concatenate([[0.0], np.cumsum(gaps_x)])
     ys = origin[1] + np.concatenate([[0.0], np.cumsum(gaps_y)])
     extra_arms = extra_arms or {}
@@ -377,53 +377,58 @@ def _town_grid(w: World, rng, origin, nx, ny, gaps_x, gaps_y, lanes_row, lanes_c
             arms += extra_arms.get((i, j), [])
             arms_of[(i, j)] = arms
             lanes_of_arm[(i, j)] = {a: (lanes_row[j] if a in "EW" else lanes_col[i]) for a in arms}
-    juncs = {}
-    for nd, arms in arms_of.items():
-        nmax = max(lanes_of_arm[nd].values())
-        corner = len(arms) == 2
-        h = (10.0 + nmax * LANE_W) if corner else (nmax * LANE_W + CROSSWALK_W + JUNCTION_EXTRA)
-        J = Junction(len(w.junctions), nodes[nd], arms, h, signalised=not corner,
-                     offset=float(rng.uniform(0, 60.0)))
-        J.arm_lanes = {a: (lanes_of_arm[nd][a], lanes_of_arm[nd][a]) for a in arms}
-        w.junctions.append(J)
-        juncs[nd] = J
+    juncs = {nd: _grid_junction(w, rng, nodes[nd], arms, lanes_of_arm[nd]) for nd, arms in arms_of.items()}
     roads_in = {nd: {} for nd in nodes}
     roads_out = {nd: {} for nd in nodes}
-
-    def street(A, B, dirname, n, bend):
-        JA, JB = juncs[A], juncs[B]
-        for (P, Q, JP, JQ, dn, sign) in ((A, B, JA, JB, dirname, 1.0), (B, A, JB, JA, OPP[dirname], -1.0)):
-            uu = DIRS[dn]
-            r = right_of(uu)
-            out = []
-            for k in range(n):
-                off = (k + 0.5) * LANE_W
-                p0 = nodes[P] + JP.h * uu + off * r
-                p1 = nodes[Q] - JQ.h * uu + off * r
-                if bend:
-                    # lateral bulge B/2 (1 - cos 2 pi s / L) along right_of(u) of the A->B direction
-                    bsign = bend * sign
-                    L = float(np.linalg.norm(p1 - p0))
-                    lane = SineLane(p0 + bsign / 2 * r, p1 + bsign / 2 * r, -bsign / 2, 2 * np.pi / L,
-                                    np.pi / 2, width=LANE_W)
-                else:
-                    lane = StraightLane(p0, p1, width=LANE_W)
-                li = w.add_lane(f"J{JP.idx}:o{dn}", f"J{JQ.idx}:i{OPP[dn]}", lane, "road", k, TOWN_SPEED,
-                                junction=JQ.idx, arm=JQ.arms.index(OPP[dn]), signal=JQ.signalised,
-                                outer_sidewalk=(k == n - 1))
-                out.append(li)
-            roads_out[P][dn] = out
-            roads_in[Q][OPP[dn]] = out
-
+    grid = (nodes, juncs, roads_in, roads_out)
     for i in range(nx):
         for j in range(ny):
             if i < nx - 1:
                 bend = _street_bend(rng, bend_prob, xs[i + 1] - xs[i])
-                street((i, j), (i + 1, j), "E", lanes_row[j], bend)
+                _town_street(w, grid, (i, j), (i + 1, j), "E", lanes_row[j], bend)
             if j < ny - 1:
                 bend = _street_bend(rng, bend_prob, ys[j + 1] - ys[j])
-                street((i, j), (i, j + 1), "S", lanes_col[i], bend)
-    return nodes, juncs, roads_in, roads_out
+                _town_street(w, grid, (i, j), (i, j + 1), "S", lanes_col[i], bend)
+    return grid
+
+
+def _grid_junction(w: World, rng, centre, arms: list, lanes_of_arm: dict) -> Junction:
+    """A grid node's junction: a corner (two arms, no signals) or a signalised crossing."""
+    nmax = max(lanes_of_arm.values())
+    corner = len(arms) == 2
+    h = (10.0 + nmax * LANE_W) if corner else (nmax * LANE_W + CROSSWALK_W + JUNCTION_EXTRA)
+    J = Junction(len(w.junctions), centre, arms, h, signalised=not corner, offset=float(rng.uniform(0, 60.0)))
+    J.arm_lanes = {a: (lanes_of_arm[a], lanes_of_arm[a]) for a in arms}
+    w.junctions.append(J)
+    return J
+
+
+def _town_street(w: World, grid, A, B, dirname: str, n: int, bend: float) -> None:
+    """The n lanes each way of the street between grid nodes A and B (heading dirname from A)."""
+    nodes, juncs, roads_in, roads_out = grid
+    JA, JB = juncs[A], juncs[B]
+    for (P, Q, JP, JQ, dn, sign) in ((A, B, JA, JB, dirname, 1.0), (B, A, JB, JA, OPP[dirname], -1.0)):
+        uu = DIRS[dn]
+        r = right_of(uu)
+        out = []
+        for k in range(n):
+            off = (k + 0.5) * LANE_W
+            p0 = nodes[P] + JP.h * uu + off * r
+            p1 = nodes[Q] - JQ.h * uu + off * r
+            if bend:
+                # lateral bulge B/2 (1 - cos 2 pi s / L) along right_of(u) of the A->B direction
+                bsign = bend * sign
+                L = float(np.linalg.norm(p1 - p0))
+                lane = SineLane(p0 + bsign / 2 * r, p1 + bsign / 2 * r, -bsign / 2, 2 * np.pi / L,
+                                np.pi / 2, width=LANE_W)
+            else:
+                lane = StraightLane(p0, p1, width=LANE_W)
+            li = w.add_lane(f"J{JP.idx}:o{dn}", f"J{JQ.idx}:i{OPP[dn]}", lane, "road", k, TOWN_SPEED,
+                            junction=JQ.idx, arm=JQ.arms.index(OPP[dn]), signal=JQ.signalised,
+                            outer_sidewalk=(k == n - 1))
+            out.append(li)
+        roads_out[P][dn] = out
+        roads_in[Q][OPP[dn]] = out
 
 
 def _finish_junctions(w: World, juncs: dict, roads_in: dict, roads_out: dict) -> None:
@@ -701,48 +706,55 @@ def build_mixed(name: str, seed: int) -> World:
                               bridge_side=4, links={("cw", 2): f_right, ("cw", 6): f_left})
     # arms from the border junctions to the loop
     for nd, dn, side in (((nx - 1, 1), "E", 2), ((0, 1), "W", 6)):
-        J = juncs[nd]
-        u = DIRS[dn]
-        n = lanes_row[1]
-        off_lane = w.lanes[link[("cw", side, "off")]]
-        on_lane = w.lanes[link[("cw", side, "on")]]
-        p_off = off_lane.lane.position(off_lane.length, 0.0)
-        hw_dir = np.array([np.cos(off_lane.lane.heading_at(0)), np.sin(off_lane.lane.heading_at(0))])
-        # the arm road ends 30 m before the carriageway's inner edge
-        reach = abs(float(np.dot(p_off - J.centre, u))) - 35.0
-        r = right_of(u)
-        outs, ins = [], []
-        for k in range(n):
-            off = (k + 0.5) * LANE_W
-            lo = StraightLane(J.centre + J.h * u + off * r, J.centre + reach * u + off * r, width=LANE_W)
-            outs.append(w.add_lane(f"J{J.idx}:o{dn}", f"X{J.idx}{dn}:in", lo, "road", k, TOWN_SPEED,
-                                   outer_sidewalk=(k == n - 1)))
-        for k in range(n):
-            off = (k + 0.5) * LANE_W
-            li = StraightLane(J.centre + reach * u - off * r, J.centre + J.h * u - off * r, width=LANE_W)
-            ins.append(w.add_lane(f"X{J.idx}{dn}:out", f"J{J.idx}:i{dn}", li, "road", k, TOWN_SPEED,
-                                  junction=J.idx, arm=J.arms.index(dn), signal=True,
-                                  outer_sidewalk=(k == n - 1)))
+        outs, ins = _arm_to_loop(w, juncs[nd], dn, lanes_row[1], link[("cw", side, "off")],
+                                 link[("cw", side, "on")])
         rout[nd][dn] = outs
         rin[nd][dn] = ins
-        # exit ramp: decel lane end -> outermost inbound arm lane; on-ramp: outermost outbound -> accel lane
-        a_in = w.lanes[ins[-1]]
-        ex = w.add_lane(f"X{J.idx}{dn}:ramp_off", f"X{J.idx}{dn}:out", PathLane(
-            bezier(p_off, hw_dir, a_in.lane.position(0.0, 0.0), -u), width=LANE_W), "ramp", 0, RAMP_SPEED)
-        w.connect(off_lane.idx, ex)
-        for k in ins[-1:]:
-            w.connect(ex, k)
-        a_out = w.lanes[outs[-1]]
-        p_on = on_lane.lane.position(0.0, 0.0)
-        ramp = PathLane(bezier(a_out.lane.position(a_out.length, 0.0), u, p_on, hw_dir), width=LANE_W)
-        on = w.add_lane(f"X{J.idx}{dn}:in", f"X{J.idx}{dn}:ramp_on", ramp, "ramp", 0, RAMP_SPEED)
-        w.connect(outs[-1], on)
-        w.connect(on, on_lane.idx)
-        J.arm_lanes[dn] = (n, n)
     _finish_junctions(w, juncs, rin, rout)
     w.finalize()
     _bridge_boxes(w)
     return w
+
+
+def _arm_to_loop(w: World, J: Junction, dn: str, n: int, off_idx: int, on_idx: int):
+    """An arm of n lanes each way from junction J (direction dn) towards the loop, joined to
+    the loop's exit lane off_idx by an exit ramp and to its acceleration lane on_idx by an
+    on-ramp; returns (outbound, inbound) lane indices."""
+    u = DIRS[dn]
+    off_lane = w.lanes[off_idx]
+    on_lane = w.lanes[on_idx]
+    p_off = off_lane.lane.position(off_lane.length, 0.0)
+    hw_dir = np.array([np.cos(off_lane.lane.heading_at(0)), np.sin(off_lane.lane.heading_at(0))])
+    # the arm road ends 30 m before the carriageway's inner edge
+    reach = abs(float(np.dot(p_off - J.centre, u))) - 35.0
+    r = right_of(u)
+    outs, ins = [], []
+    for k in range(n):
+        off = (k + 0.5) * LANE_W
+        lo = StraightLane(J.centre + J.h * u + off * r, J.centre + reach * u + off * r, width=LANE_W)
+        outs.append(w.add_lane(f"J{J.idx}:o{dn}", f"X{J.idx}{dn}:in", lo, "road", k, TOWN_SPEED,
+                               outer_sidewalk=(k == n - 1)))
+    for k in range(n):
+        off = (k + 0.5) * LANE_W
+        li = StraightLane(J.centre + reach * u - off * r, J.centre + J.h * u - off * r, width=LANE_W)
+        ins.append(w.add_lane(f"X{J.idx}{dn}:out", f"J{J.idx}:i{dn}", li, "road", k, TOWN_SPEED,
+                              junction=J.idx, arm=J.arms.index(dn), signal=True,
+                              outer_sidewalk=(k == n - 1)))
+    # exit ramp: decel lane end -> outermost inbound arm lane; on-ramp: outermost outbound -> accel lane
+    a_in = w.lanes[ins[-1]]
+    ex = w.add_lane(f"X{J.idx}{dn}:ramp_off", f"X{J.idx}{dn}:out", PathLane(
+        bezier(p_off, hw_dir, a_in.lane.position(0.0, 0.0), -u), width=LANE_W), "ramp", 0, RAMP_SPEED)
+    w.connect(off_lane.idx, ex)
+    for k in ins[-1:]:
+        w.connect(ex, k)
+    a_out = w.lanes[outs[-1]]
+    p_on = on_lane.lane.position(0.0, 0.0)
+    ramp = PathLane(bezier(a_out.lane.position(a_out.length, 0.0), u, p_on, hw_dir), width=LANE_W)
+    on = w.add_lane(f"X{J.idx}{dn}:in", f"X{J.idx}{dn}:ramp_on", ramp, "ramp", 0, RAMP_SPEED)
+    w.connect(outs[-1], on)
+    w.connect(on, on_lane.idx)
+    J.arm_lanes[dn] = (n, n)
+    return outs, ins
 
 
 # --------------------------------------------------------------------------- catalogue
@@ -970,74 +982,74 @@ def plan_route(world: World, seed: int, length: float) -> Route:
     rng = np.random.default_rng(stable_seed("route", world.name, world.seed, seed))
     starts = [ln.idx for ln in world.lanes if ln.kind == "road" and ln.length > 60 and ln.succ]
     for _ in range(50):
-        first = world.lanes[int(rng.choice(starts))]
-        s_start = float(rng.uniform(5.0, max(6.0, first.length * 0.4)))
-        segs = []    # (lane_in, lane_out, s_from) — lane change from lane_in to lane_out within a road
-        visited = {first.road: 1}
-        cur_in = first.idx
-        total = -s_start
-        s_from = s_start
-        ok = True
-        while total < length + 5.0:
-            ln = world.lanes[cur_in]
-            if ln.kind == "road":
-                group = world.roads[ln.road]
-                options = []
-                for x in group:
-                    nchange = abs(world.lanes[x].pos - ln.pos)
-                    room = world.lanes[x].length - s_from
-                    if nchange and room < 35.0 * nchange + 10.0:
-                        continue
-                    for c in world.lanes[x].succ:
-                        nxt = world.lanes[c]
-                        after = nxt.succ[0] if (nxt.kind == "connector" and nxt.succ) else c
-                        road_after = world.lanes[after].road
-                        wgt = 1.0 / (1 + 3 * visited.get(road_after, 0)) / (1 + nchange)
-                        options.append((x, c, wgt, road_after))
-            else:
-                options = [(cur_in, c, 1.0, world.lanes[c].road) for c in ln.succ]
-            if not options:
-                ok = False
-                break
-            wts = np.array([o[2] for o in options])
-            x, c, _, road_after = options[int(rng.choice(len(options), p=wts / wts.sum()))]
-            segs.append((cur_in, x, s_from))
-            total += world.lanes[x].length
-            visited[road_after] = visited.get(road_after, 0) + 1
-            cur_in, s_from = c, 0.0
-        if ok:
+        segs = _random_walk(world, rng, starts, length)
+        if segs is not None:
             break
     else:
         raise RuntimeError(f"could not plan a route on {world.name}")
-    # polyline
+    return _route_along(world, segs, length)
+
+
+def _random_walk(world: World, rng, starts: list, length: float):
+    """(lane_in, lane_out, s_from) of each step of one walk of about `length` metres (a lane
+    change from lane_in to lane_out within a road), or None if it runs into a dead end."""
+    first = world.lanes[int(rng.choice(starts))]
+    s_start = float(rng.uniform(5.0, max(6.0, first.length * 0.4)))
+    segs = []
+    visited = {first.road: 1}
+    cur_in = first.idx
+    total = -s_start
+    s_from = s_start
+    while total < length + 5.0:
+        options = _walk_options(world, cur_in, s_from, visited)
+        if not options:
+            return None
+        wts = np.array([o[2] for o in options])
+        x, c, _, road_after = options[int(rng.choice(len(options), p=wts / wts.sum()))]
+        segs.append((cur_in, x, s_from))
+        total += world.lanes[x].length
+        visited[road_after] = visited.get(road_after, 0) + 1
+        cur_in, s_from = c, 0.0
+    return segs
+
+
+def _walk_options(world: World, cur_in: int, s_from: float, visited: dict) -> list:
+    """(lane to drive, successor, weight, road after) of each way on from lane cur_in: on a
+    road any of its lanes with room to change into, weighted against roads already visited
+    and against lane changes."""
+    ln = world.lanes[cur_in]
+    if ln.kind != "road":
+        return [(cur_in, c, 1.0, world.lanes[c].road) for c in ln.succ]
+    options = []
+    for x in world.roads[ln.road]:
+        nchange = abs(world.lanes[x].pos - ln.pos)
+        room = world.lanes[x].length - s_from
+        if nchange and room < 35.0 * nchange + 10.0:
+            continue
+        for c in world.lanes[x].succ:
+            nxt = world.lanes[c]
+            after = nxt.succ[0] if (nxt.kind == "connector" and nxt.succ) else c
+            road_after = world.lanes[after].road
+            wgt = 1.0 / (1 + 3 * visited.get(road_after, 0)) / (1 + nchange)
+            options.append((x, c, wgt, road_after))
+    return options
+
+
+def _route_along(world: World, segs: list, length: float) -> Route:
+    """The 1 m polyline of a walk, cut at `length`, with its speeds, lanes and stop lines."""
     xs, lanes_, spd = [], [], []
     stops, steps = [], []
     acc = 0.0
     for (li, lo, s_from) in segs:
         A, B = world.lanes[li], world.lanes[lo]
         steps.append(lo)
-        L = B.length
-        if L - s_from <= 1e-6:
+        if B.length - s_from <= 1e-6:
             continue
-        n_pts = max(1, int(round((L - s_from) / 1.0)))
-        ss = s_from + np.arange(n_pts) * ((L - s_from) / n_pts)
         if A.kind == "connector" and A.junction >= 0 and world.junctions[A.junction].signalised:
             stops.append((acc, A.junction, A.arm))
-        if li == lo:
-            p = np.array([A.lane.position(x, 0.0) for x in ss])
-        else:
-            nchange = abs(A.pos - B.pos)
-            span = min(L - s_from - 5.0, 35.0 * nchange)
-            mid = s_from + (L - s_from) * 0.5
-            t0 = max(s_from + 2.0, mid - span / 2)
-            t1 = t0 + span
-            wgt = np.clip((ss - t0) / max(t1 - t0, 1e-6), 0, 1)
-            wgt = wgt * wgt * (3 - 2 * wgt)
-            pa = np.array([A.lane.position(x * A.length / L, 0.0) for x in ss])
-            pb = np.array([B.lane.position(x, 0.0) for x in ss])
-            p = (1 - wgt[:, None]) * pa + wgt[:, None] * pb
+        ss, p, lane_of = _segment_points(A, B, s_from)
         xs.append(p)
-        lanes_.append(np.where(ss < (t0 + t1) / 2 if li != lo else np.ones(len(ss), bool), li, lo))
+        lanes_.append(lane_of)
         spd.append(np.full(len(ss), min(A.speed, B.speed)))
         acc += len(ss) * 1.0
     xy = np.concatenate(xs)
@@ -1054,3 +1066,25 @@ def plan_route(world: World, seed: int, length: float) -> Route:
     spd_arr = np.concatenate(spd)[:n]
     stops = [st for st in stops if st[0] < s[-1]]
     return Route(xy, s, hd, spd_arr, lane_arr, float(s[-1]), stops, steps)
+
+
+def _segment_points(A, B, s_from: float):
+    """Samples (about 1 m apart) from s_from to the end of lane B, their points and the lane
+    each belongs to; where A != B, a smoothstep lane change from A to B mid-way."""
+    L = B.length
+    n_pts = max(1, int(round((L - s_from) / 1.0)))
+    ss = s_from + np.arange(n_pts) * ((L - s_from) / n_pts)
+    if A.idx == B.idx:
+        p = np.array([A.lane.position(x, 0.0) for x in ss])
+        return ss, p, np.where(np.ones(len(ss), bool), A.idx, B.idx)
+    nchange = abs(A.pos - B.pos)
+    span = min(L - s_from - 5.0, 35.0 * nchange)
+    mid = s_from + (L - s_from) * 0.5
+    t0 = max(s_from + 2.0, mid - span / 2)
+    t1 = t0 + span
+    wgt = np.clip((ss - t0) / max(t1 - t0, 1e-6), 0, 1)
+    wgt = wgt * wgt * (3 - 2 * wgt)
+    pa = np.array([A.lane.position(x * A.length / L, 0.0) for x in ss])
+    pb = np.array([B.lane.position(x, 0.0) for x in ss])
+    p = (1 - wgt[:, None]) * pa + wgt[:, None] * pb
+    return ss, p, np.where(ss < (t0 + t1) / 2, A.idx, B.idx)
