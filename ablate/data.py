@@ -26,10 +26,7 @@ finished routes are kept (after their checksums verify), a half-written one is r
 from __future__ import annotations
 
 import json
-import math
 import multiprocessing as mp
-import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -38,55 +35,10 @@ import numpy as np
 
 from ablate import config as C
 from ablate.config import WAYPOINT_DT
-from ablate.files import FileError, read_json, sha256_file, sweep_temp_files, write_json_atomic
-from ablate.identity import DATA_VERSION, dataset_dir, dataset_spec
+from ablate.dataset import ARRAYS, DataError, load_manifest, verify_shard, write_manifest, write_shard
+from ablate.files import sweep_temp_files, write_json_atomic
+from ablate.identity import dataset_dir, dataset_spec
 from ablate.sim.sensors import BEV_CLIP
-
-ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
-
-
-class DataError(RuntimeError):
-    """A dataset that cannot be used (missing, incomplete or corrupted); the message names it."""
-
-
-# ---------------------------------------------------------------------------------------------
-# shards
-# ---------------------------------------------------------------------------------------------
-def _write_shard(root: Path, name: str, arrays: dict) -> dict:
-    """Write one shard atomically; returns its manifest entry."""
-    final = root / "shards" / name
-    tmp = root / "shards" / f".{name}.tmp{os.getpid()}"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    shas = {}
-    for key in ARRAYS:
-        arr = np.ascontiguousarray(arrays[key])
-        p = tmp / f"{key}.npy"
-        with open(p, "wb") as f:
-            np.lib.format.write_array(f, arr, allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        shas[key] = sha256_file(p)
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    return {"name": name, "n_frames": int(len(arrays["speed"])), "sha256": shas}
-
-
-def verify_shard(root: Path, entry: dict) -> None:
-    """Raise DataError naming the shard file whose checksum does not match the manifest."""
-    d = Path(root) / "shards" / entry["name"]
-    for key, sha in entry["sha256"].items():
-        p = d / f"{key}.npy"
-        if not p.exists():
-            raise DataError(f"dataset shard file {p} is missing; delete {d} and rerun `ablate collect`")
-        got = sha256_file(p)
-        if got != sha:
-            raise DataError(f"corrupted dataset shard {p}: sha256 {got[:12]}... != manifest {sha[:12]}...; "
-                            f"delete {d} (or {Path(root) / 'routes'}/{entry['name'].split('_')[0]}.json) "
-                            f"and rerun `ablate collect` to redo it")
-
 
 # ---------------------------------------------------------------------------------------------
 # collection of one route (runs in a worker process)
@@ -241,7 +193,7 @@ class RouteFrames:
         while len(self.buf) >= self.shard_frames or (final and self.buf):
             chunk, self.buf = self.buf[:self.shard_frames], self.buf[self.shard_frames:]
             arrays = {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}
-            self.shards.append(_write_shard(self.root, f"r{self.rid:04d}_{len(self.shards):03d}", arrays))
+            self.shards.append(write_shard(self.root, f"r{self.rid:04d}_{len(self.shards):03d}", arrays))
 
     def finish(self, blocked: bool, margin_steps: float) -> None:
         """Keep the rest unless it is the final standstill of a blocked route; frames without a
@@ -338,222 +290,6 @@ def collect(cfg, progress: bool = True, workers: int | None = None) -> Path:
         bar.close()
     write_manifest(root, cfg, [markers[int(r.index)] for r in routes])
     return root
-
-
-def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
-    """manifest.json from the per-route markers (in route order)."""
-    shards = [dict(s, route=m["route"]) for m in markers for s in m["shards"]]
-    p = Path(root) / "manifest.json"
-    write_json_atomic(p, {
-        "version": DATA_VERSION, "key": Path(root).name, "n_frames": int(sum(s["n_frames"] for s in shards)),
-        "n_waypoints": int(cfg.model.n_waypoints), "waypoint_dt": WAYPOINT_DT,
-        "routes": [{k: v for k, v in m.items() if k != "shards"} for m in markers],
-        "shards": shards})
-    return p
-
-
-def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1) -> Path:
-    """A dataset in the collected format with random sensors and smooth random-curvature
-    labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
-    frames (the same `frames` distinct frames, `repeat` times). Returns root."""
-    root = Path(root)
-    (root / "shards").mkdir(parents=True, exist_ok=True)
-    (root / "routes").mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
-    H, W = cfg.sensors.camera_hw
-    hb, wb = cfg.sensors.bev_hw
-    T = int(cfg.model.n_waypoints)
-    markers = []
-    for r in range(routes):
-        n = frames
-        speed = rng.uniform(2.0, 10.0, n).astype(np.float32)
-        curv = rng.uniform(-0.05, 0.05, n)
-        s = speed[:, None] * WAYPOINT_DT * np.arange(1, T + 1)[None]          # arc length [n,T]
-        wp = np.stack([np.where(np.abs(curv[:, None]) > 1e-6, np.sin(curv[:, None] * s) / curv[:, None], s),
-                       np.where(np.abs(curv[:, None]) > 1e-6, (1 - np.cos(curv[:, None] * s)) / curv[:, None], 0)],
-                      -1).astype(np.float32)
-        arrays = {
-            "camera": rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8),
-            "lidar": rng.integers(0, BEV_CLIP + 1, (n, 2, hb, wb), dtype=np.uint8),
-            "target_point": (wp[:, -1] * 2.0).astype(np.float32),
-            "speed": speed, "waypoints": wp,
-            "pose": np.zeros((n, 3), np.float32), "t": np.arange(n, dtype=np.float32) * 0.5,
-            "route": np.full(n, r, np.int32)}
-        if repeat > 1:
-            arrays = {k: np.concatenate([v] * repeat) for k, v in arrays.items()}
-        shard = _write_shard(root, f"r{r:04d}_000", arrays)
-        m = {"route": r, "map_name": "synthetic", "weather": "clear", "daylight": "noon", "length_m": 0.0,
-             "status": "Completed", "n_steps": 0, "n_frames": n * repeat, "wall_s": 0.0, "shards": [shard]}
-        write_json_atomic(root / "routes" / f"r{r:04d}.json", m)
-        markers.append(m)
-    write_manifest(root, cfg, markers)
-    return root
-
-
-def load_manifest(root: Path) -> dict:
-    p = Path(root) / "manifest.json"
-    if not p.exists():
-        raise DataError(f"no dataset at {root} (missing manifest.json); run `ablate collect` first")
-    try:
-        return read_json(p, "dataset manifest")
-    except FileError as e:
-        raise DataError(f"corrupted dataset manifest {p}: {e}; delete it and rerun `ablate collect`") from e
-
-
-# ---------------------------------------------------------------------------------------------
-# augmentation (TransFuser-style small yaw rotation, consistent across inputs and labels)
-# ---------------------------------------------------------------------------------------------
-def rotate_xy(xy: np.ndarray, theta: float) -> np.ndarray:
-    """Rotate ego-frame points counter-clockwise (to the left) by theta radians."""
-    c, s = math.cos(theta), math.sin(theta)
-    xy = np.asarray(xy, np.float32)
-    return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1).astype(np.float32)
-
-
-class YawAugment:
-    """The scene seen by an ego yawed by -theta: every ego-frame point p becomes R(theta) p.
-
-    * waypoints and target point: rotated by R(theta);
-    * LiDAR BEV: resampled (nearest cell) so that out(p) = in(R(-theta) p), about the ego origin;
-    * camera: a yaw of the camera is, for small angles, a horizontal shift of f*tan(theta)
-      pixels (a world rotated left moves left in the image); the uncovered edge repeats the
-      border column. The angle is bounded so the shift stays within `max_shift_frac` of W.
-    """
-
-    def __init__(self, calibration, max_yaw_deg: float = 5.0, prob: float = 0.9, max_shift_frac: float = 0.0625):
-        self.cal = calibration
-        self.prob = float(prob)
-        f = float(calibration.K[0, 0])
-        w = calibration.image_hw[1]
-        lim = math.degrees(math.atan(max_shift_frac * w / f))
-        self.max_yaw = math.radians(min(float(max_yaw_deg), lim))
-        self.f = f
-        self.centres = calibration.bev_cell_centres().reshape(-1, 2).astype(np.float32)
-
-    def sample(self, rng: np.random.Generator) -> float:
-        if self.max_yaw <= 0 or rng.random() >= self.prob:
-            return 0.0
-        return float(rng.uniform(-self.max_yaw, self.max_yaw))
-
-    def lidar(self, bev: np.ndarray, theta: float) -> np.ndarray:
-        hb, wb = bev.shape[-2:]
-        src = rotate_xy(self.centres, -theta)
-        rc = self.cal.ego_to_bev(src)
-        ok = (rc[:, 0] >= 0) & (rc[:, 0] < hb) & (rc[:, 1] >= 0) & (rc[:, 1] < wb)
-        flat = bev.reshape(bev.shape[0], -1)
-        out = np.zeros_like(flat)
-        out[:, ok] = flat[:, rc[ok, 0] * wb + rc[ok, 1]]
-        return out.reshape(bev.shape)
-
-    def camera(self, img: np.ndarray, theta: float) -> np.ndarray:
-        du = int(round(self.f * math.tan(theta)))
-        if du == 0:
-            return img
-        w = img.shape[-1]
-        src = np.clip(np.arange(w) + du, 0, w - 1)
-        return img[..., src]
-
-    def __call__(self, sample: dict, theta: float) -> dict:
-        if theta == 0.0:
-            return sample
-        out = dict(sample)
-        out["camera"] = self.camera(sample["camera"], theta)
-        out["lidar"] = self.lidar(sample["lidar"], theta)
-        out["target_point"] = rotate_xy(sample["target_point"], theta)
-        out["waypoints"] = rotate_xy(sample["waypoints"], theta)
-        return out
-
-
-# ---------------------------------------------------------------------------------------------
-# the dataset
-# ---------------------------------------------------------------------------------------------
-class ShardDataset:
-    """Frames of a collected dataset, memory-mapped shard by shard (memory stays bounded by the
-    OS page cache as data grows). Every shard used is checked against its manifest sha256 when
-    the dataset is opened (`verify=True`); a mismatch raises DataError naming the file.
-
-    Items are dicts of torch tensors with the batch keys of DESIGN.md: `camera` uint8 [3,H,W],
-    `lidar` float32 [2,Hb,Wb] (counts / 5), `target_point` [2], `speed` [], `waypoints` [T,2],
-    plus `route` (int). With `augment` a YawAugment is applied with a per-(seed, epoch, index)
-    random stream, so an epoch is the same whatever the loader's worker count.
-    """
-
-    def __init__(self, root, routes=None, augment: YawAugment | None = None, seed: int = 0,
-                 verify: bool = True):
-        self.root = Path(root)
-        self.manifest = load_manifest(self.root)
-        wanted = None if routes is None else {int(r) for r in routes}
-        self.shards = [s for s in self.manifest["shards"] if wanted is None or int(s["route"]) in wanted]
-        if verify:
-            for s in self.shards:
-                verify_shard(self.root, s)
-        self.augment = augment
-        self.seed = int(seed)
-        self.epoch = 0
-        sizes = np.array([s["n_frames"] for s in self.shards], np.int64)
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)])
-        self._maps: dict = {}
-
-    @property
-    def routes(self) -> list[int]:
-        return sorted({int(s["route"]) for s in self.shards})
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return int(self.offsets[-1])
-
-    def __getstate__(self):
-        d = dict(self.__dict__)
-        d["_maps"] = {}            # memmaps are reopened in each DataLoader worker
-        return d
-
-    def _arrays(self, si: int) -> dict:
-        m = self._maps.get(si)
-        if m is None:
-            d = self.root / "shards" / self.shards[si]["name"]
-            m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in ARRAYS}
-            self._maps[si] = m
-        return m
-
-    def raw(self, i: int) -> dict:
-        """Frame i as numpy arrays as stored (lidar in uint8 counts), no augmentation."""
-        if not 0 <= i < len(self):
-            raise IndexError(i)
-        si = int(np.searchsorted(self.offsets, i, side="right") - 1)
-        j = i - int(self.offsets[si])
-        a = self._arrays(si)
-        return {k: np.array(a[k][j]) for k in ARRAYS}
-
-    def __getitem__(self, i: int) -> dict:
-        import torch
-        s = self.raw(int(i))
-        if self.augment is not None:
-            rng = np.random.default_rng([self.seed, self.epoch, int(i)])
-            s = self.augment(s, self.augment.sample(rng))
-        return {
-            "camera": torch.from_numpy(np.ascontiguousarray(s["camera"])),
-            "lidar": torch.from_numpy(np.ascontiguousarray(s["lidar"], dtype=np.float32) / BEV_CLIP),
-            "target_point": torch.from_numpy(np.asarray(s["target_point"], np.float32)),
-            "speed": torch.tensor(float(s["speed"]), dtype=torch.float32),
-            "waypoints": torch.from_numpy(np.asarray(s["waypoints"], np.float32)),
-            "route": int(s["route"]),
-        }
-
-
-def split_routes(manifest: dict, val_fraction: float, salt: int = 0) -> tuple[list[int], list[int]]:
-    """(train_routes, val_routes): a fixed, seeded choice of whole routes held out for
-    validation (the same for every fusion and seed of a dataset). With fewer than 2 routes,
-    or val_fraction 0, nothing is held out."""
-    routes = sorted({int(s["route"]) for s in manifest["shards"]})
-    n_val = int(math.ceil(len(routes) * float(val_fraction))) if val_fraction > 0 else 0
-    if len(routes) < 2:
-        n_val = 0
-    n_val = min(n_val, len(routes) - 1) if routes else 0
-    rng = np.random.default_rng([12345, salt])
-    val = sorted(int(r) for r in rng.permutation(routes)[:n_val])
-    return [r for r in routes if r not in val], val
 
 
 # ---------------------------------------------------------------------------------------------

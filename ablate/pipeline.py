@@ -22,7 +22,7 @@ from fusions.encodings import POS_ENCODINGS
 
 from ablate import checkpoint as ck
 from ablate import config as C
-from ablate import data, evaluate as ev, train as tr
+from ablate import data, dataset, evaluate as ev, train as tr
 from ablate.files import FileError, read_json, write_json_atomic
 from ablate.identity import dataset_key, git_revision, resolve_encodings, run_name, train_hash
 
@@ -207,7 +207,7 @@ def main(args) -> int:
         return 0
     try:
         run_dir = run(cfg, progress=not args.no_progress)
-    except (data.DataError, ck.CheckpointError, tr.TrainingDiverged, FileError) as e:
+    except (dataset.DataError, ck.CheckpointError, tr.TrainingDiverged, FileError) as e:
         print(f"ablate run: error: {e}", file=sys.stderr)
         return 1
     print(f"results: {run_dir}")

@@ -23,7 +23,7 @@ import numpy as np
 
 from ablate import config as C
 from ablate.checkpoint import CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint, save_checkpoint
-from ablate.data import DataError, ShardDataset, YawAugment, load_manifest, split_routes
+from ablate.dataset import DataError, ShardDataset, YawAugment, load_manifest, split_routes
 from ablate.files import atomic_write, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_name, train_hash
 from ablate.schedules import lr_factor
@@ -76,8 +76,9 @@ def auto_threads(sample_s: float = 0.5) -> int:
 
     On a shared machine OpenMP threads that find their core busy spin and stall each other:
     measured on the quick model with 2 cores contended by other jobs, 2 threads trained at
-    1-5 samples/s and 1 thread at 15-18. So the trainer re-measures the idle cores (from
-    /proc/stat) at every epoch and uses only those."""
+    1-5 samples/s and 1 thread at 15-18. So the trainer measures the idle cores (from
+    /proc/stat) once, when a run starts, and keeps that count for the whole run (also across a
+    resume: the checkpoint records it), so that a seed always gives the same model."""
     n = os.cpu_count() or 1
     try:
         i0, t0 = _cpu_times()
@@ -163,6 +164,7 @@ class Trainer:
         self._load_data(Path(dataset_dir))
         self.history: list[dict] = []
         self.start_epoch = 0
+        self.threads = int(cfg.train.threads) or auto_threads()
 
     def _load_data(self, root: Path) -> None:
         from fusions.calibration import Calibration
@@ -198,6 +200,7 @@ class Trainer:
         self.opt.load_state_dict(state["optimizer"])
         self.history = list(state["history"])
         self.start_epoch = int(state["epoch"])
+        self.threads = int(state.get("threads") or self.threads)     # the run keeps its thread count
         torch.set_rng_state(state["rng_torch"])
         if self.start_epoch < self.epochs:
             print(f"ablate train: resuming {self.ckpt} after epoch {self.start_epoch}/{self.epochs}",
@@ -215,11 +218,11 @@ class Trainer:
         return self.ckpt
 
     def _set_threads(self) -> None:
+        """The run's one thread count: the reduction order of a CPU kernel depends on it, so a
+        count that changed mid-run would make the same seed give another model."""
         import torch
-        if self.cfg.train.threads > 0 and self.device.type == "cpu":
-            torch.set_num_threads(int(self.cfg.train.threads))
-        elif self.device.type == "cpu":
-            torch.set_num_threads(auto_threads())
+        if self.device.type == "cpu":
+            torch.set_num_threads(self.threads)
 
     def train_epoch(self, epoch: int):
         """One pass over the training frames; returns (mean loss, last lr, frames, seconds)."""
@@ -233,7 +236,6 @@ class Trainer:
         self.model.train()
         step, total = epoch * self.steps_per_epoch, self.steps_per_epoch * self.epochs
         t0, tot, n, lr = time.time(), 0.0, 0, cfg.train.lr
-        stall = StallGuard(enabled=cfg.train.threads == 0 and self.device.type == "cpu")
         bar = tqdm(loader, total=self.steps_per_epoch, desc=f"epoch {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.progress, dynamic_ncols=True, leave=False)
         for bi, batch in enumerate(bar):
@@ -241,7 +243,6 @@ class Trainer:
             loss = self.step(to_device(batch, self.device), lr, epoch, bi)
             k = len(batch["speed"])
             tot, n = tot + loss * k, n + k
-            stall.tick()
             bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
         bar.close()
         return tot / max(n, 1), lr, n, time.time() - t0
@@ -279,36 +280,14 @@ class Trainer:
         state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": self.epochs, "fusion": cfg.fusion,
                  "train_hash": self.thash, "config": C.to_dict(cfg), "model": self.model.state_dict(),
                  "optimizer": self.opt.state_dict(), "history": self.history, "rng_torch": torch.get_rng_state(),
-                 "train_routes": self.train_routes, "val_routes": self.val_routes}
+                 "train_routes": self.train_routes, "val_routes": self.val_routes, "threads": self.threads}
         save_checkpoint(self.ckpt, state, {"epoch": epoch + 1, "epochs": self.epochs, "complete": done,
-                                           "train_hash": self.thash, "fusion": cfg.fusion,
+                                           "train_hash": self.thash, "fusion": cfg.fusion, "threads": self.threads,
                                            "train_loss": row["train_loss"], "val_loss": row["val_loss"]})
         write_curves(self.run_dir / CURVES, self.history)
         if self.progress:
             print(f"epoch {epoch + 1}/{self.epochs}: train L1 {row['train_loss']:.4f}  val L1 {val:.4f}  "
                   f"lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
-
-
-class StallGuard:
-    """With `train.threads = 0`: another job took a core mid-epoch, and spinning OpenMP threads
-    stall each other (10x); when the last 5 steps ran 2.5x slower than the best 5, drop to 1."""
-
-    def __init__(self, enabled: bool):
-        self.enabled, self.recent, self.best, self.t_last = enabled, [], float("inf"), time.time()
-
-    def tick(self) -> None:
-        import torch
-        if not self.enabled or torch.get_num_threads() <= 1:
-            return
-        now = time.time()
-        self.recent.append(now - self.t_last)
-        self.t_last = now
-        if len(self.recent) == 5:
-            avg = sum(self.recent) / 5
-            self.best = min(self.best, avg)
-            self.recent.clear()
-            if avg > 2.5 * self.best:
-                torch.set_num_threads(1)
 
 
 def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_after_epoch: int | None = None) -> Path:

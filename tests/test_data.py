@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ablate import config as C
-from ablate import data, identity
+from ablate import data, dataset, identity
 from ablate.sim.sensors import BEV_CLIP
 from ablate.sim.frames import world_to_ego
 from fusions.calibration import Calibration
@@ -30,14 +30,14 @@ def collected(tmp_path_factory):
 
 def test_collect_writes_shards_with_checksums(collected):
     cfg, root = collected
-    man = data.load_manifest(root)
+    man = dataset.load_manifest(root)
     assert root.name == identity.dataset_key(cfg)
     assert len(man["routes"]) == 2 and man["n_frames"] > 10
     assert all(r["status"] for r in man["routes"])
     H, W = cfg.sensors.camera_hw
     hb, wb = cfg.sensors.bev_hw
     for s in man["shards"]:
-        data.verify_shard(root, s)
+        dataset.verify_shard(root, s)
         d = root / "shards" / s["name"]
         cam = np.load(d / "camera.npy", mmap_mode="r")
         lid = np.load(d / "lidar.npy", mmap_mode="r")
@@ -50,7 +50,7 @@ def test_collect_writes_shards_with_checksums(collected):
 def test_labels_are_the_experts_own_future_positions(collected):
     cfg, root = collected
     assert cfg.data.frame_hz == 2.0          # frames 0.5 s apart = the waypoint spacing
-    ds = data.ShardDataset(root)
+    ds = dataset.ShardDataset(root)
     for k in range(len(ds) - 1):
         a, b = ds.raw(k), ds.raw(k + 1)
         if a["route"] != b["route"]:
@@ -70,7 +70,7 @@ def test_labels_are_the_experts_own_future_positions(collected):
 def test_dataset_items_are_batches_from_memmaps(collected):
     import torch
     cfg, root = collected
-    ds = data.ShardDataset(root)
+    ds = dataset.ShardDataset(root)
     item = ds[0]
     assert item["camera"].dtype == torch.uint8 and item["lidar"].dtype == torch.float32
     assert float(item["lidar"].max()) <= 1.0
@@ -92,7 +92,7 @@ def test_cache_key_ignores_workers_but_not_content():
 def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):
     cfg = small_cfg(tmp_path, workers=1)
     root = data.collect(cfg, progress=False)
-    man = data.load_manifest(root)
+    man = dataset.load_manifest(root)
     keep = root / "shards" / man["shards"][0]["name"] / "camera.npy"
     mtime = keep.stat().st_mtime_ns
     redo = [s for s in man["shards"] if s["route"] == 1]
@@ -107,12 +107,12 @@ def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):
         f.write(b"\x07\x07")
     root2 = data.collect(cfg, progress=False)
     assert root2 == root
-    man2 = data.load_manifest(root)
+    man2 = dataset.load_manifest(root)
     assert keep.stat().st_mtime_ns == mtime, "a finished route was rewritten"
     assert [s["sha256"] for s in man2["shards"]] == [s["sha256"] for s in man["shards"]], \
         "collection is not deterministic (redone route differs)"
     assert not list((root / "shards").glob(".*tmp*"))
-    data.ShardDataset(root)          # verifies
+    dataset.ShardDataset(root)          # verifies
 
 
 def test_corrupted_shard_is_named_and_never_used(tmp_path, collected):
@@ -120,20 +120,20 @@ def test_corrupted_shard_is_named_and_never_used(tmp_path, collected):
     _, src = collected
     root = tmp_path / "copy"
     shutil.copytree(src, root)
-    man = data.load_manifest(root)
+    man = dataset.load_manifest(root)
     bad = root / "shards" / man["shards"][-1]["name"] / "camera.npy"
     with open(bad, "r+b") as f:
         f.seek(os.path.getsize(bad) - 10)
         f.write(b"\xff" * 4)
-    with pytest.raises(data.DataError, match="corrupted dataset shard .*camera.npy"):
-        data.ShardDataset(root)
-    with pytest.raises(data.DataError, match=man["shards"][-1]["name"]):
-        data.ShardDataset(root, routes=[man["shards"][-1]["route"]])
+    with pytest.raises(dataset.DataError, match="corrupted dataset shard .*camera.npy"):
+        dataset.ShardDataset(root)
+    with pytest.raises(dataset.DataError, match=man["shards"][-1]["name"]):
+        dataset.ShardDataset(root, routes=[man["shards"][-1]["route"]])
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path):
-    with pytest.raises(data.DataError, match="run `ablate collect`"):
-        data.ShardDataset(tmp_path / "nothing")
+    with pytest.raises(dataset.DataError, match="run `ablate collect`"):
+        dataset.ShardDataset(tmp_path / "nothing")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -145,7 +145,7 @@ def cal():
 
 
 def test_yaw_rotates_lidar_and_labels_consistently(cal):
-    aug = data.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
+    aug = dataset.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
     theta = math.radians(4.0)
     p = np.array([[20.0, 3.0]])
     bev = np.zeros((2, *cal.bev_hw), np.uint8)
@@ -154,7 +154,7 @@ def test_yaw_rotates_lidar_and_labels_consistently(cal):
     sample = {"camera": np.zeros((3, *cal.image_hw), np.uint8), "lidar": bev,
               "target_point": p[0].astype(np.float32), "waypoints": p.astype(np.float32)}
     out = aug(sample, theta)
-    q = data.rotate_xy(p, theta)[0]
+    q = dataset.rotate_xy(p, theta)[0]
     rr, cc = np.argwhere(out["lidar"][1] == 5).mean(0)
     r2, c2 = cal.ego_to_bev(q[None])[0]
     assert abs(rr - r2) <= 1 and abs(cc - c2) <= 1, "BEV blob not where the rotated point is"
@@ -164,12 +164,12 @@ def test_yaw_rotates_lidar_and_labels_consistently(cal):
 
 
 def test_yaw_shifts_the_camera_like_the_projection(cal):
-    aug = data.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
+    aug = dataset.YawAugment(cal, max_yaw_deg=5.0, prob=1.0)
     theta = math.radians(3.0)
     p = np.array([[30.0, 0.0, 1.0]])
     uv, _ = cal.project(p)
     u0, v0 = uv[0]
-    q = np.concatenate([data.rotate_xy(p[:, :2], theta), p[:, 2:]], 1)
+    q = np.concatenate([dataset.rotate_xy(p[:, :2], theta), p[:, 2:]], 1)
     u1 = cal.project(q)[0][0, 0]
     img = np.zeros((3, *cal.image_hw), np.uint8)
     img[:, :, int(round(u0))] = 255
@@ -179,9 +179,9 @@ def test_yaw_shifts_the_camera_like_the_projection(cal):
 
 
 def test_augmentation_is_bounded_and_switchable(cal):
-    aug = data.YawAugment(cal, max_yaw_deg=45.0, prob=1.0)
+    aug = dataset.YawAugment(cal, max_yaw_deg=45.0, prob=1.0)
     w = cal.image_hw[1]
     assert cal.K[0, 0] * math.tan(aug.max_yaw) <= 0.0625 * w + 1e-6      # the shift fits
     rng = np.random.default_rng(0)
     assert all(abs(aug.sample(rng)) <= aug.max_yaw for _ in range(100))
-    assert data.YawAugment(cal, 5.0, prob=0.0).sample(rng) == 0.0
+    assert dataset.YawAugment(cal, 5.0, prob=0.0).sample(rng) == 0.0

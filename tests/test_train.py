@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from ablate import config as C
-from ablate import checkpoint, data, train
+from ablate import checkpoint, dataset, train
 
 
 def tiny_cfg(tmp_path, **train_over):
@@ -22,14 +22,14 @@ def tiny_cfg(tmp_path, **train_over):
 
 
 def synth(cfg, tmp_path, routes=2, frames=16):
-    return data.synthetic_dataset(cfg, tmp_path / "ds", routes=routes, frames=frames)
+    return dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=routes, frames=frames)
 
 
 def test_overfits_a_handful_of_frames(tmp_path):
     cfg = tiny_cfg(tmp_path, epochs=8, batch_size=8, lr=3e-3, val_fraction=0.0, schedule="constant",
                    weight_decay=0.0)
     cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"data": {"augment": False}}))
-    ds = data.synthetic_dataset(cfg, tmp_path / "ds", routes=1, frames=8, repeat=6)   # 8 frames, 48 items
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=1, frames=8, repeat=6)   # 8 frames, 48 items
     train.train(cfg, ds, tmp_path / "run", progress=False)
     rows = list(csv.DictReader(open(tmp_path / "run" / "curves.csv")))
     assert len(rows) == 8
