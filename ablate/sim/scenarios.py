@@ -62,50 +62,72 @@ class CutIn(Scenario):
     kind = "cut_in"
 
     def update(self, actors, ego, t):
-        env = self.env
         if not self.fired:
-            if not self.in_trigger_window():
-                return
-            el = actors.ego_lane
-            if el is None or ego.speed < 4.0:
-                return                            # try again a bit further on
-            ln = env.world.lanes[el[0]]
-            if ln.kind != "road" or ln.length - el[1] < 80.0:
-                return
-            fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-            # an existing car in an adjacent lane 5-35 m behind becomes the cut-in car ...
-            v = None
-            for side in (ln.left, ln.right):
-                if side < 0:
-                    continue
-                for _, o in actors.buckets.get(side, ()):
-                    behind = float((o.position - ego.position) @ fwd)
-                    if isinstance(o, TrafficVehicle) and -35.0 < behind < -5.0:
-                        v = o
-            if v is None:
-                # ... or one appears 25 m behind in the adjacent lane
-                side = ln.left if ln.left >= 0 else ln.right
-                if side < 0:
-                    return
-                adj = env.world.lanes[side]
-                s = el[1] * adj.length / max(ln.length, 1e-6) - 25.0
-                if s < 0 or not actors._free(side, s, 12.0):
-                    return
-                v = TrafficVehicle(env.world, side, s, ego.speed + 4.0, actors.rng, actors.new_id())
-                v.ensure_plan()
-                gap, _ = actors.leader(v, v.lane_id, v.s, v.plan)
-                if gap is not None and gap < 45.0:
-                    return             # its lane is not clear enough to overtake: later
-                actors.vehicles.append(v)
-            adj = env.world.lanes[v.lane_id]
-            v.factor = min(1.4, (ego.speed + 4.5) / max(adj.speed, 1.0))
-            v.speed = max(v.speed, ego.speed + 2.0)
-            v.lc_timer = -1e9          # no MOBIL: it cuts in on purpose
-            self.fired = True
-            self.car, self.target, self.t0 = v, el[0], t
+            self._start(actors, ego, t)
+        elif not self.done:
+            self._cut_in(actors, ego, t)
+
+    def _start(self, actors, ego, t) -> None:
+        """In the trigger window, on a long enough road: pick or spawn the cut-in car in an
+        adjacent lane behind the ego and make it overtake."""
+        env = self.env
+        if not self.in_trigger_window():
             return
-        if self.done:
+        el = actors.ego_lane
+        if el is None or ego.speed < 4.0:
+            return                            # try again a bit further on
+        ln = env.world.lanes[el[0]]
+        if ln.kind != "road" or ln.length - el[1] < 80.0:
             return
+        v = self._car_behind(actors, ego, ln)
+        if v is None:
+            v = self._new_car(actors, ego, ln, el)
+        if v is None:
+            return
+        adj = env.world.lanes[v.lane_id]
+        v.factor = min(1.4, (ego.speed + 4.5) / max(adj.speed, 1.0))
+        v.speed = max(v.speed, ego.speed + 2.0)
+        v.lc_timer = -1e9          # no MOBIL: it cuts in on purpose
+        self.fired = True
+        self.car, self.target, self.t0 = v, el[0], t
+
+    @staticmethod
+    def _car_behind(actors, ego, ln):
+        """An existing car in an adjacent lane 5-35 m behind (the last one found), or None."""
+        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        v = None
+        for side in (ln.left, ln.right):
+            if side < 0:
+                continue
+            for _, o in actors.buckets.get(side, ()):
+                behind = float((o.position - ego.position) @ fwd)
+                if isinstance(o, TrafficVehicle) and -35.0 < behind < -5.0:
+                    v = o
+        return v
+
+    def _new_car(self, actors, ego, ln, el):
+        """A car appearing 25 m behind in the adjacent lane, if there is room and its lane
+        is clear enough to overtake; else None (try later)."""
+        env = self.env
+        side = ln.left if ln.left >= 0 else ln.right
+        if side < 0:
+            return None
+        adj = env.world.lanes[side]
+        s = el[1] * adj.length / max(ln.length, 1e-6) - 25.0
+        if s < 0 or not actors._free(side, s, 12.0):
+            return None
+        v = TrafficVehicle(env.world, side, s, ego.speed + 4.0, actors.rng, actors.new_id())
+        v.ensure_plan()
+        gap, _ = actors.leader(v, v.lane_id, v.s, v.plan)
+        if gap is not None and gap < 45.0:
+            return None
+        actors.vehicles.append(v)
+        return v
+
+    def _cut_in(self, actors, ego, t) -> None:
+        """Once its rear is ~6 m ahead of the ego's front: change into the ego's lane (if that
+        lane is still next to it; otherwise the event is over)."""
+        env = self.env
         v = self.car
         if v not in actors.vehicles:
             self.done = True
@@ -113,8 +135,6 @@ class CutIn(Scenario):
         el = actors.ego_lane
         if el is None:
             return
-        # once its rear is ~6 m ahead of the ego's front: change into the ego's lane (if that
-        # lane is still next to it; otherwise the event is over)
         fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
         ahead = float((v.position - ego.position) @ fwd)
         if ahead > 5.0 + (v.LENGTH + ego.LENGTH) / 2:
@@ -259,9 +279,22 @@ class OccludedPed(Scenario):
 def attach_scenarios(env) -> list:
     """Plan the route's events (deterministic from the env's traffic rng) and hook them into
     the actor manager."""
+    events = _plan(env)
+
+    def hook(actors, ego, t):
+        for ev in events:
+            if not ev.done:
+                ev.update(actors, ego, t)
+
+    env.actors.scenario_hooks.append(hook)
+    return events
+
+
+def _plan(env) -> list:
+    """About one event per EVENT_SPACING_M of route, kinds in a random order, each placed
+    where it can happen and at least 60 m from the others (up to 12 attempts)."""
     r = env.route
     rng = env.rng
-    w = env.world
     n_events = max(1, int(round(r.length / EVENT_SPACING_M)))
     events = []
     used = []
@@ -274,53 +307,65 @@ def attach_scenarios(env) -> list:
     while len(events) < n_events and attempts < 12:
         kind = kinds[attempts % len(kinds)]
         attempts += 1
-        if kind == "red_runner":
-            stops = [st for st in r.stops if free_at(st[0])]
-            if not stops:
-                continue
-            st = stops[int(rng.integers(len(stops)))]
-            events.append(RedRunner(env, st[0] - 38.0, st))
-            used.append(st[0])
-        elif kind == "occluded_ped":
-            cands = []
-            for k in range(0, len(r.s), 10):
-                ln = w.lanes[int(r.lane[k])]
-                if ln.kind == "road" and ln.speed <= TOWN_SPEED + 0.1 and ln.right == -1 and ln.left == -1 \
-                        and ln.length > 70:
-                    s_l, _ = ln.lane.local_coordinates(r.xy[k])
-                    if 30.0 < s_l < ln.length - 25.0 and free_at(float(r.s[k])):
-                        cands.append((float(r.s[k]), ln, s_l))
-            if not cands:
-                continue
-            s_route, ln, s_l = cands[int(rng.integers(len(cands)))]
-            events.append(OccludedPed(env, s_route - 40.0, ln, s_l, s_route))
-            used.append(s_route)
-        elif kind == "cut_in":
-            cands = []
-            for k in range(0, len(r.s), 5):
-                ln = w.lanes[int(r.lane[k])]
-                if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and free_at(float(r.s[k])):
-                    s_l = ln.lane.local_coordinates(r.xy[k])[0]
-                    if 5.0 < s_l < ln.length - 100.0:
-                        cands.append(float(r.s[k]))
-            if not cands:
-                continue
-            s = cands[int(rng.integers(len(cands)))]
-            events.append(CutIn(env, s))
-            used.append(s)
-        else:
-            cands = [float(r.s[k]) for k in range(0, len(r.s), 10)
-                     if w.lanes[int(r.lane[k])].kind == "road" and free_at(float(r.s[k]))]
-            if not cands:
-                continue
-            s = cands[int(rng.integers(len(cands)))]
-            events.append(HardBrake(env, s))
-            used.append(s)
-
-    def hook(actors, ego, t):
-        for ev in events:
-            if not ev.done:
-                ev.update(actors, ego, t)
-
-    env.actors.scenario_hooks.append(hook)
+        placed = _PLACERS[kind](env, rng, free_at)
+        if placed is not None:
+            event, s_used = placed
+            events.append(event)
+            used.append(s_used)
     return events
+
+
+def _place_red_runner(env, rng, free_at):
+    stops = [st for st in env.route.stops if free_at(st[0])]
+    if not stops:
+        return None
+    st = stops[int(rng.integers(len(stops)))]
+    return RedRunner(env, st[0] - 38.0, st), st[0]
+
+
+def _place_occluded_ped(env, rng, free_at):
+    """On a one-lane town road with room for the parked car and the walk."""
+    r, w = env.route, env.world
+    cands = []
+    for k in range(0, len(r.s), 10):
+        ln = w.lanes[int(r.lane[k])]
+        if ln.kind == "road" and ln.speed <= TOWN_SPEED + 0.1 and ln.right == -1 and ln.left == -1 \
+                and ln.length > 70:
+            s_l, _ = ln.lane.local_coordinates(r.xy[k])
+            if 30.0 < s_l < ln.length - 25.0 and free_at(float(r.s[k])):
+                cands.append((float(r.s[k]), ln, s_l))
+    if not cands:
+        return None
+    s_route, ln, s_l = cands[int(rng.integers(len(cands)))]
+    return OccludedPed(env, s_route - 40.0, ln, s_l, s_route), s_route
+
+
+def _place_cut_in(env, rng, free_at):
+    """On a multi-lane road with 100 m of it left."""
+    r, w = env.route, env.world
+    cands = []
+    for k in range(0, len(r.s), 5):
+        ln = w.lanes[int(r.lane[k])]
+        if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and free_at(float(r.s[k])):
+            s_l = ln.lane.local_coordinates(r.xy[k])[0]
+            if 5.0 < s_l < ln.length - 100.0:
+                cands.append(float(r.s[k]))
+    if not cands:
+        return None
+    s = cands[int(rng.integers(len(cands)))]
+    return CutIn(env, s), s
+
+
+def _place_hard_brake(env, rng, free_at):
+    r, w = env.route, env.world
+    cands = [float(r.s[k]) for k in range(0, len(r.s), 10)
+             if w.lanes[int(r.lane[k])].kind == "road" and free_at(float(r.s[k]))]
+    if not cands:
+        return None
+    s = cands[int(rng.integers(len(cands)))]
+    return HardBrake(env, s), s
+
+
+_PLACERS = {"red_runner": _place_red_runner, "occluded_ped": _place_occluded_ped, "cut_in": _place_cut_in,
+            "hard_brake": _place_hard_brake}
+assert set(_PLACERS) == set(SCENARIO_KINDS)
