@@ -44,6 +44,70 @@ def _smooth(x):
     return x * x * (3 - 2 * x)
 
 
+# ---------------------------------------------------------------- geometry and prediction
+def _project(pts, P, hd, S):
+    """Nearest path point of each query point: (s, signed lateral (right +), index, distance)."""
+    d = pts[:, None, :] - P[None, :, :]
+    dd = d[..., 0] ** 2 + d[..., 1] ** 2
+    k = np.argmin(dd, axis=1)
+    dk = d[np.arange(len(pts)), k]
+    c, s = np.cos(hd[k]), np.sin(hd[k])
+    along = dk[:, 0] * c + dk[:, 1] * s
+    lat = c * dk[:, 1] - s * dk[:, 0]
+    return S[k] + along, lat, k, np.sqrt(dd[np.arange(len(pts)), k])
+
+
+def _predict_vehicle(w, v: TrafficVehicle, taus) -> list:
+    """Positions of v after each tau along its lanes and plan (at its current speed)."""
+    out = []
+    for tau in taus:
+        dist = v.s + v.speed * tau
+        lane = v.lane_id
+        plan = list(v.plan)
+        while dist > w.lanes[lane].length and plan:
+            dist -= w.lanes[lane].length
+            lane = plan.pop(0)
+        ln = w.lanes[lane]
+        out.append(ln.lane.position(min(dist, ln.length), 0.0))
+    return out
+
+
+def _predict_ped(p: Pedestrian, taus) -> list:
+    """Positions of p after each tau along its walking path (where it stands if waiting)."""
+    if not p.walking:
+        return [p.position] * len(taus)
+    out = []
+    for tau in taus:
+        rem = p.speed_pref * tau
+        pos = p.position.copy()
+        seg = p.seg
+        while rem > 0 and seg < len(p.path) - 1:
+            d = p.path[seg + 1] - pos
+            L = float(np.hypot(*d))
+            if L <= rem:
+                pos = p.path[seg + 1].copy()
+                rem -= L
+                seg += 1
+            else:
+                pos = pos + d / L * rem
+                rem = 0
+        out.append(pos)
+    return out
+
+
+def _remaining_walk(p: Pedestrian) -> list:
+    """Points every 0.7 m along what is left of p's path."""
+    out = []
+    pos = p.position
+    for k in range(p.seg + 1, len(p.path)):
+        d = p.path[k] - pos
+        L = float(np.hypot(*d))
+        for t in np.arange(0.5, L + 1e-6, 0.7):
+            out.append(pos + d * (t / max(L, 1e-6)))
+        pos = p.path[k]
+    return out
+
+
 @dataclass
 class _Path:
     """The route window one step plans on: points [i0, i1) of the route and the ego on it."""
@@ -78,52 +142,6 @@ class Expert:
         i0 = max(0, env.idx - 3)
         i1 = min(len(r.s), env.idx + int(ahead) + 2)
         return r, i0, i1
-
-    def _project(self, pts, P, hd, S):
-        """Nearest path point of each query point: (s, signed lateral (right +), index)."""
-        d = pts[:, None, :] - P[None, :, :]
-        dd = d[..., 0] ** 2 + d[..., 1] ** 2
-        k = np.argmin(dd, axis=1)
-        dk = d[np.arange(len(pts)), k]
-        c, s = np.cos(hd[k]), np.sin(hd[k])
-        along = dk[:, 0] * c + dk[:, 1] * s
-        lat = c * dk[:, 1] - s * dk[:, 0]
-        return S[k] + along, lat, k, np.sqrt(dd[np.arange(len(pts)), k])
-
-    def _predict_vehicle(self, v: TrafficVehicle, taus):
-        w = self.env.world
-        out = []
-        for tau in taus:
-            dist = v.s + v.speed * tau
-            lane = v.lane_id
-            plan = list(v.plan)
-            while dist > w.lanes[lane].length and plan:
-                dist -= w.lanes[lane].length
-                lane = plan.pop(0)
-            ln = w.lanes[lane]
-            out.append(ln.lane.position(min(dist, ln.length), 0.0))
-        return out
-
-    def _predict_ped(self, p: Pedestrian, taus):
-        if not p.walking:
-            return [p.position] * len(taus)
-        out = []
-        for tau in taus:
-            rem = p.speed_pref * tau
-            pos = p.position.copy()
-            seg = p.seg
-            while rem > 0 and seg < len(p.path) - 1:
-                d = p.path[seg + 1] - pos
-                L = float(np.hypot(*d))
-                if L <= rem:
-                    pos = p.path[seg + 1].copy()
-                    rem -= L
-                    seg += 1
-                else:
-                    pos = pos + d / L * rem
-                    rem = 0
-            out.append(pos)
-        return out
 
     def _steer(self, P, S, ego_s, v) -> float:
         """Pure pursuit on the (offset) path -> normalised steering command."""
@@ -162,17 +180,6 @@ class Expert:
                     return max(0.0, (n - 1) * step - 0.3)
         return None
 
-    def _remaining_walk(self, p: Pedestrian):
-        out = []
-        pos = p.position
-        for k in range(p.seg + 1, len(p.path)):
-            d = p.path[k] - pos
-            L = float(np.hypot(*d))
-            for t in np.arange(0.5, L + 1e-6, 0.7):
-                out.append(pos + d * (t / max(L, 1e-6)))
-            pos = p.path[k]
-        return out
-
     # ---------------------------------------------------------------- main
     def act(self, obs=None) -> np.ndarray:
         """The next action; obs is ignored (the expert reads the simulator state)."""
@@ -199,7 +206,7 @@ class Expert:
         e = self.env.ego
         r, i0, i1 = self._path(max(70.0, v * 7.0))
         P0, hd, S = r.xy[i0:i1], r.heading[i0:i1], r.s[i0:i1]
-        ego_s, ego_lat, _, _ = self._project(e.position[None], P0, hd, S)
+        ego_s, ego_lat, _, _ = _project(e.position[None], P0, hd, S)
         return _Path(r, i0, i1, P0, hd, S, np.stack([-np.sin(hd), np.cos(hd)], 1), float(ego_s[0]),
                      float(ego_lat[0]))
 
@@ -309,7 +316,7 @@ class Expert:
         owners, allpts = self._predicted_points(objs)
         if not allpts:
             return []
-        SO, LO, K, DIST = self._project(np.asarray(allpts), P, path.hd, path.S)
+        SO, LO, K, DIST = _project(np.asarray(allpts), P, path.hd, path.S)
         gaps = []
         for o, i0_, n_, margin in owners:
             sl = slice(i0_, i0_ + n_)
@@ -330,13 +337,13 @@ class Expert:
             if (o.position - e.position) @ fwd < -8.0:
                 continue
             if isinstance(o, TrafficVehicle):
-                pts = [o.position] + self._predict_vehicle(o, TAUS_VEHICLE)
+                pts = [o.position] + _predict_vehicle(self.env.world, o, TAUS_VEHICLE)
                 margin = 0.45
             elif isinstance(o, Pedestrian):
-                pts = [o.position] + self._predict_ped(o, TAUS_PEDESTRIAN)
+                pts = [o.position] + _predict_ped(o, TAUS_PEDESTRIAN)
                 if o.walking and o.crossing:
                     # a crossing pedestrian: yield to its whole remaining walk across the road
-                    pts += self._remaining_walk(o)
+                    pts += _remaining_walk(o)
                 margin = 0.9
             else:
                 pts = [o.position]
@@ -518,7 +525,7 @@ class Expert:
             return None
         sts = [o for o, n in zip(sts, near) if n]
         pts = pts[near]
-        so, lo, k, dist = self._project(pts, P, hd, S)
+        so, lo, k, dist = _project(pts, P, hd, S)
         hits = [(float(so[n]), o, int(k[n])) for n, o in enumerate(sts)
                 if abs(lo[n]) < EgoVehicle.WIDTH / 2 + o.size[1] / 2 + 0.6
                 and so[n] > ego_s + 5.0 and dist[n] < 6.0]
@@ -532,7 +539,7 @@ class Expert:
         ob_lane = self.env.world.lanes[first.lane_id]
         # lateral offset (relative to the route) of the obstacle lane's centre, then of its neighbours
         c_pt = ob_lane.lane.position(min(max(first.s, 0.0), ob_lane.length), 0.0)
-        _, rel_c, _, _ = self._project(c_pt[None], P, hd, S)
+        _, rel_c, _, _ = _project(c_pt[None], P, hd, S)
         rel_c = float(rel_c[0])
         targets = []
         if ob_lane.left >= 0:
@@ -555,7 +562,7 @@ class Expert:
         if not objs:
             return True
         pts = np.array([x.position for x in objs])
-        so, lo, _, dist = self._project(pts, P, hd, S)
+        so, lo, _, dist = _project(pts, P, hd, S)
         for x, s_o, l_o, d in zip(objs, so, lo, dist):
             if abs(l_o - o) > 3.0 or d > 9.0:
                 continue
