@@ -1,7 +1,5 @@
 """The gymnasium env: API, scoring events detected in the env, route endings, determinism."""
 
-import importlib.util
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -15,7 +13,6 @@ from ablate.sim.scene import RED, Scene
 from ablate.sim.suites import get_route, get_suite
 
 CFG = C.preset("tiny")
-HAS_SENSORS = importlib.util.find_spec("ablate.sim.sensors") is not None
 
 
 def make(index=0, suite="longest6", **kw):
@@ -52,7 +49,6 @@ def test_check_env_vector_only():
     check_env(env, skip_render_check=True)
 
 
-@pytest.mark.skipif(not HAS_SENSORS, reason="sensors.py not there yet")
 def test_check_env_with_sensors():
     env = make(sensors=True)
     obs, _ = env.reset()
