@@ -1,5 +1,6 @@
 """The snapshot of the 2.5-D world that the sensors look at: the contract between the world
-(world.py / actors.py / env.py, which fill it) and the sensors (sensors.py, which render it).
+(world.py / actors.py / env.py, which fill it) and the sensors (camera.py and lidar.py behind
+sensors.SensorRig, which render it).
 
 Static map content is a world-frame raster built once per map; dynamic content (boxes and
 traffic-light heads) is given in the EGO frame (x forward, y left, z up; see frames.py).
