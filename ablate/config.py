@@ -225,6 +225,14 @@ class EvalConfig:
     STAGE: ClassVar[str] = "evaluate"
     suites: list = opt(["longest6", "town05long"], "suites to evaluate", stage=None, choices=_eval_suites)
     workers: int = opt(2, "parallel route workers", stage=None, **ONE)
+    seed: int = opt(0, "seed of the evaluation traffic, the same for every model so all drive the same "
+                       "traffic (runs made before this field existed used their training seed)",
+                    ge=0, le=SEED_MAX)
+    repeats: int = opt(1, "evaluation repeats: each route driven with traffic seeds seed .. seed+repeats-1",
+                       ge=1, le=100)
+    route_seed: int = opt(0, "0 = the standard suite; N > 0 = fresh routes, weathers and traffic on the same "
+                             "maps (a generalisation check, kept apart from the standard suite)", ge=0,
+                          le=SEED_MAX)
 
 
 @dataclass
@@ -234,8 +242,10 @@ class RunConfig:
                       choices=_registered_fusions)
     preset: str = opt("quick", "preset the config started from: tiny | quick | paper", named=True,
                       choices=PRESETS)
-    seed: int = opt(0, "seed of model init, data order and evaluation traffic", named=True, ge=0, le=SEED_MAX)
-    results_dir: str = opt("results", "root of the run directories", stage=None)
+    seed: int = opt(0, "training seed: model init and data order (the evaluation traffic is eval.seed)",
+                    named=True, ge=0, le=SEED_MAX)
+    results_dir: str = opt("runs", "root of the run directories (the committed reference study is in "
+                                   "results/, written only when asked for by name)", stage=None)
     model: ModelConfig = field(default_factory=ModelConfig, metadata={"help": "driving model"})
     sensors: SensorConfig = field(default_factory=SensorConfig, metadata={"help": "camera and LiDAR"})
     world: WorldConfig = field(default_factory=WorldConfig, metadata={"help": "surrogate benchmark"})

@@ -19,8 +19,9 @@ import traceback
 from pathlib import Path
 
 from ablate import config as C
-from ablate.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
-from ablate.files import atomic_write, read_json, write_json_atomic
+from ablate.checkpoint import CKPT, CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
+from ablate.files import atomic_write, ensure_dir, read_json, write_json_atomic, write_text_atomic
+from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage
 
 EXPERT = "expert"
 
@@ -40,7 +41,7 @@ def make_agent(agent_spec, cfg):
 
 def _with_agent(ckpt_cfg, cfg):
     import dataclasses
-    return dataclasses.replace(ckpt_cfg, agent=cfg.agent, world=cfg.world, eval=cfg.eval, seed=cfg.seed)
+    return dataclasses.replace(ckpt_cfg, agent=cfg.agent, world=cfg.world, eval=cfg.eval)
 
 
 def _error_record(route, exc: BaseException, duration: float):
@@ -51,40 +52,48 @@ def _error_record(route, exc: BaseException, duration: float):
                        completion=0.0, events=[], status=f"Failed - Agent error: {msg}", duration_s=duration)
 
 
-def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | None = None):
-    """Drive one route; returns its RouteRecord (never raises for agent/env errors)."""
+def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | None = None, repeat: int = 0):
+    """Drive one route with traffic seed `eval.seed + repeat`; returns its RouteRecord (never
+    raises for agent/env errors)."""
     from ablate.sim.env import DrivingEnv
     t0 = time.time()
     env = None
+    seed = int(cfg.eval.seed) + int(repeat)
     try:
-        env = DrivingEnv(route, cfg, sensors=needs_sensors, seed=int(cfg.seed))
-        obs, info = env.reset(seed=int(cfg.seed))
+        env = DrivingEnv(route, cfg, sensors=needs_sensors, seed=seed)
+        obs, info = env.reset(seed=seed)
         agent.reset(env)
-        steps = 0
-        gate = needs_sensors and hasattr(agent, "needs_sensors_next")
-        while True:
-            action = agent.act(obs)
-            if gate:
-                env.set_sensors(agent.needs_sensors_next())
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            if terminated or truncated:
-                break
-            if max_steps is not None and steps >= max_steps:
-                raise RuntimeError(f"route did not end within {max_steps} steps")
-        rec = info.get("record")
-        if rec is None:
-            raise RuntimeError("the env ended the route without an info['record']")
-        return rec
+        rec = _drive(env, agent, obs, needs_sensors, max_steps)
     except Exception as e:   # noqa: BLE001 - a crashing route is recorded, the rest continue
         traceback.print_exc(file=sys.stderr)
-        return _error_record(route, e, time.time() - t0)
+        rec = _error_record(route, e, time.time() - t0)
     finally:
         if env is not None:
             try:
                 env.close()
-            except Exception:   # noqa: BLE001
+            except Exception:   # noqa: BLE001 - closing a broken env must not hide its record
                 pass
+    rec.repeat = int(repeat)
+    return rec
+
+
+def _drive(env, agent, obs, needs_sensors: bool, max_steps: int | None):
+    """Step the env with the agent's actions until the route ends; its RouteRecord."""
+    gate = needs_sensors and hasattr(agent, "needs_sensors_next")
+    steps = 0
+    while True:
+        action = agent.act(obs)
+        if gate:
+            env.set_sensors(agent.needs_sensors_next())
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            break
+        if max_steps is not None and steps >= max_steps:
+            raise RuntimeError(f"route did not end within {max_steps} steps")
+    if info.get("record") is None:
+        raise RuntimeError("the env ended the route without an info['record']")
+    return info["record"]
 
 
 _W: dict = {}
@@ -98,9 +107,9 @@ def _worker_init(cfg_dict, agent_spec):
     _W["agent"], _W["sensors"] = make_agent(agent_spec, cfg)
 
 
-def _worker_route(route):
-    rec = run_route(_W["cfg"], route, _W["agent"], _W["sensors"])
-    return route.index, rec.to_dict()
+def _worker_route(job):
+    route, repeat = job
+    return run_route(_W["cfg"], route, _W["agent"], _W["sensors"], repeat=repeat).to_dict()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -108,103 +117,133 @@ def _worker_route(route):
 # ---------------------------------------------------------------------------------------------
 def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, progress: bool = True,
              routes: list | None = None) -> dict:
-    """Evaluate agent_spec ("expert" or a checkpoint path) on `suite`; writes
-    out_dir/routes/<suite>.jsonl and merges the suite into out_dir/metrics.json. Returns the
-    suite's aggregate metrics."""
-    from tqdm import tqdm
-    from ablate.sim.scoring import RouteRecord, aggregate
+    """Evaluate agent_spec ("expert" or a checkpoint path) on `suite`, every route `eval.repeats`
+    times; writes out_dir/routes/<suite>.jsonl (route order, then repeat) and merges the suite's
+    metrics and its evaluation settings into out_dir/metrics.json. Returns the suite's metrics.
+    An interrupted evaluation of the same agent and settings resumes its finished routes."""
+    from ablate.sim.scoring import aggregate
     from ablate.sim.suites import get_suite
 
-    out_dir = Path(out_dir)
-    (out_dir / "routes").mkdir(parents=True, exist_ok=True)
+    out_dir = ensure_dir(Path(out_dir) / "routes").parent
+    existing = read_json(out_dir / "metrics.json", "run metrics") if (out_dir / "metrics.json").exists() else {}
     specs = list(get_suite(suite, cfg.world)) if routes is None else list(routes)
-    records: dict = {}
-    # resume: routes finished by an interrupted evaluation of the same agent and config
+    jobs = [(r, k) for r in specs for k in range(int(cfg.eval.repeats))]
     key = eval_key(cfg, agent_spec, suite)
-    partial = out_dir / "routes" / f".{suite}.partial.jsonl"
-    if partial.exists():
-        lines = partial.read_text().splitlines()
-        if lines and json.loads(lines[0]).get("key") == key:
-            for line in lines[1:]:
-                try:
-                    rec = RouteRecord.from_dict(json.loads(line))
-                except (ValueError, KeyError):
-                    continue          # a half-written last line
-                records[rec.route_id] = rec
-        else:
-            partial.unlink()
-    if not partial.exists():
-        partial.write_text(json.dumps({"key": key}) + "\n")
-    todo = [r for r in specs if r.index not in records]
-    workers = int(cfg.eval.workers if workers is None else workers)
-    workers = max(1, min(workers, max(len(todo), 1)))
-    bar = tqdm(total=len(specs), initial=len(records), desc=f"evaluate {suite}", unit="route",
-               disable=not progress, dynamic_ncols=True)
+    log = PartialLog(out_dir / "routes" / f".{suite}.partial.jsonl", key)
     t0 = time.time()
-    plog = open(partial, "a")
-
-    def note(rec: RouteRecord):
-        from ablate.sim.scoring import score_route
-        records[rec.route_id] = rec
-        plog.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
-        plog.flush()
-        m = aggregate(records.values())
-        bar.update(1)
-        bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
-
-    specs_all, specs = specs, todo
     try:
-        if not specs:
-            pass
-        elif workers == 1:
-            import torch
-            n_threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
-                agent, sensors = make_agent(agent_spec, cfg)
-                for r in specs:
-                    note(run_route(cfg, r, agent, sensors))
-            finally:
-                torch.set_num_threads(n_threads)
-        else:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(C.to_dict(cfg), str(agent_spec))) as pool:
-                for _, d in pool.imap_unordered(_worker_route, specs):
-                    note(RouteRecord.from_dict(d))
+        _run_jobs(cfg, agent_spec, suite, [j for j in jobs if _job_id(*j) not in log.records], log, workers,
+                  progress, total=len(jobs))
     finally:
-        bar.close()
-        plog.close()
-    ordered = [records[r.index] for r in specs_all if r.index in records]
+        log.close()
+    ordered = [log.records[_job_id(*j)] for j in jobs if _job_id(*j) in log.records]
     with atomic_write(out_dir / "routes" / f"{suite}.jsonl") as f:
         for rec in ordered:
             f.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
     metrics = aggregate(ordered)
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
-    merge_metrics(out_dir, {"suites": {suite: metrics}})
-    partial.unlink(missing_ok=True)
+    merge_metrics(out_dir, {"suites": {suite: metrics},
+                            "evaluations": {suite: {"key": key, **evaluation_settings(cfg)}}}, existing)
+    log.remove()
     return metrics
 
 
+def _job_id(route, repeat: int) -> tuple:
+    return (route.index, int(repeat))
+
+
+class PartialLog:
+    """The records of an evaluation as they finish, one JSON line each after a header with the
+    evaluation key: a rerun with the same key resumes from them, another key starts afresh."""
+
+    def __init__(self, path: Path, key: str):
+        from ablate.sim.scoring import RouteRecord
+        self.path, self.records = path, {}
+        lines = path.read_text().splitlines() if path.exists() else []
+        if lines and _header_key(lines[0]) == key:
+            for line in lines[1:]:
+                try:
+                    rec = RouteRecord.from_dict(json.loads(line))
+                except (ValueError, KeyError, TypeError):
+                    continue          # a half-written last line
+                self.records[(rec.route_id, rec.repeat)] = rec
+        else:
+            write_text_atomic(path, json.dumps({"key": key}) + "\n")
+        self.file = open(path, "a")
+
+    def add(self, rec) -> None:
+        self.records[(rec.route_id, rec.repeat)] = rec
+        self.file.write(json.dumps(rec.to_dict(), sort_keys=True) + "\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _header_key(line: str):
+    try:
+        return json.loads(line).get("key")
+    except (ValueError, AttributeError):
+        return None
+
+
+def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers, progress: bool, total: int):
+    """Drive the (route, repeat) jobs in this process or on a pool, noting each record."""
+    from tqdm import tqdm
+    from ablate.sim.scoring import RouteRecord, aggregate, score_route
+    bar = tqdm(total=total, initial=total - len(todo), desc=f"evaluate {suite}", unit="route",
+               disable=not progress, dynamic_ncols=True)
+
+    def note(rec):
+        log.add(rec)
+        m = aggregate(log.records.values())
+        bar.update(1)
+        bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
+
+    workers = max(1, min(int(cfg.eval.workers if workers is None else workers), max(len(todo), 1)))
+    try:
+        if todo and workers == 1:
+            _drive_here(cfg, agent_spec, todo, note)
+        elif todo:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(C.to_dict(cfg), str(agent_spec))) as pool:
+                for d in pool.imap_unordered(_worker_route, todo):
+                    note(RouteRecord.from_dict(d))
+    finally:
+        bar.close()
+
+
+def _drive_here(cfg, agent_spec, todo: list, note) -> None:
+    import torch
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        agent, sensors = make_agent(agent_spec, cfg)
+        for route, repeat in todo:
+            note(run_route(cfg, route, agent, sensors, repeat=repeat))
+    finally:
+        torch.set_num_threads(n_threads)
+
+
 def eval_key(cfg, agent_spec, suite: str) -> str:
-    """What determines a suite's result: the agent (checkpoint sha256 or "expert"), the suite,
-    the agent/world config and the seed."""
-    import hashlib
-    if str(agent_spec) == EXPERT:
-        who = EXPERT
-    else:
-        who = read_sidecar(Path(agent_spec)).get("sha256", "")
-    spec = {"agent_spec": who, "suite": suite, "agent": C.to_dict(cfg.agent), "world": C.to_dict(cfg.world),
-            "seed": cfg.seed}
-    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+    """What determines a suite's result: the agent (checkpoint sha256 or "expert"), the suite and
+    every evaluation setting (ablate.identity.evaluation_key)."""
+    who = EXPERT if str(agent_spec) == EXPERT else read_sidecar(Path(agent_spec)).get("sha256", "")
+    return evaluation_key(cfg, who, suite)
 
 
-def merge_metrics(out_dir, update: dict) -> dict:
-    """Merge `update` into out_dir/metrics.json (the `suites` and `timings` maps key-wise)."""
+def merge_metrics(out_dir, update: dict, current: dict | None = None) -> dict:
+    """Merge `update` into out_dir/metrics.json (its `suites`, `evaluations` and `timings` maps
+    key-wise). `current` is the file as read before a long evaluation: it was validated then, so
+    a corrupt file is named before any route is driven, not after."""
     p = Path(out_dir) / "metrics.json"
-    cur = read_json(p, "run metrics") if p.exists() else {}
+    cur = dict(current) if current is not None else read_json(p, "run metrics") if p.exists() else {}
     for k, v in update.items():
-        if k in ("suites", "timings") and isinstance(v, dict):
+        if k in ("suites", "evaluations", "timings") and isinstance(v, dict):
             cur.setdefault(k, {}).update(v)
         else:
             cur[k] = v
@@ -251,55 +290,67 @@ def add_arguments(p) -> None:
     g.add_argument("--agent", choices=[EXPERT], default=None, help="evaluate the privileged expert")
     p.add_argument("--suite", action="append", default=None,
                    help="suite to evaluate (repeatable; default: eval.suites of the config)")
-    p.add_argument("--out", default=None, help="output directory (default: the run dir, the checkpoint's "
-                   "dir, or results/expert-<preset>-s<seed>)")
+    p.add_argument("--out", default=None, help="output directory (default: the run's own directory for the "
+                   "standard evaluation, <run>/eval/<settings>/ for any other; <results_dir>/expert-<preset> "
+                   "for the expert)")
     p.add_argument("--workers", type=int, default=None, help="parallel route workers (default: eval.workers)")
-    p.add_argument("--seed", type=int, default=None, help="evaluation seed (default: the config's)")
+    p.add_argument("--seed", type=int, default=None, help="eval.seed: seed of the evaluation traffic")
+    p.add_argument("--repeats", type=int, default=None, help="eval.repeats: drive each route this many times")
+    p.add_argument("--route-seed", type=int, default=None,
+                   help="eval.route_seed: N > 0 drives fresh routes, weathers and traffic on the same maps")
     p.add_argument("--export", choices=["carla"], default=None,
                    help="also write each suite as CARLA leaderboard 1.0 files into OUT/carla")
     p.add_argument("--no-progress", action="store_true")
 
 
-def main(args) -> int:
-    extra = {"seed": args.seed} if args.seed is not None else {}
+def _eval_overrides(args) -> dict:
+    ev = {k: v for k, v in (("seed", args.seed), ("repeats", args.repeats), ("route_seed", args.route_seed))
+          if v is not None}
+    return C.merge(C.parse_set(args.overrides), {"eval": ev} if ev else {})
+
+
+def _target(args):
+    """(config, agent spec, the directory of the model being evaluated) from the flags."""
+    over = _eval_overrides(args)
     if args.run:
         run = Path(args.run)
         if not (run / "config.json").exists():
             raise C.ConfigError(f"--run {run}: no config.json there")
-        cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(C.load(run / "config.json")),
-                                                C.merge(C.parse_set(args.overrides), extra)))
-        spec, out = run / "checkpoint.pt", Path(args.out) if args.out else run
-    elif args.checkpoint:
-        try:
-            state = load_checkpoint(args.checkpoint)
-        except CheckpointError as e:
-            print(f"ablate evaluate: error: {e}", file=sys.stderr)
-            return 1
-        cfg = C.from_dict(C.RunConfig, C.merge(state["config"], C.merge(C.parse_set(args.overrides), extra)))
-        spec = Path(args.checkpoint)
-        out = Path(args.out) if args.out else spec.parent
-    else:
-        cfg = C.from_args(args, **extra)
-        spec = EXPERT
-        out = Path(args.out) if args.out else Path(cfg.results_dir) / f"expert-{cfg.preset}-s{cfg.seed}"
-    if spec != EXPERT:
-        try:
+        return C.from_dict(C.RunConfig, C.merge(C.to_dict(C.load(run / "config.json")), over)), run / CKPT, run
+    if args.checkpoint:
+        state = load_checkpoint(args.checkpoint)
+        return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \
+            Path(args.checkpoint).parent
+    cfg = C.from_args(args, **{k: v for k, v in over.items()})
+    return cfg, EXPERT, Path(cfg.results_dir) / f"expert-{cfg.preset}"
+
+
+def main(args) -> int:
+    try:
+        cfg, spec, base = _target(args)
+        if spec != EXPERT:
             load_checkpoint(spec)     # named error before any worker starts
-        except CheckpointError as e:
-            print(f"ablate evaluate: error: {e}", file=sys.stderr)
-            return 1
+    except CheckpointError as e:
+        print(f"ablate evaluate: error: {e}", file=sys.stderr)
+        return 1
     suites = args.suite or list(cfg.eval.suites)
     for s in suites:
         check_suite(s, cfg)          # unknown suite -> error listing the known ones, before any work
-    out.mkdir(parents=True, exist_ok=True)
-    if spec == EXPERT and not (out / "config.json").exists():
-        write_json_atomic(out / "config.json", C.to_dict(cfg))
+    out = Path(args.out) if args.out else evaluation_dir(base, cfg)
+    ensure_dir(out)
+    if out != base or not (out / "config.json").exists():
+        write_json_atomic(out / "config.json", C.to_dict(cfg))   # never rewrites a run's own config
     results = {}
     for s in suites:
+        t0 = time.time()
         results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress)
+        if out == base and spec != EXPERT:
+            mark_stage(base, f"evaluate:{s}", eval_key(cfg, spec, s), time.time() - t0)   # markers agree
         if args.export == "carla":
             from ablate.export import export_carla
             export_carla(out, s, out / "carla", world_cfg=cfg.world)
-    print(summary_table(results, title=f"{spec if spec == EXPERT else Path(spec).parent.name} ({cfg.preset}, seed {cfg.seed})"))
+    who = spec if spec == EXPERT else base.name
+    print(summary_table(results, title=f"{who} ({cfg.preset}, evaluation seed {cfg.eval.seed}, "
+                                       f"{cfg.eval.repeats} repeat(s), route seed {cfg.eval.route_seed})"))
     print(f"wrote {out / 'metrics.json'}")
     return 0

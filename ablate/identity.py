@@ -17,10 +17,11 @@ import dataclasses
 import hashlib
 import json
 import subprocess
+import time
 from pathlib import Path
 
 from ablate import config as C
-from ablate.files import FileError, read_json
+from ablate.files import FileError, read_json, write_json_atomic
 
 DATA_VERSION = 1
 #: Committed output directories: changes there are results, not code.
@@ -99,12 +100,18 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def differing_fields(cfg) -> dict:
-    """Result-relevant, unnamed fields of cfg that differ from its preset (dotted key -> value)."""
-    skip = set(C.keys_where(lambda m: C.never_changes_results(m) or m["named"]))
+def _differing(cfg, keep) -> dict:
+    """Fields of cfg for which `keep(metadata)` holds and whose value differs from its preset."""
+    keys = set(C.keys_where(keep))
     base = _flat(C.to_dict(C.preset(cfg.preset)))
     cur = _flat(C.to_dict(cfg))
-    return {k: v for k, v in sorted(cur.items()) if k not in skip and base.get(k) != v}
+    return {k: v for k, v in sorted(cur.items()) if k in keys and base.get(k) != v}
+
+
+def differing_fields(cfg) -> dict:
+    """Unnamed fields that change the trained model (collect or train stage) and differ from the
+    preset: they name a run. Evaluation settings never do: they name an evaluation."""
+    return _differing(cfg, lambda m: m["stage"] in ("collect", "train") and not m["named"])
 
 
 def run_name(cfg) -> str:
@@ -120,6 +127,41 @@ def run_dir(cfg) -> Path:
     return Path(cfg.results_dir) / run_name(cfg)
 
 
+# ---------------------------------------------------------------------------------------------
+# an evaluation of a trained model
+# ---------------------------------------------------------------------------------------------
+def evaluation_settings(cfg) -> dict:
+    """What an evaluation measures besides the model: every evaluate-stage field (controller,
+    suite sizes, evaluation seed, repeats, route seed) and the suite version."""
+    keys = C.keys_where(lambda m: m["stage"] == "evaluate")
+    flat = _flat(C.to_dict(cfg))
+    return {"world.suite_version": cfg.world.suite_version, **{k: flat[k] for k in keys}}
+
+
+def evaluation_name(cfg) -> str | None:
+    """None for the standard evaluation (every setting at the preset's value), which lives in
+    the run directory itself; else a readable directory name, e.g. `route_seed=7-1a2b3c`."""
+    diff = _differing(cfg, lambda m: m["stage"] == "evaluate")
+    if not diff:
+        return None
+    readable = "-".join(f"{k.rpartition('.')[2]}={v}" for k, v in diff.items() if not isinstance(v, list))
+    return f"{readable[:60]}-{short_hash(diff, 6)}"
+
+
+def evaluation_dir(run: Path, cfg) -> Path:
+    """Where an evaluation of the model in `run` with cfg's settings is written: the run
+    directory for the standard one, `<run>/eval/<name>/` for any other; so an evaluation with
+    other settings never writes over the standard one, never renames the run, never retrains."""
+    name = evaluation_name(cfg)
+    return Path(run) if name is None else Path(run) / "eval" / name
+
+
+def evaluation_key(cfg, agent: str, suite: str) -> str:
+    """The stage key of one suite's evaluation: the agent (checkpoint sha256 or "expert"), the
+    suite and every evaluation setting."""
+    return short_hash({"agent": agent, "suite": suite, **evaluation_settings(cfg)}, 12)
+
+
 def is_finished(cfg, rd: Path | None = None) -> bool:
     """metrics.json exists, holds every suite the config evaluates, and its model was trained
     under the config's current training hash."""
@@ -129,6 +171,34 @@ def is_finished(cfg, rd: Path | None = None) -> bool:
     except FileError:
         return False
     return m.get("train_hash") == train_hash(cfg) and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
+
+
+def read_stages(run: Path) -> dict:
+    """The stage markers of a run (stages.json): stage -> {"key", "s", "at"}. A marker only
+    lets work be skipped, so an unreadable file means every stage is redone."""
+    try:
+        return read_json(Path(run) / "stages.json", "stage markers") if (Path(run) / "stages.json").exists() else {}
+    except FileError:
+        return {}
+
+
+def mark_stage(run: Path, stage: str, key: str, seconds: float) -> None:
+    st = read_stages(run)
+    st[stage] = {"key": key, "s": round(seconds, 2), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    write_json_atomic(Path(run) / "stages.json", st)
+
+
+CODE_DIRS = ("ablate", "fusions")
+
+
+def code_hash() -> str:
+    """A hash of the Python sources that compute results (ablate/, fusions/): unchanged by
+    commits that touch only results or docs, changed by any edit to the code, committed or not."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for p in sorted(q for d in CODE_DIRS for q in (root / d).rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()[:12]
 
 
 def git_revision() -> str:

@@ -23,8 +23,9 @@ from fusions.encodings import POS_ENCODINGS
 from ablate import checkpoint as ck
 from ablate import config as C
 from ablate import data, dataset, evaluate as ev, train as tr
-from ablate.files import FileError, read_json, write_json_atomic
-from ablate.identity import dataset_key, git_revision, resolve_encodings, run_name, train_hash
+from ablate.files import FileError, ensure_dir, read_json, write_json_atomic
+from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage, read_stages,
+                             resolve_encodings, run_name, train_hash)
 
 
 def inapplicable_flags(fusion: str, pos_enc_given: bool, sensor_enc_given: bool) -> list[str]:
@@ -41,19 +42,6 @@ def inapplicable_flags(fusion: str, pos_enc_given: bool, sensor_enc_given: bool)
 # ---------------------------------------------------------------------------------------------
 # stages
 # ---------------------------------------------------------------------------------------------
-def _stages(run_dir: Path) -> dict:
-    try:
-        return read_json(run_dir / "stages.json", "stage markers") if (run_dir / "stages.json").exists() else {}
-    except FileError:
-        return {}      # markers only skip work: unreadable ones mean every stage is redone
-
-
-def _mark(run_dir: Path, stage: str, key: str, seconds: float) -> None:
-    st = _stages(run_dir)
-    st[stage] = {"key": key, "s": round(seconds, 2), "at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    write_json_atomic(run_dir / "stages.json", st)
-
-
 def _collect(cfg, run_dir: Path, stages: dict, progress: bool, log) -> float:
     dkey, ds_dir = dataset_key(cfg), data.dataset_dir(cfg)
     if stages.get("collect", {}).get("key") == dkey and (ds_dir / "manifest.json").exists():
@@ -64,7 +52,7 @@ def _collect(cfg, run_dir: Path, stages: dict, progress: bool, log) -> float:
     t0 = time.time()
     data.collect(cfg, progress=progress)
     seconds = round(time.time() - t0, 2)
-    _mark(run_dir, "collect", dkey, seconds)
+    mark_stage(run_dir, "collect", dkey, seconds)
     return seconds
 
 
@@ -80,26 +68,31 @@ def _train(cfg, run_dir: Path, stages: dict, progress: bool, log) -> dict:
     t0 = time.time()
     tr.train(cfg, data.dataset_dir(cfg), run_dir, progress=progress)
     timings = {"train_s": round(time.time() - t0, 2)}
-    _mark(run_dir, "train", thash, timings["train_s"])
+    mark_stage(run_dir, "train", thash, timings["train_s"])
     if resumed and stages["train"].get("s"):
         timings["train_s_before_resume"] = stages["train"]["s"]
     return timings
 
 
 def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log) -> tuple[dict, float]:
-    ckpt = run_dir / ck.CKPT
-    key, marker = ev.eval_key(cfg, ckpt, suite), f"evaluate:{suite}"
-    metrics_p = run_dir / "metrics.json"
+    """The run's evaluation on `suite` with cfg's settings: in the run directory for the
+    standard settings, in <run>/eval/<settings>/ for others (never over the standard one)."""
+    ckpt, out = run_dir / ck.CKPT, evaluation_dir(run_dir, cfg)
+    key = ev.eval_key(cfg, ckpt, suite)
+    marker = f"evaluate:{suite}" if out == run_dir else f"evaluate:{out.name}:{suite}"
+    metrics_p = out / "metrics.json"
     cur = read_json(metrics_p, "run metrics") if metrics_p.exists() else {}
-    if (stages.get(marker, {}).get("key") == key and (run_dir / "routes" / f"{suite}.jsonl").exists()
+    if (stages.get(marker, {}).get("key") == key and (out / "routes" / f"{suite}.jsonl").exists()
             and suite in cur.get("suites", {})):
         log(f"[{run_dir.name}] evaluate {suite}: done")
         return cur["suites"][suite], stages[marker]["s"]
-    log(f"[{run_dir.name}] evaluate {suite}")
+    log(f"[{run_dir.name}] evaluate {suite}" + ("" if out == run_dir else f" into {out}"))
+    if out != run_dir:
+        write_json_atomic(ensure_dir(out) / "config.json", C.to_dict(cfg))
     t0 = time.time()
-    result = ev.evaluate(cfg, ckpt, suite, run_dir, progress=progress)
+    result = ev.evaluate(cfg, ckpt, suite, out, progress=progress)
     seconds = round(time.time() - t0, 2)
-    _mark(run_dir, marker, key, seconds)
+    mark_stage(run_dir, marker, key, seconds)
     return result, seconds
 
 
@@ -114,7 +107,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     run_dir = Path(cfg.results_dir) / name
     run_dir.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
-    stages = _stages(run_dir)
+    stages = read_stages(run_dir)
     t_all = time.time()
     timings = {"collect_s": _collect(cfg, run_dir, stages, progress, log)}
     timings.update(_train(cfg, run_dir, stages, progress, log))
@@ -128,7 +121,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     ev.merge_metrics(run_dir, {
         "run": name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
         "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
-        "git_rev": git_revision(), "dataset": dataset_key(cfg), "train_hash": train_hash(cfg),
+        "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg), "train_hash": train_hash(cfg),
         "checkpoint_sha256": ck.read_sidecar(run_dir / ck.CKPT)["sha256"], "timings": timings})
     print(ev.summary_table(results, title=f"{name}"), flush=True)
     print("timings: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)

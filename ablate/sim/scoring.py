@@ -113,6 +113,7 @@ class RouteRecord:
     status: str = "Completed"
     duration_s: float = 0.0
     off_route_m: float = 0.0
+    repeat: int = 0              # evaluation repeat: the route driven with traffic seed eval.seed + repeat
 
     @property
     def km_driven(self) -> float:
@@ -134,7 +135,7 @@ class RouteRecord:
                    weather=d.get("weather", ""), daylight=d.get("daylight", ""),
                    length_m=float(d["length_m"]), completion=float(d["completion"]), events=events,
                    status=d.get("status", "Completed"), duration_s=float(d.get("duration_s", 0.0)),
-                   off_route_m=float(d.get("off_route_m", 0.0)))
+                   off_route_m=float(d.get("off_route_m", 0.0)), repeat=int(d.get("repeat", 0)))
 
 
 def off_route_m(rec: RouteRecord) -> float:
