@@ -20,6 +20,7 @@ from ablate.identity import DATA_VERSION
 from ablate.sim.sensors import BEV_CLIP
 
 ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
+BATCH_KEYS = ("camera", "lidar", "target_point", "speed", "waypoints", "route")    # what training reads
 
 
 class DataError(RuntimeError):
@@ -94,8 +95,8 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
         speed = rng.uniform(2.0, 10.0, n).astype(np.float32)
         curv = rng.uniform(-0.05, 0.05, n)
         s = speed[:, None] * WAYPOINT_DT * np.arange(1, T + 1)[None]          # arc length [n,T]
-        wp = np.stack([np.where(np.abs(curv[:, None]) > 1e-6, np.sin(curv[:, None] * s) / curv[:, None], s),
-                       np.where(np.abs(curv[:, None]) > 1e-6, (1 - np.cos(curv[:, None] * s)) / curv[:, None], 0)],
+        k, bent = curv[:, None], np.abs(curv[:, None]) > 1e-6
+        wp = np.stack([np.where(bent, np.sin(k * s) / k, s), np.where(bent, (1 - np.cos(k * s)) / k, 0)],
                       -1).astype(np.float32)
         arrays = {
             "camera": rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8),
@@ -135,6 +136,23 @@ def rotate_xy(xy: np.ndarray, theta: float) -> np.ndarray:
     return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1).astype(np.float32)
 
 
+def cos_sin(thetas: np.ndarray):
+    """[B] yaws -> ([B,1], [B,1]) float32 torch cos and sin, from `math` like `rotate_xy`
+    (numpy's vectorised cos may differ from it in the last bit)."""
+    import torch
+    cs = np.array([(math.cos(t), math.sin(t)) for t in thetas], np.float64).reshape(-1, 2)
+    cs = torch.from_numpy(cs.astype(np.float32))
+    return cs[:, :1], cs[:, 1:]
+
+
+def rotate_xy_batch(xy, cos, sin):
+    """[B,K,2] float32 torch points rotated by per-frame [B,1] float32 cos / sin: the float32
+    arithmetic of `rotate_xy`, so the results are bit-identical to it."""
+    import torch
+    x, y = xy[..., 0], xy[..., 1]                                             # [B,K]
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], -1)
+
+
 class YawAugment:
     """The scene seen by an ego yawed by -theta: every ego-frame point p becomes R(theta) p.
 
@@ -145,7 +163,8 @@ class YawAugment:
       border column. The angle is bounded so the shift stays within `max_shift_frac` of W.
     """
 
-    def __init__(self, calibration, max_yaw_deg: float = 5.0, prob: float = 0.9, max_shift_frac: float = 0.0625):
+    def __init__(self, calibration, max_yaw_deg: float = 5.0, prob: float = 0.9,
+                 max_shift_frac: float = 0.0625):
         self.cal = calibration
         self.prob = float(prob)
         f = float(calibration.K[0, 0])
@@ -188,6 +207,53 @@ class YawAugment:
         out["waypoints"] = rotate_xy(sample["waypoints"], theta)
         return out
 
+    # --- the same warp on a whole batch in torch (what training runs; the per-sample methods
+    # above are its reference): one gather per sensor per batch instead of ~10 numpy ops a frame.
+    def thetas(self, seed: int, epoch: int, indices) -> np.ndarray:
+        """[B] float64 yaws: the per-(seed, epoch, index) stream, so a frame gets the same yaw
+        whatever batch, worker or prefetch thread reads it."""
+        return np.array([self.sample(np.random.default_rng([seed, epoch, int(i)])) for i in indices])
+
+    def batch(self, b: dict, thetas: np.ndarray) -> dict:
+        """`b`: torch `camera` uint8 [B,3,H,W], `lidar` uint8 [B,2,Hb,Wb], `target_point` [B,2],
+        `waypoints` [B,T,2]; each frame warped by its yaw, bit-identical to `__call__`."""
+        cos, sin = cos_sin(thetas)                                            # [B,1] each
+        out = dict(b)
+        out["camera"] = self.camera_batch(b["camera"], thetas)
+        out["lidar"] = self.lidar_batch(b["lidar"], thetas)
+        out["target_point"] = rotate_xy_batch(b["target_point"][:, None], cos, sin)[:, 0]
+        out["waypoints"] = rotate_xy_batch(b["waypoints"], cos, sin)
+        return out
+
+    def lidar_source(self, thetas: np.ndarray):
+        """([B,Hb*Wb] int64 source cell of every output cell, [B,Hb*Wb] bool inside the grid),
+        the float32 rotation and float64 flooring of `lidar` so the cells match it exactly."""
+        import torch
+        cos, sin = cos_sin(-thetas)                                           # [B,1] each
+        src = rotate_xy_batch(torch.from_numpy(self.centres)[None], cos, sin).double()   # [B,N,2]
+        (hb, wb), (rx, ry) = self.cal.bev_hw, self.cal.bev_res
+        row = torch.floor((self.cal.bev_x_range[1] - src[..., 0]) / rx).long()
+        col = torch.floor((self.cal.bev_y_range[1] - src[..., 1]) / ry).long()
+        ok = (row >= 0) & (row < hb) & (col >= 0) & (col < wb)
+        return torch.where(ok, row * wb + col, 0), ok
+
+    def lidar_batch(self, bev, thetas: np.ndarray):
+        """[B,C,Hb,Wb] -> the same shape, out(p) = in(R(-theta) p), zero outside the grid."""
+        import torch
+        n, c = bev.shape[:2]
+        idx, ok = self.lidar_source(thetas)                                   # [B,N]
+        flat = bev.reshape(n, c, -1)                                          # [B,C,N]
+        out = torch.gather(flat, 2, idx[:, None].expand(-1, c, -1)) * ok[:, None]
+        return out.reshape(bev.shape).to(bev.dtype)
+
+    def camera_batch(self, img, thetas: np.ndarray):
+        """[B,3,H,W] -> columns shifted by round(f tan theta) per frame, border column repeated."""
+        import torch
+        n, c, h, w = img.shape
+        du = torch.tensor([int(round(self.f * math.tan(t))) for t in thetas])  # [B]
+        src = (torch.arange(w)[None] + du[:, None]).clamp(0, w - 1)           # [B,W]
+        return torch.gather(img, 3, src[:, None, None].expand(n, c, h, w))
+
 
 # ---------------------------------------------------------------------------------------------
 # the dataset
@@ -201,6 +267,8 @@ class ShardDataset:
     `lidar` float32 [2,Hb,Wb] (counts / 5), `target_point` [2], `speed` [], `waypoints` [T,2],
     plus `route` (int). With `augment` a YawAugment is applied with a per-(seed, epoch, index)
     random stream, so an epoch is the same whatever the loader's worker count.
+    `__getitems__` reads a whole batch at once (what the trainer's DataLoader calls, with
+    `collate_fn=pass_batch`): the same tensors, stacked, at a fraction of the cost.
     """
 
     def __init__(self, root, routes=None, augment: YawAugment | None = None, seed: int = 0,
@@ -265,6 +333,42 @@ class ShardDataset:
             "waypoints": torch.from_numpy(np.asarray(s["waypoints"], np.float32)),
             "route": int(s["route"]),
         }
+
+    def raw_batch(self, indices) -> dict:
+        """Frames `indices` stacked as stored (uint8 sensors): one fancy-index read of each
+        memory-mapped array per shard, instead of eight small copies per frame."""
+        idx = np.asarray(indices, np.int64)                                    # [B]
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            raise IndexError(f"frame indices outside 0..{len(self) - 1}")
+        shard = np.searchsorted(self.offsets, idx, side="right") - 1
+        out: dict = {}
+        for si in np.unique(shard):
+            at = np.flatnonzero(shard == si)                                  # batch positions
+            a = self._arrays(int(si))
+            rows = idx[at] - self.offsets[si]
+            for k in BATCH_KEYS:
+                if k not in out:
+                    out[k] = np.empty((len(idx),) + a[k].shape[1:], a[k].dtype)
+                out[k][at] = a[k][rows]
+        return out
+
+    def __getitems__(self, indices) -> dict:
+        """A whole batch, bit-identical to stacking `self[i]` (what the DataLoader's default
+        collation did), augmented in one warp per sensor (`YawAugment.batch`)."""
+        import torch
+        b = {k: torch.from_numpy(v) for k, v in self.raw_batch(indices).items()}
+        if self.augment is not None:
+            b = self.augment.batch(b, self.augment.thetas(self.seed, self.epoch, indices))
+        b["lidar"] = b["lidar"].float() / BEV_CLIP                             # [B,2,Hb,Wb] counts / 5
+        for k in ("target_point", "speed", "waypoints"):
+            b[k] = b[k].float()
+        b["route"] = b["route"].long()
+        return b
+
+
+def pass_batch(batch: dict) -> dict:
+    """The DataLoader `collate_fn` of `ShardDataset.__getitems__`, whose batches come stacked."""
+    return batch
 
 
 def split_routes(manifest: dict, val_fraction: float, salt: int = 0) -> tuple[list[int], list[int]]:

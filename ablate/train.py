@@ -22,8 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config as C
-from ablate.checkpoint import CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint, save_checkpoint
-from ablate.dataset import DataError, ShardDataset, YawAugment, load_manifest, split_routes
+from ablate.checkpoint import (CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
+                               save_checkpoint)
+from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, pass_batch,
+                            split_routes)
 from ablate.files import atomic_write, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_name, train_hash
 from ablate.schedules import lr_factor
@@ -53,10 +55,11 @@ def cpu_has_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def autocast_ctx(cfg, device):
+def autocast_ctx(cfg, device, bf16: bool | None = None):
+    """bf16 autocast if `bf16` (default: `train.bf16`) and the device has native bf16."""
     import contextlib
     import torch
-    if not cfg.train.bf16:
+    if not (cfg.train.bf16 if bf16 is None else bf16):
         return contextlib.nullcontext()
     if device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
@@ -141,12 +144,44 @@ def make_optimizer(params, lr: float, weight_decay: float, device):
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
 
 
+class TrainStep:
+    """The trainer's optimiser step on one batch: autocast forward, eq. 2 loss in fp32, a
+    finiteness check, backward, gradient-norm clip, fused AdamW. Apart from `Trainer` so that
+    `ablate bench model` times exactly this; `bf16` may be flipped between steps (the bench)."""
+
+    def __init__(self, cfg, model, device):
+        import torch
+        self.cfg, self.device, self.bf16 = cfg, device, bool(cfg.train.bf16)
+        self.model = model.to(device)
+        if device.type == "cpu":
+            # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
+            self.model.to(memory_format=torch.channels_last)
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        self.opt = make_optimizer(self.params, cfg.train.lr, cfg.train.weight_decay, device)
+
+    def __call__(self, b: dict, lr: float):
+        """Returns the loss tensor []; a non-finite loss is returned before any update."""
+        import torch
+        for group in self.opt.param_groups:
+            group["lr"] = lr
+        with autocast_ctx(self.cfg, self.device, self.bf16):
+            pred = self.model(b)
+        loss = waypoint_loss(pred, b["waypoints"])
+        if not torch.isfinite(loss):
+            return loss
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.cfg.train.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
+        self.opt.step()
+        return loss
+
+
 class Trainer:
     """One training run of `cfg` on a dataset into `run_dir`: built by `train`, in pieces so that
     each step (data, resume, one epoch, the checkpoint) reads on its own."""
 
     def __init__(self, cfg, dataset_dir, run_dir, model=None, progress: bool = True):
-        import torch
         self.cfg, self.progress = resolve_encodings(cfg), progress
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -155,12 +190,8 @@ class Trainer:
         self.thash = train_hash(cfg)
         self.epochs = int(cfg.train.epochs)
         seed_everything(int(cfg.seed))
-        self.model = (build_model(self.cfg) if model is None else model).to(self.device)
-        if self.device.type == "cpu":
-            # oneDNN convolutions run ~25 % faster in NHWC on CPU (measured on the quick model)
-            self.model.to(memory_format=torch.channels_last)
-        self.params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = make_optimizer(self.params, cfg.train.lr, cfg.train.weight_decay, self.device)
+        self.stepper = TrainStep(self.cfg, build_model(self.cfg) if model is None else model, self.device)
+        self.model, self.opt = self.stepper.model, self.stepper.opt
         self._load_data(Path(dataset_dir))
         self.history: list[dict] = []
         self.start_epoch = 0
@@ -170,8 +201,8 @@ class Trainer:
         from fusions.calibration import Calibration
         cfg = self.cfg
         self.train_routes, self.val_routes = split_routes(load_manifest(root), cfg.train.val_fraction)
-        aug = (YawAugment(Calibration.from_sensor_config(cfg.sensors), cfg.data.aug_yaw_deg, cfg.data.aug_prob)
-               if cfg.data.augment else None)
+        calib = Calibration.from_sensor_config(cfg.sensors)
+        aug = YawAugment(calib, cfg.data.aug_yaw_deg, cfg.data.aug_prob) if cfg.data.augment else None
         self.train_ds = ShardDataset(root, routes=self.train_routes, augment=aug, seed=int(cfg.seed))
         self.val_ds = ShardDataset(root, routes=self.val_routes, verify=True) if self.val_routes else None
         if len(self.train_ds) == 0:
@@ -181,8 +212,10 @@ class Trainer:
         self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
 
     def _loader(self, ds, **kw):
+        """Whole batches from `ShardDataset.__getitems__` (read and augmented at once), no
+        per-frame collation."""
         from torch.utils.data import DataLoader
-        return DataLoader(ds, batch_size=int(self.cfg.train.batch_size),
+        return DataLoader(ds, batch_size=int(self.cfg.train.batch_size), collate_fn=pass_batch,
                           num_workers=int(self.cfg.train.loader_workers), persistent_workers=False,
                           pin_memory=self.device.type == "cuda", **kw)
 
@@ -250,22 +283,13 @@ class Trainer:
     def step(self, b: dict, lr: float, epoch: int, bi: int) -> float:
         """One optimiser step on batch `b`; a non-finite loss stops training with a message."""
         import torch
-        for group in self.opt.param_groups:
-            group["lr"] = lr
-        with autocast_ctx(self.cfg, self.device):
-            pred = self.model(b)
-        loss = waypoint_loss(pred, b["waypoints"])
+        loss = self.stepper(b, lr)
         if not torch.isfinite(loss):
             last = self.history[-1]["epoch"] if self.history else 0
             where = (f"the last good checkpoint (epoch {last}) is kept at {self.ckpt}" if self.ckpt.exists()
                      else "no checkpoint was written yet")
             raise TrainingDiverged(f"training diverged: loss is {loss.item()} at epoch {epoch + 1}, "
                                    f"batch {bi + 1}; stopped, {where}. Try a lower train.lr")
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.cfg.train.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(self.params, self.cfg.train.grad_clip)
-        self.opt.step()
         return loss.item()
 
     def _record(self, epoch: int, loss: float, val: float, lr: float, n: int, dt: float) -> None:
@@ -279,18 +303,21 @@ class Trainer:
         cfg, done = self.cfg, epoch + 1 >= self.epochs
         state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": self.epochs, "fusion": cfg.fusion,
                  "train_hash": self.thash, "config": C.to_dict(cfg), "model": self.model.state_dict(),
-                 "optimizer": self.opt.state_dict(), "history": self.history, "rng_torch": torch.get_rng_state(),
-                 "train_routes": self.train_routes, "val_routes": self.val_routes, "threads": self.threads}
-        save_checkpoint(self.ckpt, state, {"epoch": epoch + 1, "epochs": self.epochs, "complete": done,
-                                           "train_hash": self.thash, "fusion": cfg.fusion, "threads": self.threads,
-                                           "train_loss": row["train_loss"], "val_loss": row["val_loss"]})
+                 "optimizer": self.opt.state_dict(), "history": self.history,
+                 "rng_torch": torch.get_rng_state(), "train_routes": self.train_routes,
+                 "val_routes": self.val_routes, "threads": self.threads}
+        side = {"epoch": epoch + 1, "epochs": self.epochs, "complete": done, "train_hash": self.thash,
+                "fusion": cfg.fusion, "threads": self.threads, "train_loss": row["train_loss"],
+                "val_loss": row["val_loss"]}
+        save_checkpoint(self.ckpt, state, side)
         write_curves(self.run_dir / CURVES, self.history)
         if self.progress:
             print(f"epoch {epoch + 1}/{self.epochs}: train L1 {row['train_loss']:.4f}  val L1 {val:.4f}  "
                   f"lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
 
 
-def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None, stop_after_epoch: int | None = None) -> Path:
+def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None,
+          stop_after_epoch: int | None = None) -> Path:
     """Train (or resume training) `cfg` on the dataset; returns the checkpoint path.
 
     `model` overrides the model built from the config (tests); `stop_after_epoch` stops
