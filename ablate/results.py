@@ -38,10 +38,12 @@ Statistics (percentile intervals with scipy.stats.bootstrap; docs/statistics.md)
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +51,7 @@ import pandas as pd
 from scipy import stats
 
 from ablate import config as C
+from ablate.files import read_json, sha256_file
 from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, aggregate, off_route_m, score_route
 from fusions import registry
 
@@ -138,16 +141,85 @@ def default_order(methods) -> list[str]:
     return sorted(dict.fromkeys(methods), key=lambda m: _row_key(m, rows))
 
 
+# --------------------------------------------------------------------------- validation
+class ResultsError(ValueError):
+    """Results that cannot be read, or runs that cannot be pooled, as they are. The message
+    names the file (and the line, record or column) or the runs, and what is wrong."""
+
+
+#: Ranges of the suite metrics; every per-km rate (and OR, a percentage) is >= 0.
+SCORE_RANGES = {"DS": (0.0, 100.0), "RC": (0.0, 100.0), "IS": (0.0, 1.0)}
+
+
+def metric_range(key: str) -> tuple[float, float]:
+    return SCORE_RANGES.get(key, (0.0, math.inf))
+
+
+def _range_text(lo: float, hi: float) -> str:
+    return f">= {lo:g}" if math.isinf(hi) else f"in [{lo:g}, {hi:g}]"
+
+
+def checked_number(where: str, key: str, value, lo: float = 0.0, hi: float = math.inf) -> float:
+    """`value` as a float when it is a finite number in [lo, hi]; else ResultsError naming `where`.
+    Text and booleans are not numbers here (a JSON "40" is a writer's bug, not a score)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ResultsError(f"{where}: {key} = {value!r} is not a finite number")
+    if not lo <= value <= hi:
+        raise ResultsError(f"{where}: {key} = {value!r} is out of range (must be {_range_text(lo, hi)})")
+    return float(value)
+
+
+def checked_metric(where: str, key: str, value) -> float:
+    return checked_number(where, key, value, *metric_range(key))
+
+
+def _checked_count(where: str, key: str, value) -> int:
+    v = checked_number(where, key, value)
+    if not v.is_integer():
+        raise ResultsError(f"{where}: {key} = {value!r} is not a whole number")
+    return int(v)
+
+
+def _read_object(path: Path, what: str) -> dict:
+    data = read_json(path, what, error=ResultsError)
+    if not isinstance(data, dict):
+        raise ResultsError(f"{what} {path} holds a JSON {type(data).__name__}, not an object")
+    return data
+
+
+def _read_text(path: Path, what: str) -> str:
+    try:
+        return Path(path).read_text()
+    except FileNotFoundError as e:
+        raise ResultsError(f"{what} {path} does not exist") from e
+    except (OSError, UnicodeDecodeError) as e:
+        raise ResultsError(f"{what} {path} cannot be read: {e}") from e
+
+
 # --------------------------------------------------------------------------- run directories
+#: Where `ablate run` writes a run's evaluations with non-standard settings (<run>/eval/<key>/).
+EVAL_DIR = "eval"
+
+
+def is_evaluation_dir(d: Path) -> bool:
+    """`<run>/eval/<key>/`: an evaluation with other settings than the run's standard one."""
+    return d.parent.name == EVAL_DIR and (d.parent.parent / "metrics.json").is_file()
+
+
 def find_run_dirs(paths) -> list[Path]:
-    """Run directories (those holding metrics.json) at or one level below each path."""
-    out = []
+    """Run directories (those holding metrics.json) at or one level below each path. A run's
+    `eval/` evaluations are read only when a path names them (`<run>/eval/<key>` or
+    `<run>/eval`); a directory given twice (under any spelling) is read once."""
+    out = {}
     for p in map(Path, [paths] if isinstance(paths, (str, Path)) else paths):
-        if (p / "metrics.json").is_file():
-            out.append(p)
-        elif p.is_dir():
-            out += sorted(q.parent for q in p.glob("*/metrics.json"))
-    return list(dict.fromkeys(out))
+        if not p.exists():
+            raise ValueError(f"no results in {p}: it does not exist")
+        found = [p] if (p / "metrics.json").is_file() else sorted(q.parent for q in p.glob("*/metrics.json"))
+        if not found:
+            raise ValueError(f"no results in {p}: no run directory (with a metrics.json) at or one level "
+                             "below it")
+        out.update((d.resolve(), d) for d in found)
+    return list(out.values())
 
 
 def _flatten(d: dict, prefix="") -> dict:
@@ -160,18 +232,54 @@ def _flatten(d: dict, prefix="") -> dict:
     return out
 
 
-def _read_json(path: Path) -> dict:
+_ROUTE_NUMBERS = {"length_m": (0.0, math.inf), "completion": (0.0, 1.0)}            # required
+_ROUTE_OPTIONAL = {"duration_s": (0.0, math.inf), "off_route_m": (0.0, math.inf)}
+
+
+def _check_route_dict(where: str, d, suite: str) -> None:
+    if not isinstance(d, dict):
+        raise ResultsError(f"{where}: a route record must be a JSON object, got {type(d).__name__}")
+    missing = [k for k in ("suite", "route_id", *_ROUTE_NUMBERS) if k not in d]
+    if missing:
+        raise ResultsError(f"{where}: route record without {', '.join(missing)}")
+    if d["suite"] != suite:
+        raise ResultsError(f"{where}: a record of suite {d['suite']!r} in the routes file of {suite!r}")
+    for k, (lo, hi) in _ROUTE_NUMBERS.items():
+        checked_number(where, k, d[k], lo, hi)
+    for k, (lo, hi) in _ROUTE_OPTIONAL.items():
+        if k in d:
+            checked_number(where, k, d[k], lo, hi)
+    for j, ev in enumerate(d.get("events") or []):
+        if isinstance(ev, dict) and "value" in ev:
+            checked_number(f"{where}, event {j}", "value", ev["value"])
+
+
+def _route_record(path: Path, n: int, line: str, suite: str) -> RouteRecord:
+    where = f"routes file {path} line {n}"
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        return {}
+        d = json.loads(line)
+    except ValueError as e:
+        raise ResultsError(f"{where} is not valid JSON (truncated or corrupted?): {e}; "
+                           "evaluate the suite again to rewrite it") from e
+    _check_route_dict(where, d, suite)
+    where += f" (route {d['route_id']})"
+    try:
+        return RouteRecord.from_dict(d)
+    except KeyError as e:
+        raise ResultsError(f"{where}: an event without key {e}") from e
+    except (TypeError, ValueError) as e:
+        raise ResultsError(f"{where}: {e}") from e
 
 
 def read_routes(run_dir: Path, suite: str) -> list[RouteRecord]:
+    """The finished route records of `suite` in a run (or evaluation) directory, each checked;
+    [] when it has no routes file for the suite. The `.<suite>.partial.jsonl` of a running
+    evaluation is not read; a cut-off line in a finished file is corruption."""
     f = Path(run_dir) / "routes" / f"{suite}.jsonl"
     if not f.is_file():
         return []
-    return [RouteRecord.from_dict(json.loads(line)) for line in f.read_text().splitlines() if line.strip()]
+    text = _read_text(f, "routes file")
+    return [_route_record(f, n, line, suite) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
 
 
 def route_row(rec: RouteRecord) -> dict:
@@ -187,10 +295,11 @@ def route_row(rec: RouteRecord) -> dict:
 
 @dataclass
 class Results:
-    """The two frames of a set of sources."""
+    """The two frames of a set of sources, and the warnings met while reading them."""
 
     runs: pd.DataFrame
     routes: pd.DataFrame
+    warnings: list = field(default_factory=list)
 
     def suites(self) -> list[str]:
         return list(dict.fromkeys(self.runs["suite"]))
@@ -222,60 +331,275 @@ def _varying_fields(flats) -> list[str]:
                   if len({json.dumps(f.get(k), sort_keys=True) for f in flats}) > 1)
 
 
-def _run_rows(d: Path, metrics: dict, config: dict, flat: dict, varying) -> tuple[list, list]:
+@dataclass
+class RunDir:
+    """One run directory, or one `<run>/eval/<key>/` evaluation of it, as read from disk."""
+
+    dir: Path
+    metrics: dict
+    config: dict
+    flat: dict
+    evaluation: str = ""          # what differs from the standard evaluation ("" for the standard one)
+
+    @property
+    def name(self) -> str:
+        return str(self.metrics.get("run") or self.dir.name)
+
+
+def _standard_setting(key: str, value, flat_config: dict) -> bool:
+    """An evaluation setting with the value of the run's own (standard) config, or unset."""
+    short = key.rpartition(".")[2]
+    same_field = [v for k, v in flat_config.items() if k == key or k.rpartition(".")[2] == short]
+    if same_field:
+        return any(json.dumps(v, sort_keys=True) == json.dumps(value, sort_keys=True) for v in same_field)
+    return value is None or value is False or value == "none"
+
+
+def evaluation_label(metrics: dict, flat_config: dict, d: Path) -> str:
+    """"route_seed=7" for an evaluation in <run>/eval/<key>/: the settings its `evaluation`
+    (or `eval_key`) description gives that differ from the run's config; the directory name
+    when the description says nothing more."""
+    desc = metrics.get("evaluation")
+    desc = desc if isinstance(desc, dict) else metrics.get("eval_key")
+    parts = []
+    if isinstance(desc, dict):
+        parts = [f"{k.rpartition('.')[2]}={v}" for k, v in sorted(desc.items())
+                 if k not in ("suite", "suites", "agent") and not _standard_setting(k, v, flat_config)]
+    return " ".join(parts) or d.name
+
+
+def read_run_dir(d: Path) -> RunDir:
+    """metrics.json and config.json of a run directory (for an evaluation directory: its own
+    metrics over the run's identity, and the run's config), each checked to be a JSON object."""
+    if not is_evaluation_dir(d):
+        config = _read_object(d / "config.json", "run config")
+        return RunDir(d, _read_object(d / "metrics.json", "run metrics"), config, _flatten(config))
+    run = d.parent.parent
+    identity = {k: v for k, v in _read_object(run / "metrics.json", "run metrics").items() if k != "suites"}
+    metrics = {**identity, **_read_object(d / "metrics.json", "evaluation metrics")}
+    config = _read_object(run / "config.json", "run config")
+    flat = _flatten(config)
+    return RunDir(d, metrics, config, flat, evaluation_label(metrics, flat, d))
+
+
+def _checked_suite_metrics(path: Path, suite: str, entry) -> dict:
+    """A `suites` entry of metrics.json: every metric present, finite and in range."""
+    where = f"run metrics {path}, suite {suite}"
+    if not isinstance(entry, dict):
+        raise ResultsError(f"{where}: expected an object of metrics, got {entry!r}")
+    missing = [k for k in (*METRICS, "km_driven", "n_routes") if k not in entry]
+    if missing:
+        raise ResultsError(f"{where}: missing key(s) {', '.join(missing)}")
+    n = _checked_count(where, "n_routes", entry["n_routes"])
+    if n == 0:
+        raise ResultsError(f"{where}: n_routes is 0, no route was evaluated")
+    out = {k: checked_metric(where, k, entry[k]) for k in METRICS}
+    out.update(km_driven=checked_number(where, "km_driven", entry["km_driven"]), n_routes=n)
+    return out
+
+
+def _suite_metrics(run: RunDir, suite: str, recs: list) -> dict:
+    """The suite metrics of a run: from metrics.json (checked against its routes file), or
+    aggregated from the routes file when metrics.json has no entry for the suite."""
+    path, routes_file = run.dir / "metrics.json", run.dir / "routes" / f"{suite}.jsonl"
+    entry = (run.metrics.get("suites") or {}).get(suite)
+    if entry is None:
+        if not recs:
+            raise ResultsError(f"routes file {routes_file} holds no route records")
+        return aggregate(recs)
+    m = _checked_suite_metrics(path, suite, entry)
+    if routes_file.is_file() and len(recs) != m["n_routes"]:
+        raise ResultsError(f"run metrics {path} gives {m['n_routes']} routes of {suite}, its routes file "
+                           f"{routes_file} holds {len(recs)} (one of them truncated or out of date?)")
+    return m
+
+
+def _run_identity(run: RunDir) -> tuple[str, object, object, int]:
+    """(fusion, pos_enc, sensor_enc, seed) of a run, checked."""
+    m, flat = run.metrics, run.flat
+    where = f"run metrics {run.dir / 'metrics.json'}"
+    fusion = m.get("fusion") or run.config.get("fusion")
+    if not isinstance(fusion, str) or not fusion:
+        raise ResultsError(f"{where}: no fusion (neither metrics.json nor config.json names one)")
+    seed = m.get("seed", run.config.get("seed"))
+    if seed is None:
+        raise ResultsError(f"{where}: no seed (neither metrics.json nor config.json gives one)")
+    seed = _checked_count(where, "seed", seed)
+    pos_enc = m.get("pos_enc", flat.get("model.pos_enc"))
+    sensor_enc = m.get("sensor_enc", flat.get("model.sensor_enc"))
+    return fusion, pos_enc, sensor_enc, seed
+
+
+def run_method(run: RunDir, varying) -> str:
+    fusion, pe, se, _ = _run_identity(run)
+    mid = method_id(fusion, pe, se, {k: run.flat.get(k) for k in varying})
+    return f"{mid} [{run.evaluation}]" if run.evaluation else mid
+
+
+def _run_rows(run: RunDir, mid: str) -> tuple[list, list]:
     """(runs rows, routes rows) of one run directory: one runs row per suite it has results for."""
-    fusion = metrics.get("fusion") or config.get("fusion", "unknown")
-    pe = metrics.get("pos_enc", flat.get("model.pos_enc"))
-    se = metrics.get("sensor_enc", flat.get("model.sensor_enc"))
-    seed = metrics.get("seed", config.get("seed"))
-    mid = method_id(fusion, pe, se, {k: flat.get(k) for k in varying})
-    name = metrics.get("run", d.name)
-    suites = metrics.get("suites", {})
+    d, (fusion, pe, se, seed) = run.dir, _run_identity(run)
+    suites = run.metrics.get("suites") or {}
+    if not isinstance(suites, dict):
+        raise ResultsError(f"run metrics {d / 'metrics.json'}: `suites` is not an object")
     finished = [p.stem for p in sorted((d / "routes").glob("*.jsonl")) if not p.name.startswith(".")]
     runs, routes = [], []
     for suite in dict.fromkeys(list(suites) + finished):      # .<suite>.partial.jsonl: mid-evaluation
         recs = read_routes(d, suite)
-        m = dict(suites.get(suite) or {})
-        if not m and recs:
-            m = aggregate(recs)
-        runs.append({"run": name, "method": mid, "fusion": fusion, "pos_enc": pe, "sensor_enc": se,
+        m = _suite_metrics(run, suite, recs)
+        runs.append({"run": run.name, "method": mid, "fusion": fusion, "pos_enc": pe, "sensor_enc": se,
                      "seed": seed, "suite": suite, "source": str(d),
                      **{k: m.get(k, np.nan) for k in (*METRICS, "km_driven", "n_routes")}})
-        routes += [{"run": name, "method": mid, "seed": seed, **route_row(r)} for r in recs]
+        routes += [{"run": run.name, "method": mid, "seed": seed, **route_row(r)} for r in recs]
     return runs, routes
 
 
-def load_runs(paths) -> Results:
-    """Read run directories (or roots holding them) into the runs and routes frames."""
-    metas = []
-    for d in find_run_dirs(paths):
-        config = _read_json(d / "config.json")
-        metas.append((d, _read_json(d / "metrics.json"), config, _flatten(config)))
-    varying = _varying_fields([m[3] for m in metas])
+# --------------------------------------------------------------------------- pooling checks
+def refuse_duplicate_runs(runs: list[RunDir], mids: list[str]) -> None:
+    """Two directories of one run (a copy, or a rerun of the same method and seed) would count
+    as two seeds: refuse them, naming both."""
+    seen: dict = {}
+    for run, mid in zip(runs, mids):
+        seed = _run_identity(run)[3]
+        for key, what in ((("run", run.name, run.evaluation), f"run {run.name}"),
+                          (("seed", mid, seed), f"method {method_label(mid)}, seed {seed}")):
+            if key in seen:
+                same = seen[key].metrics.get("checkpoint_sha256") == run.metrics.get("checkpoint_sha256")
+                why = "copies of one run (same checkpoint)" if same else "the same seed twice"
+                raise ResultsError(f"{seen[key].dir} and {run.dir} are both {what}: {why} would count as "
+                                   "two seeds; give each run once")
+            seen[key] = run
+
+
+def revision(run: RunDir) -> str:
+    """The code a run was made with, as metrics.json records it."""
+    m = run.metrics
+    parts = [f"code_hash {m['code_hash']}"] if m.get("code_hash") else []
+    return ", ".join(parts + [f"git_rev {m.get('git_rev') or 'unknown'}"])
+
+
+def made_differently(a: RunDir, b: RunDir) -> bool:
+    """Different code trees (code_hash when both runs have it, else git_rev, compared as
+    written: "0974e22-dirty" is not "0974e22") or different datasets."""
+    ma, mb = a.metrics, b.metrics
+    if ma.get("code_hash") and mb.get("code_hash"):
+        code = ma["code_hash"] != mb["code_hash"]
+    else:
+        code = str(ma.get("git_rev")) != str(mb.get("git_rev"))
+    return code or bool(ma.get("dataset") and mb.get("dataset") and ma["dataset"] != mb["dataset"])
+
+
+def mixed_runs(runs: list[RunDir], mids: list[str]) -> list[str]:
+    """One message per method whose runs were made from different code or data."""
+    by_method: dict = {}
+    for run, mid in zip(runs, mids):
+        by_method.setdefault(mid, []).append(run)
+    out = []
+    for mid, group in by_method.items():
+        if any(made_differently(group[0], r) for r in group[1:]):
+            listed = "; ".join(f"{r.dir} ({revision(r)}, dataset {r.metrics.get('dataset', 'unknown')})"
+                               for r in group)
+            out.append(f"runs of {method_label(mid)} made from different code or data: {listed}")
+    return out
+
+
+def load_runs(paths, allow_mixed: bool = False) -> Results:
+    """Read run directories (or roots holding them) into the runs and routes frames. Refuses
+    two directories of one run, and runs of one method made from different code or data
+    unless `allow_mixed` (then they are listed in `Results.warnings`)."""
+    dirs = [read_run_dir(d) for d in find_run_dirs(paths)]
+    varying = _varying_fields([r.flat for r in dirs])
+    mids = [run_method(r, varying) for r in dirs]
+    refuse_duplicate_runs(dirs, mids)
+    mixed = mixed_runs(dirs, mids)
+    if mixed and not allow_mixed:
+        raise ResultsError(f"{mixed[0]}; pool them anyway with --allow-mixed, or rerun them from one "
+                           "revision")
     runs, routes = [], []
-    for meta in metas:
-        r, rr = _run_rows(*meta, varying)
+    for run, mid in zip(dirs, mids):
+        r, rr = _run_rows(run, mid)
         runs += r
         routes += rr
-    return Results(_frame(runs, RUN_COLUMNS), _frame(routes, ROUTE_COLUMNS))
+    return Results(_frame(runs, RUN_COLUMNS), _frame(routes, ROUTE_COLUMNS), [f"pooled: {m}" for m in mixed])
 
 
 # --------------------------------------------------------------------------- importers
+def _csv_table(path: Path) -> tuple[list[str], list[tuple[int, dict]]]:
+    """(header, [(line number, row)]) of a summary CSV; a row with another number of fields
+    than the header (a cut-off last line) is refused."""
+    text = _read_text(path, "summary CSV")
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader, [])]
+        rows = []
+        for row in reader:
+            if not any(c.strip() for c in row):
+                continue
+            if len(row) != len(header):
+                raise ResultsError(f"summary CSV {path} line {reader.line_num}: {len(row)} fields, the "
+                                   f"header has {len(header)} (truncated or corrupted?)")
+            rows.append((reader.line_num, dict(zip(header, row))))
+    except csv.Error as e:
+        raise ResultsError(f"summary CSV {path} line {reader.line_num}: {e} (truncated or corrupted?)") from e
+    missing = [c for c in CSV_COLUMNS if c not in header]
+    if missing:
+        raise ResultsError(f"summary CSV {path}: missing CSV column(s) {', '.join(missing)} "
+                           f"(expected {','.join(CSV_COLUMNS)})")
+    return header, rows
+
+
+def _csv_number(where: str, key: str, text: str, lo: float, hi: float) -> float:
+    """An empty cell is a missing value; anything else must be a finite number in range."""
+    if not text.strip():
+        return np.nan
+    try:
+        value = float(text)
+    except ValueError:
+        raise ResultsError(f"{where}: {key} = {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ResultsError(f"{where}: {key} = {text!r} is not a finite number")
+    return checked_number(where, key, value, lo, hi)
+
+
+def _csv_record(path: Path, line: int, row: dict) -> dict:
+    where = f"summary CSV {path} line {line}"
+    for k in ("method", "suite"):
+        if not row[k].strip():
+            raise ResultsError(f"{where}: empty {k}")
+    seed = _csv_number(where, "seed", row["seed"], 0.0, math.inf)
+    if not (math.isnan(seed) or seed.is_integer()):
+        raise ResultsError(f"{where}: seed = {row['seed']!r} is not a whole number")
+    out = {**row, "method": canonical_method(row["method"]), "suite": row["suite"].strip(), "seed": seed}
+    out.update({k: _csv_number(where, k, row[k], *metric_range(k)) for k in METRICS})
+    return out
+
+
+def _refuse_duplicate_rows(path: Path, records: list[tuple[int, dict]]) -> None:
+    seen = {}
+    for line, r in records:
+        seed = "" if math.isnan(r["seed"]) else int(r["seed"])
+        key = (r["method"], r["suite"], seed)
+        if key in seen:
+            shown = "(empty)" if seed == "" else seed
+            raise ResultsError(f"summary CSV {path}: lines {seen[key]} and {line} are both method "
+                               f"{r['method']}, suite {r['suite']}, seed {shown}: one row per method, suite "
+                               "and seed")
+        seen[key] = line
+
+
 def load_csv(path) -> Results:
     """A summary CSV with the columns ``method,suite,seed,DS,RC,IS,Ped,...,Block``.
 
-    ``seed`` may be empty (one row per method and suite, e.g. numbers from a paper); extra
-    columns are kept. Methods named like the paper's rows ("TransFuser", "Ours") map to their
-    method ids so the default labels and the baseline/ours split apply."""
-    df = pd.read_csv(path, dtype={"method": str, "suite": str})
-    missing = [c for c in CSV_COLUMNS if c not in df.columns]
-    if missing:
-        raise ValueError(f"{path}: missing CSV column(s) {', '.join(missing)} "
-                         f"(expected {','.join(CSV_COLUMNS)})")
-    df["method"] = df["method"].map(canonical_method)
-    df["seed"] = pd.to_numeric(df["seed"], errors="coerce")
-    for m in METRICS:
-        df[m] = pd.to_numeric(df[m], errors="coerce")
+    ``seed`` may be empty (one row per method and suite, e.g. numbers from a paper); an empty
+    metric cell is a missing value; every other cell must be a number in range (DS and RC in
+    [0, 100], IS in [0, 1], rates >= 0). Extra columns are kept as text. Methods named like the
+    paper's rows ("TransFuser", "Ours") map to their method ids so the default labels and the
+    baseline/ours split apply."""
+    path = Path(path)
+    _, rows = _csv_table(path)
+    records = [(line, _csv_record(path, line, row)) for line, row in rows]
+    _refuse_duplicate_rows(path, records)
+    df = _frame([r for _, r in records], list(CSV_COLUMNS))
     df["run"] = [f"{m}@{'' if pd.isna(s) else int(s)}" for m, s in zip(df["method"], df["seed"])]
     df["fusion"] = df["method"].str.split(",").str[0]
     df["source"] = str(path)
@@ -287,37 +611,90 @@ CARLA_KEYS = {
     "red_light": "Red", "outside_route_lanes": "OR", "route_dev": "Dev", "route_timeout": "TO",
     "vehicle_blocked": "Block",
 }
+CARLA_SCORES = {"score_route": "RC", "score_penalty": "IS", "score_composed": "DS"}
 _FLOAT = re.compile(r"\d+\.\d+|\d+")
+#: How far score_composed may be from score_route x score_penalty (rounding by other writers).
+DS_TOLERANCE = 0.01
 
 
-def _carla_off_route_m(messages) -> float:
-    """Metres off-route from "...outside its route lanes for about 12.3 meters (..%...)"."""
-    total = 0.0
-    for msg in messages or []:
-        if isinstance(msg, dict):  # some forks store dicts
-            total += float(msg.get("distance", msg.get("meters", 0.0)))
-            continue
-        m = _FLOAT.search(str(msg))
-        if m:
-            total += float(m.group(0))
-    return total
+def _off_route_metres(where: str, msg) -> float:
+    """Metres off-route of one message: "...outside its route lanes for about 12.3 meters (..%...)",
+    or a dict with `distance` / `meters` (some forks store dicts)."""
+    if isinstance(msg, dict):
+        key = next((k for k in ("distance", "meters") if k in msg), None)
+        if key is None:
+            raise ResultsError(f"{where}: off-route entry {msg!r} has no distance or meters")
+        return checked_number(where, f"outside_route_lanes {key}", msg[key])
+    m = _FLOAT.search(str(msg))
+    if m is None:
+        raise ResultsError(f"{where}: off-route message {msg!r} gives no distance (metres)")
+    return float(m.group(0))
 
 
-def _carla_route(r: dict, i: int) -> dict:
-    """One leaderboard record -> the route columns (see load_carla_json)."""
-    sc, meta, inf = r.get("scores", {}), r.get("meta", {}), r.get("infractions", {})
-    rc = float(sc.get("score_route", 0.0))
-    length = float(meta.get("route_length", 0.0))
-    row = {"route_id": r.get("route_id", i), "map_name": meta.get("town", ""),
-           "weather": meta.get("weather", ""), "daylight": meta.get("daylight", ""),
-           "length_m": length, "completion": rc / 100.0, "status": r.get("status", ""),
-           "duration_s": float(meta.get("duration_game", 0.0) or 0.0),
-           "DS": float(sc.get("score_composed", 0.0)), "RC": rc, "IS": float(sc.get("score_penalty", 0.0))}
-    for ck, k in CARLA_KEYS.items():
-        row[k] = len(inf.get(ck, []) or [])
-    row["off_route_m"] = _carla_off_route_m(inf.get("outside_route_lanes"))
-    row["km_driven"] = max(0.0, min(rc, 100.0)) / 100.0 * length / 1000.0
+def _carla_section(where: str, r: dict, key: str) -> dict:
+    sec = r.get(key)
+    if not isinstance(sec, dict):
+        raise ResultsError(f"{where}: missing key {key!r}" if sec is None else
+                           f"{where}: {key} is not an object")
+    return sec
+
+
+def _carla_scores(where: str, sc: dict) -> dict:
+    """RC, IS, DS of one record, in range and consistent (DS = RC x IS, as the leaderboard scores)."""
+    missing = [k for k in CARLA_SCORES if k not in sc]
+    if missing:
+        raise ResultsError(f"{where}: missing key(s) {', '.join('scores.' + k for k in missing)}")
+    out = {col: checked_metric(where, f"scores.{k}", sc[k]) for k, col in CARLA_SCORES.items()}
+    if abs(out["DS"] - out["RC"] * out["IS"]) > DS_TOLERANCE:
+        raise ResultsError(f"{where}: scores.score_composed = {out['DS']:g} is not score_route x "
+                           f"score_penalty = {out['RC'] * out['IS']:g}")
+    return out
+
+
+def _carla_infractions(where: str, inf: dict) -> tuple[dict, float]:
+    """(counts by our kind, metres off-route) of one record's infraction lists."""
+    missing = [k for k in CARLA_KEYS if k not in inf]
+    if missing:
+        raise ResultsError(f"{where}: missing key(s) {', '.join('infractions.' + k for k in missing)}")
+    bad = [k for k in CARLA_KEYS if not isinstance(inf[k], list)]
+    if bad:
+        raise ResultsError(f"{where}: infractions.{bad[0]} is not a list")
+    counts = {k: len(inf[ck]) for ck, k in CARLA_KEYS.items()}
+    return counts, sum(_off_route_metres(where, m) for m in inf["outside_route_lanes"])
+
+
+def _carla_route(path: Path, r, i: int) -> dict:
+    """One leaderboard record -> the route columns (see load_carla_json), every key checked."""
+    rid = r.get("route_id", i) if isinstance(r, dict) else i
+    where = f"CARLA result file {path}, record {i} (route {rid})"
+    if not isinstance(r, dict):
+        raise ResultsError(f"{where}: not an object")
+    sc = _carla_scores(where, _carla_section(where, r, "scores"))
+    meta = _carla_section(where, r, "meta")
+    if "route_length" not in meta:
+        raise ResultsError(f"{where}: missing key 'meta.route_length'")
+    length = checked_number(where, "meta.route_length", meta["route_length"])
+    counts, off_m = _carla_infractions(where, _carla_section(where, r, "infractions"))
+    duration = meta.get("duration_game") or 0.0
+    row = {"route_id": rid, "map_name": meta.get("town", ""), "weather": meta.get("weather", ""),
+           "daylight": meta.get("daylight", ""), "length_m": length, "completion": sc["RC"] / 100.0,
+           "status": r.get("status", ""), "duration_s": checked_number(where, "meta.duration_game", duration),
+           **sc, **counts, "off_route_m": off_m}
+    row["km_driven"] = sc["RC"] / 100.0 * length / 1000.0
     return row
+
+
+def _carla_records(path: Path) -> list:
+    data = _read_object(path, "CARLA result file")
+    checkpoint = data.get("_checkpoint")
+    records = checkpoint.get("records") if isinstance(checkpoint, dict) else None
+    if records is None:
+        raise ResultsError(f"{path}: not a CARLA leaderboard result file (no _checkpoint.records)")
+    if not isinstance(records, list):
+        raise ResultsError(f"CARLA result file {path}: _checkpoint.records is not a list")
+    if not records:
+        raise ResultsError(f"CARLA result file {path}: _checkpoint.records is empty, no route was evaluated")
+    return records
 
 
 def load_carla_json(path, method: str | None = None, suite: str = "longest6", seed=None) -> Results:
@@ -328,16 +705,14 @@ def load_carla_json(path, method: str | None = None, suite: str = "longest6", se
     of the ``infractions`` lists; km driven = score_route/100 x ``meta.route_length``; the
     off-route metres are parsed from the ``outside_route_lanes`` message. Suite per-km rates
     are then total / total km driven (TransFuser's corrected parser), not the leaderboard's
-    own ``global_record`` (which sums per-route rates)."""
+    own ``global_record`` (which sums per-route rates). A record without any of these keys, or
+    with a value out of range, is refused (ResultsError naming the file and the record)."""
     path = Path(path)
-    data = json.loads(path.read_text())
-    records = (data.get("_checkpoint") or {}).get("records")
-    if records is None:
-        raise ValueError(f"{path}: not a CARLA leaderboard result file (no _checkpoint.records)")
+    records = _carla_records(path)
     method = canonical_method(method or path.stem)
     run = f"{method}@{path.stem}" if seed is None else f"{method}@{seed}"
     ids = {"run": run, "method": method, "seed": seed, "suite": suite}
-    rows = [{**ids, **_carla_route(r, i)} for i, r in enumerate(records)]
+    rows = [{**ids, **_carla_route(path, r, i)} for i, r in enumerate(records)]
     routes = _frame(rows, ROUTE_COLUMNS)
     agg = summarize_routes(routes)
     agg.update({"run": run, "method": method, "fusion": method.split(",")[0], "seed": seed,
@@ -358,44 +733,93 @@ def summarize_routes(routes: pd.DataFrame) -> dict:
     return out
 
 
-def load_sources(sources, suite: str | None = None) -> Results:
+def parse_source(src, suite: str | None = None) -> tuple[str | None, Path, str]:
+    """(method or None, path, suite) of a source: ``path``, ``METHOD=path.json`` or
+    ``METHOD=path.json@SUITE`` (the suite of a CARLA file defaults to longest6)."""
+    src, method = str(src), None
+    if "=" in src and not Path(src).exists():
+        method, src = src.split("=", 1)
+    csuite = suite or "longest6"
+    if "@" in src and not Path(src).exists():
+        src, csuite = src.rsplit("@", 1)
+    return method, Path(src), csuite
+
+
+class _FileSources:
+    """CSV and CARLA sources read so far: refuses a file given twice, a copy of a CARLA file
+    given as another seed of its method, and one (method, suite, seed) in two CSV files."""
+
+    def __init__(self):
+        self.paths: dict = {}
+        self.carla: dict = {}
+        self.csv_rows: dict = {}
+
+    def once(self, p: Path) -> None:
+        key = p.resolve()
+        if key in self.paths:
+            raise ResultsError(f"{p} is given twice (also as {self.paths[key]}): its results would "
+                               "count twice")
+        self.paths[key] = p
+
+    def carla_seed(self, p: Path, method: str, suite: str) -> int:
+        key = (method, suite, sha256_file(p))
+        if key in self.carla:
+            raise ResultsError(f"{self.carla[key]} and {p} are the same CARLA result file: as two seeds of "
+                               f"{method_label(method)} they would count one evaluation twice")
+        self.carla[key] = p
+        return sum(k[:2] == (method, suite) for k in self.carla) - 1
+
+    def csv_seeds(self, p: Path, runs: pd.DataFrame) -> None:
+        for m, s, seed in zip(runs["method"], runs["suite"], runs["seed"]):
+            if pd.isna(seed):
+                continue
+            key = (m, s, int(seed))
+            if key in self.csv_rows and self.csv_rows[key] != p:
+                raise ResultsError(f"{self.csv_rows[key]} and {p} both hold method {m}, suite {s}, "
+                                   f"seed {int(seed)}")
+            self.csv_rows[key] = p
+
+
+def _read_file_source(src, suite, seen: _FileSources):
+    """Results of a CSV or CARLA source, or None for a run directory / results root."""
+    method, p, csuite = parse_source(src, suite)
+    if p.suffix.lower() == ".csv":
+        seen.once(p)
+        res = load_csv(p)
+        seen.csv_seeds(p, res.runs)
+        return res
+    if p.suffix.lower() == ".json" and p.name != "metrics.json":
+        seen.once(p)
+        m = canonical_method(method or p.stem)
+        return load_carla_json(p, method=m, suite=csuite, seed=seen.carla_seed(p, m, csuite))
+    return None
+
+
+def load_sources(sources, suite: str | None = None, allow_mixed: bool = False) -> Results:
     """Any mix of run directories / results roots, ``*.csv`` summaries and CARLA ``*.json``.
 
     A CARLA file may be given as ``METHOD=path.json`` or ``METHOD=path.json@SUITE``; several
-    files of one method are its seeds, numbered in order."""
-    runs, routes = [], []
-    dirs = []
-    carla_seen: dict = {}
+    files of one method are its seeds, numbered in order. See `load_runs` for `allow_mixed`."""
+    runs, routes, dirs, seen = [], [], [], _FileSources()
     for src in sources:
-        src = str(src)
-        method = None
-        if "=" in src and not Path(src).exists():
-            method, src = src.split("=", 1)
-        csuite = suite or "longest6"
-        if "@" in src and not Path(src).exists():
-            src, csuite = src.rsplit("@", 1)
-        p = Path(src)
-        if p.suffix.lower() == ".csv":
-            res = load_csv(p)
-        elif p.suffix.lower() == ".json" and p.name != "metrics.json":
-            m = canonical_method(method or p.stem)
-            seed = carla_seen.get((m, csuite), -1) + 1
-            carla_seen[(m, csuite)] = seed
-            res = load_carla_json(p, method=m, suite=csuite, seed=seed)
-        else:
+        res = _read_file_source(src, suite, seen)
+        if res is None:
+            p = parse_source(src, suite)[1]
             dirs.append(p if p.name != "metrics.json" else p.parent)
             continue
         runs.append(res.runs)
         routes.append(res.routes)
+    warnings = []
     if dirs:
-        res = load_runs(dirs)
+        res = load_runs(dirs, allow_mixed=allow_mixed)
         runs.append(res.runs)
         routes.append(res.routes)
+        warnings = res.warnings
     if not runs:
         return Results(_frame([], RUN_COLUMNS), _frame([], ROUTE_COLUMNS))
     runs_df = pd.concat([r for r in runs if len(r)] or runs[:1], ignore_index=True)
     routes_df = pd.concat([r for r in routes if len(r)] or routes[:1], ignore_index=True)
-    return Results(runs_df, routes_df)
+    return Results(runs_df, routes_df, warnings)
 
 
 # --------------------------------------------------------------------------- statistics

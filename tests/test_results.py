@@ -134,12 +134,14 @@ def test_paired_compare_hand_computed():
     assert (c["ci_low"], c["ci_high"]) == (pytest.approx(2.0), pytest.approx(2.0))
     assert c["p_value"] == pytest.approx(1 / 1000)           # no resample is as far from 2 as 0 is
     assert c["n_routes"] == 3
-    same = R.route_bootstrap_compare(pd.concat([a, _routes([[3.0, 5.0, 7.0]], method="b")]), "x", "a", "b", "DS")
+    same = R.route_bootstrap_compare(pd.concat([a, _routes([[3.0, 5.0, 7.0]], method="b")]),
+                                     "x", "a", "b", "DS")
     assert same["diff"] == 0.0 and same["p_value"] == 1.0
     # differences 0 and 2: the bootstrap means are 0, 1, 1, 2 (each resample equally likely),
     # shifted by the observed 1: |d* - 1| >= 1 for half of them -> p ~ 0.5
-    d = R.route_bootstrap_compare(pd.concat([_routes([[1.0, 3.0]], method="a"), _routes([[1.0, 1.0]], method="b")]),
-                         "x", "a", "b", "DS", n_resamples=8000)
+    d = R.route_bootstrap_compare(pd.concat([_routes([[1.0, 3.0]], method="a"),
+                                             _routes([[1.0, 1.0]], method="b")]),
+                                  "x", "a", "b", "DS", n_resamples=8000)
     assert d["diff"] == pytest.approx(1.0) and d["p_value"] == pytest.approx(0.5, abs=0.03)
     # averaged over each side's own seeds first
     a2 = _routes([[2.0, 4.0], [4.0, 6.0]], method="a")
@@ -188,10 +190,23 @@ def test_carla_importer_corrected_per_km():
     assert row["Veh"] != pytest.approx(10.5)
 
 
+def carla_seed_file(tmp_path) -> Path:
+    """Another seed of the fixture's CARLA run: the first route's vehicle collision gone."""
+    data = json.loads((FIX / "carla_transfuser.json").read_text())
+    rec = data["_checkpoint"]["records"][0]
+    rec["infractions"]["collisions_vehicle"] = []
+    rec["scores"].update(score_penalty=0.665, score_composed=66.5)
+    p = tmp_path / "carla_transfuser_s1.json"
+    p.write_text(json.dumps(data))
+    return p
+
+
 def test_load_sources_mix(tmp_path):
     make_results(tmp_path / "res")
+    # two CARLA files of one method are its seeds 0 and 1 (the same file twice is refused:
+    # tests/test_readers.py)
     res = R.load_sources([tmp_path / "res", FIX / "seeds.csv", f"TransFuser={FIX / 'carla_transfuser.json'}",
-                          f"TransFuser={FIX / 'carla_transfuser.json'}"])
+                          f"TransFuser={carla_seed_file(tmp_path)}"])
     tf = res.runs[(res.runs["method"] == "transfuser") & res.runs["source"].str.endswith(".json")]
     assert sorted(tf["seed"]) == [0, 1]
     assert "camera_only" in set(res.runs["method"])
