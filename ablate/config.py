@@ -14,6 +14,8 @@ import math
 import typing
 from dataclasses import dataclass, field
 from typing import ClassVar
+
+from ablate.files import read_json
 from pathlib import Path
 
 PRESETS = ("tiny", "quick", "paper")
@@ -458,8 +460,12 @@ def parse_set(items: list[str]) -> dict:
 
 
 def load(path: str | Path) -> RunConfig:
-    """Read a config.json written by a run (strict)."""
-    return from_dict(RunConfig, json.loads(Path(path).read_text()))
+    """Read a config.json written by a run (strict); a missing or broken file is a ConfigError
+    naming it."""
+    try:
+        return from_dict(RunConfig, read_json(path, "config", error=ConfigError))
+    except ConfigError as e:
+        raise e if str(path) in str(e) else ConfigError(f"{path}: {e}") from e
 
 
 def add_config_arguments(parser) -> None:

@@ -238,15 +238,56 @@ def _route_done(root: Path, rid: int) -> dict | None:
         return None
 
 
-def collect(cfg, progress: bool = True, workers: int | None = None) -> Path:
-    """Collect the training data of `cfg` (or reuse the cached copy); returns the dataset dir."""
+def damaged_routes(root: Path, checksums: bool = False) -> list[int]:
+    """Routes of a finished dataset whose marker or shard files are missing, or (with
+    `checksums`) whose shard files differ from the manifest's sha256."""
+    man = load_manifest(root)
+    by_route: dict = {}
+    for shard in man["shards"]:
+        by_route.setdefault(int(shard["route"]), []).append(shard)
+    damaged = []
+    for rid in sorted({int(r["route"]) for r in man["routes"]} | set(by_route)):
+        try:
+            if not (root / "routes" / f"r{rid:04d}.json").exists():
+                raise DataError("its route marker is missing")
+            for shard in by_route.get(rid, []):
+                _check_shard(root, shard, checksums)
+        except DataError as e:
+            print(f"ablate collect: route {rid} is damaged: {e}", file=sys.stderr)
+            damaged.append(rid)
+    return damaged
+
+
+def _check_shard(root: Path, shard: dict, checksums: bool) -> None:
+    if checksums:
+        verify_shard(root, shard)
+        return
+    for key in shard["sha256"]:
+        if not (root / "shards" / shard["name"] / f"{key}.npy").exists():
+            raise DataError(f"shard file {root / 'shards' / shard['name'] / key}.npy is missing")
+
+
+def _reopen(root: Path, damaged: list[int]) -> None:
+    """Turn a finished dataset with damaged routes back into a resumable collection of them."""
+    for rid in damaged:
+        (root / "routes" / f"r{rid:04d}.json").unlink(missing_ok=True)
+    (root / "manifest.json").unlink()
+
+
+def collect(cfg, progress: bool = True, workers: int | None = None, verify: bool = False) -> Path:
+    """Collect the training data of `cfg`, or reuse the cached copy; returns the dataset dir.
+    A cached copy is checked first (files present; with `verify`, every checksum too), and
+    exactly its damaged routes are collected again."""
     from tqdm import tqdm
     from ablate.sim.suites import get_suite
 
     root = dataset_dir(cfg)
-    manifest = root / "manifest.json"
-    if manifest.exists():
-        return root
+    if (root / "manifest.json").exists():
+        damaged = damaged_routes(root, checksums=verify)
+        if not damaged:
+            return root
+        print(f"ablate collect: re-collecting {len(damaged)} damaged route(s) of {root}: {damaged}", file=sys.stderr)
+        _reopen(root, damaged)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
     for sub in ("shards", "routes", "."):
@@ -299,7 +340,8 @@ def add_arguments(p) -> None:
     C.add_config_arguments(p)
     p.add_argument("--workers", type=int, default=None, help="parallel collection workers (default: data.workers)")
     p.add_argument("--data-dir", default=None, help="root of the cached datasets (default: data.data_dir)")
-    p.add_argument("--verify", action="store_true", help="verify every shard's checksum of an existing dataset")
+    p.add_argument("--verify", action="store_true", help="check every shard's checksum of an existing dataset and "
+                   "re-collect the routes whose shards are missing or corrupt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -308,11 +350,8 @@ def main(args) -> int:
     cfg = C.from_args(args, **extra)
     t0 = time.time()
     try:
-        root = collect(cfg, progress=not args.no_progress, workers=args.workers)
+        root = collect(cfg, progress=not args.no_progress, workers=args.workers, verify=args.verify)
         man = load_manifest(root)
-        if args.verify:
-            for s in man["shards"]:
-                verify_shard(root, s)
     except DataError as e:
         print(f"ablate collect: error: {e}", file=sys.stderr)
         return 1

@@ -21,7 +21,7 @@ from pathlib import Path
 from ablate import config as C
 from ablate.checkpoint import CKPT, CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
 from ablate.files import atomic_write, ensure_dir, read_json, write_json_atomic, write_text_atomic
-from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage
+from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
 
 EXPERT = "expert"
 
@@ -314,9 +314,10 @@ def _target(args):
     over = _eval_overrides(args)
     if args.run:
         run = Path(args.run)
-        if not (run / "config.json").exists():
+        base = run_config(run)
+        if base is None:
             raise C.ConfigError(f"--run {run}: no config.json there")
-        return C.from_dict(C.RunConfig, C.merge(C.to_dict(C.load(run / "config.json")), over)), run / CKPT, run
+        return C.from_dict(C.RunConfig, C.merge(C.to_dict(base), over)), run / CKPT, run
     if args.checkpoint:
         state = load_checkpoint(args.checkpoint)
         return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \

@@ -100,12 +100,13 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def _differing(cfg, keep) -> dict:
-    """Fields of cfg for which `keep(metadata)` holds and whose value differs from its preset."""
+def _differing(cfg, keep, base=None) -> dict:
+    """Fields of cfg for which `keep(metadata)` holds and whose value differs from `base` (by
+    default: cfg's preset)."""
     keys = set(C.keys_where(keep))
-    base = _flat(C.to_dict(C.preset(cfg.preset)))
+    ref = _flat(C.to_dict(C.preset(cfg.preset) if base is None else base))
     cur = _flat(C.to_dict(cfg))
-    return {k: v for k, v in sorted(cur.items()) if k in keys and base.get(k) != v}
+    return {k: v for k, v in sorted(cur.items()) if k in keys and ref.get(k) != v}
 
 
 def differing_fields(cfg) -> dict:
@@ -138,10 +139,24 @@ def evaluation_settings(cfg) -> dict:
     return {"world.suite_version": cfg.world.suite_version, **{k: flat[k] for k in keys}}
 
 
-def evaluation_name(cfg) -> str | None:
-    """None for the standard evaluation (every setting at the preset's value), which lives in
-    the run directory itself; else a readable directory name, e.g. `route_seed=7-1a2b3c`."""
-    diff = _differing(cfg, lambda m: m["stage"] == "evaluate")
+def run_config(run: Path):
+    """The config a run was created with (its config.json), or None for a new run. Runs made
+    before `eval.seed` existed drove their evaluation traffic with the training seed: their
+    config reads so."""
+    p = Path(run) / "config.json"
+    if not p.exists():
+        return None
+    raw = read_json(p, "run config", error=C.ConfigError)
+    if "seed" not in raw.get("eval", {}):
+        raw = C.merge(raw, {"eval": {"seed": raw.get("seed", 0)}})
+    return C.from_dict(C.RunConfig, raw)
+
+
+def evaluation_name(cfg, base) -> str | None:
+    """None when cfg's evaluation settings are those of `base` (the run's own config): that
+    evaluation lives in the run directory itself; else a readable directory name, e.g.
+    `route_seed=7-1a2b3c`."""
+    diff = _differing(cfg, lambda m: m["stage"] == "evaluate", base)
     if not diff:
         return None
     readable = "-".join(f"{k.rpartition('.')[2]}={v}" for k, v in diff.items() if not isinstance(v, list))
@@ -150,9 +165,10 @@ def evaluation_name(cfg) -> str | None:
 
 def evaluation_dir(run: Path, cfg) -> Path:
     """Where an evaluation of the model in `run` with cfg's settings is written: the run
-    directory for the standard one, `<run>/eval/<name>/` for any other; so an evaluation with
-    other settings never writes over the standard one, never renames the run, never retrains."""
-    name = evaluation_name(cfg)
+    directory for the settings the run was made with, `<run>/eval/<name>/` for any other; so
+    an evaluation with other settings never writes over the run's own, never renames the run
+    and never retrains it."""
+    name = evaluation_name(cfg, run_config(run) or cfg)
     return Path(run) if name is None else Path(run) / "eval" / name
 
 

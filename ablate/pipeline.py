@@ -106,7 +106,8 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     name = run_name(cfg)
     run_dir = Path(cfg.results_dir) / name
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
+    if not (run_dir / "config.json").exists():          # the run's own settings, written once
+        write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     stages = read_stages(run_dir)
     t_all = time.time()
     timings = {"collect_s": _collect(cfg, run_dir, stages, progress, log)}

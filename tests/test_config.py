@@ -53,3 +53,52 @@ def test_hash_depends_on_content():
     a, b = config.preset("quick"), config.preset("quick", {"seed": 1})
     assert config.config_hash(a.data) == config.config_hash(b.data)
     assert config.config_hash(a) != config.config_hash(b)
+
+
+# --------------------------------------------------------------------------- values in range
+@pytest.mark.parametrize("over, needle", [
+    ({"seed": -5}, "'seed': must be >= 0"),
+    ({"seed": 1e23}, "'seed': expected int"),
+    ({"seed": 2 ** 40}, "'seed': must be <="),
+    ({"train": {"batch_size": 0}}, "'train.batch_size': must be >= 1"),
+    ({"train": {"batch_size": -3}}, "'train.batch_size': must be >= 1"),
+    ({"train": {"lr": float("nan")}}, "'train.lr': must be a finite number"),
+    ({"train": {"lr": -1e-3}}, "'train.lr': must be > 0"),
+    ({"train": {"epochs": 0}}, "'train.epochs': must be >= 1"),
+    ({"eval": {"seed": -1}}, "'eval.seed': must be >= 0"),
+    ({"eval": {"repeats": 0}}, "'eval.repeats': must be >= 1"),
+    ({"eval": {"suites": ["longest7"]}}, "unknown suite 'longest7' (known: longest6, town05long)"),
+    ({"fusion": "nope"}, "unknown fusion 'nope' (known: late,"),
+    ({"model": {"sensor_enc": "maybe"}}, "'model.sensor_enc': expected on | off | default"),
+    ({"model": {"camera_tokens": [2]}}, "'model.camera_tokens': expected 2 values"),
+    ({"sensors": {"bev_x_range": [40.0, -8.0]}}, "expected low < high"),
+    ({"train": {"schedule": "linear"}}, "unknown schedule 'linear' (known: cosine, step, constant)"),
+])
+def test_values_out_of_range_are_refused_where_the_config_is_built(over, needle):
+    with pytest.raises(ConfigError) as e:
+        config.preset("tiny", over)
+    assert needle in str(e.value)
+
+
+def test_sensor_enc_is_a_bool_in_code_and_on_off_in_the_file():
+    cfg = config.preset("quick", {"model": {"sensor_enc": "off"}})
+    assert cfg.model.sensor_enc is False and config.preset("quick").model.sensor_enc is None
+    assert config.to_dict(cfg)["model"]["sensor_enc"] == "off"
+    assert config.from_dict(config.RunConfig, config.to_dict(cfg)) == cfg
+
+
+def test_stage_tags_give_the_lists_of_fields_that_change_nothing():
+    assert set(config.keys_where(config.never_changes_results)) == {
+        "results_dir", "data.workers", "data.data_dir", "train.device", "train.threads",
+        "train.loader_workers", "eval.suites", "eval.workers"}
+    assert set(config.keys_where(lambda m: m["named"])) == {
+        "fusion", "preset", "seed", "model.pos_enc", "model.sensor_enc"}
+
+
+def test_a_missing_or_truncated_config_file_is_named(tmp_path):
+    with pytest.raises(ConfigError, match="nope.json does not exist"):
+        config.load(tmp_path / "nope.json")
+    bad = tmp_path / "config.json"
+    bad.write_text('{"fusion": "late", "mod')
+    with pytest.raises(ConfigError, match=r"config\.json is not valid JSON"):
+        config.load(bad)

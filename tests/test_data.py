@@ -131,6 +131,41 @@ def test_corrupted_shard_is_named_and_never_used(tmp_path, collected):
         dataset.ShardDataset(root, routes=[man["shards"][-1]["route"]])
 
 
+def _copy_of(collected, tmp_path):
+    import shutil
+    cfg, src = collected
+    cfg = C.preset("tiny", C.merge(C.to_dict(cfg), {"data": {"data_dir": str(tmp_path / "data")}}))
+    root = identity.dataset_dir(cfg)
+    shutil.copytree(src, root)
+    return cfg, root, dataset.load_manifest(root)
+
+
+@pytest.mark.parametrize("damage", ["delete shard dir", "delete route marker", "corrupt a file"])
+def test_collect_repairs_exactly_the_damaged_routes(tmp_path, collected, damage, capsys):
+    import shutil
+    cfg, root, man = _copy_of(collected, tmp_path)
+    victim = man["shards"][-1]
+    rid = victim["route"]
+    kept = [root / "shards" / s["name"] / "camera.npy" for s in man["shards"] if s["route"] != rid]
+    mtimes = [p.stat().st_mtime_ns for p in kept]
+    if damage == "delete shard dir":
+        shutil.rmtree(root / "shards" / victim["name"])
+    elif damage == "delete route marker":
+        (root / "routes" / f"r{rid:04d}.json").unlink()
+    else:
+        with open(root / "shards" / victim["name"] / "lidar.npy", "r+b") as f:
+            f.seek(200)
+            f.write(b"\x07\x07")
+    verify = damage == "corrupt a file"           # a bit flip needs the checksums; a loss does not
+    assert data.collect(cfg, progress=False, verify=verify) == root
+    assert f"re-collecting 1 damaged route(s) of {root}: [{rid}]" in capsys.readouterr().err
+    assert [p.stat().st_mtime_ns for p in kept] == mtimes, "an intact route was collected again"
+    assert [s["sha256"] for s in dataset.load_manifest(root)["shards"]] == [s["sha256"] for s in man["shards"]]
+    dataset.ShardDataset(root)          # verifies every shard
+    assert data.collect(cfg, progress=False, verify=True) == root      # intact now: nothing to do
+    assert "re-collecting" not in capsys.readouterr().err
+
+
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(dataset.DataError, match="run `ablate collect`"):
         dataset.ShardDataset(tmp_path / "nothing")
