@@ -1,14 +1,15 @@
 """`ablate plot`: infraction breakdowns and score plots from results (matplotlib, Agg).
 
 * ``infractions`` — per-km rate of every infraction category per method (grouped bars,
-  error bars = std over seeds); OR sits in its own panel because it is a percentage of the
-  driven distance, not an event count.
+  error bars = std over seeds; a method of one seed has none, and says so); OR sits in its own
+  panel because it is a percentage of the driven distance, not an event count.
 * ``scores`` — DS, RC and IS per method with 95% bootstrap CIs (over routes and seeds where
-  per-route records exist, else over seeds).
+  per-route records exist, else over seeds; over routes only for one seed).
 * ``weather`` — a method's DS by weather x daylight (mean over the routes of each cell and
-  over seeds), annotated.
+  over seeds), annotated with the routes per cell; the title says when a cell is a single
+  route (or one map), where weather cannot be told apart from the route.
 
-Every figure is written as PNG and PDF.
+Every figure is written as PNG and PDF, by default next to the results read (see `out_dir`).
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ablate import results as R  # noqa: E402
-from ablate.report import header_line, parse_labels  # noqa: E402
+from ablate.report import add_source_arguments, default_sources, header_line  # noqa: E402
+from ablate.report import parse_labels, run_command, warn  # noqa: E402
 
 EVENT_RATES = ("Ped", "Veh", "Stat", "Red", "Dev", "TO", "Block")
 NAMES = {"Ped": "Pedestrian\ncollisions", "Veh": "Vehicle\ncollisions", "Stat": "Static\ncollisions",
@@ -64,6 +66,34 @@ def _stats(res: R.Results, suite, methods, metrics):
     return mean, std
 
 
+ONE_SEED_MARK = "†"
+
+
+def seeds_per_method(res: R.Results, suite: str, methods, metrics) -> dict:
+    """The number of values (seeds) each method's numbers pool on the suite."""
+    summ = R.summarize(res.runs, suite, metrics)
+    return {m: int(summ[summ["method"] == m]["n"].max() or 0) for m in methods}
+
+
+def one_seed_methods(res: R.Results, suite: str, methods, metrics) -> set:
+    return {m for m, n in seeds_per_method(res, suite, methods, metrics).items() if n <= 1}
+
+
+def spread_note(methods, single: set, spread: str, single_text: str) -> str:
+    """What the error bars show: `spread` over seeds; for methods of one seed `single_text`
+    (all of them) or a mark on their labels (some of them)."""
+    if methods and set(methods) <= single:
+        return f"one seed: {single_text}"
+    if single:
+        return f"{spread}; {ONE_SEED_MARK} one seed: {single_text}"
+    return spread
+
+
+def _label(m, labels, single: set, methods) -> str:
+    mark = ONE_SEED_MARK if m in single and not set(methods) <= single else ""
+    return R.method_label(m, labels) + mark
+
+
 def _bar_axis(ax, x, names, ylabel) -> None:
     ax.set_xticks(x, names, fontsize=9)
     ax.set_ylabel(ylabel)
@@ -77,27 +107,37 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
     """Grouped bars: infractions per km per category per method, std over seeds."""
     methods = list(methods or res.methods(suite))
     mean, std = _stats(res, suite, methods, R.RATES)
+    single = one_seed_methods(res, suite, methods, R.RATES)
     colors = _colors(len(methods))
     fig, (ax, ax_or) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [7, 1.4]})
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(EVENT_RATES))
     for i, m in enumerate(methods):
         off = (i - (len(methods) - 1) / 2) * width
-        ax.bar(x + off, [mean[m].get(k, np.nan) for k in EVENT_RATES], width,
-               yerr=[std[m].get(k, np.nan) for k in EVENT_RATES], capsize=2, color=colors[i],
-               label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
-        ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=std[m].get("OR", np.nan), capsize=2,
-                  color=colors[i], error_kw={"elinewidth": 0.8})
+        err = None if m in single else [std[m].get(k, np.nan) for k in EVENT_RATES]
+        ax.bar(x + off, [mean[m].get(k, np.nan) for k in EVENT_RATES], width, yerr=err, capsize=2,
+               color=colors[i], label=_label(m, labels, single, methods), error_kw={"elinewidth": 0.8})
+        err_or = None if m in single else std[m].get("OR", np.nan)
+        ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=err_or, capsize=2, color=colors[i],
+                  error_kw={"elinewidth": 0.8})
     _bar_axis(ax, x, [NAMES[k] for k in EVENT_RATES], "infractions per km driven")
     _bar_axis(ax_or, [0], [NAMES["OR"]], "% of km driven off-route")
     handles, names = ax.get_legend_handles_labels()
     fig.legend(handles, names, fontsize=9, ncol=min(len(methods), 5), loc="lower center",
                bbox_to_anchor=(0.5, -0.01), frameon=False)
-    n = int(res.runs[res.runs["suite"] == suite].groupby("method").size().max() or 1)
-    fig.suptitle(f"{suite}: infractions per km (mean ± std over {'seeds' if n > 1 else 'one seed'})",
-                 fontsize=11)
+    fig.suptitle(infractions_title(suite, methods, single), fontsize=11)
     fig.tight_layout(rect=(0, 0.06 + 0.04 * ((len(methods) - 1) // 5), 1, 1))
     return save(fig, out_base, header)
+
+
+def infractions_title(suite: str, methods, single: set) -> str:
+    spread = spread_note(methods, single, "mean ± std over seeds", "no error bars")
+    return f"{suite}: infractions per km ({spread})"
+
+
+def scores_title(suite: str, methods, single: set, confidence: float) -> str:
+    over = spread_note(methods, single, "over routes and seeds", "CIs over routes only")
+    return f"{suite}: scores with {int(confidence * 100)}% bootstrap CIs ({over})"
 
 
 def _intervals(res: R.Results, suite, m, k, confidence, n_resamples):
@@ -113,6 +153,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     """DS, RC, IS per method (horizontal bars) with bootstrap confidence intervals."""
     methods = list(methods or res.methods(suite))
     mean, _ = _stats(res, suite, methods, R.SCORES)
+    single = one_seed_methods(res, suite, methods, R.SCORES)
     colors = _colors(len(methods))
     fig, axes = plt.subplots(1, 3, figsize=(11, 0.45 * len(methods) + 1.6), sharey=True)
     y = np.arange(len(methods))[::-1]
@@ -134,64 +175,89 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
         ax.set_xlim(0, 1.0 if k == "IS" else 100.0)
         ax.grid(axis="x", alpha=0.3)
         ax.set_axisbelow(True)
-    axes[0].set_yticks(y, [R.method_label(m, labels) for m in methods], fontsize=9)
-    fig.suptitle(f"{suite}: scores with {int(confidence * 100)}% bootstrap CIs", fontsize=11)
+    axes[0].set_yticks(y, [_label(m, labels, single, methods) for m in methods], fontsize=9)
+    fig.suptitle(scores_title(suite, methods, single, confidence), fontsize=11)
     fig.tight_layout()
     return save(fig, out_base, header)
 
 
-def _weather_grid(res: R.Results, suite: str, method: str):
-    """(mean DS, route count) frames weather x daylight, rows and columns in suite order."""
+def weather_routes(res: R.Results, suite: str, method: str):
+    """The per-route records of one method on a suite (ValueError when there are none)."""
     r = res.routes
     g = r[(r["suite"] == suite) & (r["method"] == method)] if len(r) else None
     if g is None or g.empty:
         raise ValueError(f"no per-route records for {method!r} on {suite!r}; "
                          "the weather plot needs run directories")
+    return g
+
+
+def _weather_grid(g):
+    """(mean DS, distinct routes) frames weather x daylight, rows and columns in suite order."""
     rows, cols = list(dict.fromkeys(g["weather"])), list(dict.fromkeys(g["daylight"]))
     table = g.pivot_table(index="weather", columns="daylight", values="DS", aggfunc="mean").reindex(
         index=rows, columns=cols)
-    counts = g.pivot_table(index="weather", columns="daylight", values="DS", aggfunc="count").reindex(
+    counts = g.pivot_table(index="weather", columns="daylight", values="route_id", aggfunc="nunique").reindex(
         index=rows, columns=cols).fillna(0)
     return table, counts
 
 
+def weather_note(g) -> str:
+    """What a cell of the heatmap is. Every longest6 route has its own weather x daylight pair
+    (ablate/sim/suites.py), as has every town05long route up to 36 routes: a cell is then a
+    single route, and its weather cannot be told apart from the route. With more routes a
+    longest6 cell holds routes of one map only."""
+    cells = g.groupby(["weather", "daylight"]).agg(routes=("route_id", "nunique"),
+                                                   maps=("map_name", "nunique"))
+    most = int(cells["routes"].max())
+    if most == 1:
+        return "each cell is a single route: weather is confounded with the route"
+    if int(cells["maps"].max()) == 1 and g["map_name"].nunique() > 1:
+        return f"each cell holds up to {most} routes of one map: weather is confounded with the map"
+    return f"each cell holds up to {most} routes"
+
+
 def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None, header=None) -> list[Path]:
     """Heatmap of a method's DS by weather (rows) x daylight (columns)."""
-    table, counts = _weather_grid(res, suite, method)
+    g = weather_routes(res, suite, method)
+    table, counts = _weather_grid(g)
+    seeds = int(g["seed"].nunique())
     fig, ax = plt.subplots(figsize=(max(1.3 * table.shape[1] + 2.5, 5.5), 0.7 * table.shape[0] + 1.5))
     im = ax.imshow(table.to_numpy(float), cmap="viridis", vmin=0, vmax=100, aspect="auto")
     for i in range(table.shape[0]):
         for j in range(table.shape[1]):
             v = table.iat[i, j]
             if not np.isnan(v):
-                ax.text(j, i, f"{v:.0f}\n(n={int(counts.iat[i, j])})", ha="center", va="center", fontsize=8,
-                        color="white" if v < 60 else "black")
+                n = int(counts.iat[i, j])
+                ax.text(j, i, f"{v:.0f}\n({n} route{'s' if n > 1 else ''})", ha="center", va="center",
+                        fontsize=8, color="white" if v < 60 else "black")
     ax.set_xticks(range(table.shape[1]), table.columns, fontsize=9)
     ax.set_yticks(range(table.shape[0]), table.index, fontsize=9)
     ax.set_xlabel("daylight")
     ax.set_ylabel("weather")
     fig.colorbar(im, ax=ax, label="driving score")
-    ax.set_title(f"{R.method_label(method, labels)} on {suite}: DS by weather x daylight", fontsize=10)
+    ax.set_title(f"{R.method_label(method, labels)} on {suite}: DS by weather x daylight, mean over "
+                 f"{'one seed' if seeds <= 1 else f'{seeds} seeds'}\n({weather_note(g)})", fontsize=10)
     fig.tight_layout()
     return save(fig, out_base, header)
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("sources", nargs="*", default=["results"],
-                        help="results dirs / run dirs, summary .csv, CARLA .json (default: results)")
+    add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
     parser.add_argument("--kind", default="all", choices=("all", "infractions", "scores", "weather"))
     parser.add_argument("--suite", default="longest6")
     parser.add_argument("--method", default="spatial", help="method of the weather plot (default: spatial)")
     parser.add_argument("--rows", default=None, help="';'-separated methods in order (default: all)")
     parser.add_argument("--label", action="append", default=[], metavar="METHOD=LABEL")
-    parser.add_argument("--out-dir", default="paper_tables", help="output directory (default: paper_tables)")
+    parser.add_argument("--out-dir", default=None,
+                        help="output directory (default: SOURCE/plots for one results directory, the "
+                             "directory of a single file source, else the current directory)")
     parser.add_argument("--n-resamples", type=int, default=1000)
 
 
 def _plots(res, args, labels, header) -> list[Path]:
     """The figures --kind asks for; with --kind all a missing weather plot is skipped with a note."""
     methods = [R.canonical_method(x.strip()) for x in args.rows.split(";")] if args.rows else None
-    out, suite, written = Path(args.out_dir), args.suite, []
+    out, suite, written = out_dir(args.sources, args.out_dir), args.suite, []
     if args.kind in ("all", "infractions"):
         written += plot_infractions(res, suite, out / f"infractions_{suite}", methods, labels, header=header)
     if args.kind in ("all", "scores"):
@@ -209,15 +275,28 @@ def _plots(res, args, labels, header) -> list[Path]:
     return written
 
 
-def main(args) -> int:
-    try:
-        res = R.load_sources(args.sources, suite=args.suite)
-        if res.runs.empty or args.suite not in set(res.runs["suite"]):
-            raise ValueError(f"no results for suite {args.suite!r} in {', '.join(args.sources)}")
-        written = _plots(res, args, parse_labels(args.label), header_line(args._argv))
-    except ValueError as e:
-        print(f"ablate plot: error: {e}", file=sys.stderr)
-        return 2
-    for p in written:
+def out_dir(sources, given=None) -> Path:
+    """--out-dir, else next to the results read: `<source>/plots` for one results or run
+    directory, `<its directory>/plots` for one CSV or CARLA file, the current directory for
+    several sources. Never paper_tables/ unless asked for."""
+    if given:
+        return Path(given)
+    if len(sources) != 1:
+        return Path(".")
+    p = R.parse_source(sources[0])[1]
+    return (p if p.is_dir() else p.parent) / "plots"
+
+
+def _plot(args) -> int:
+    args.sources = default_sources(args.sources, "plot")
+    res = R.load_sources(args.sources, suite=args.suite, allow_mixed=args.allow_mixed)
+    if res.runs.empty or args.suite not in set(res.runs["suite"]):
+        raise ValueError(f"no results for suite {args.suite!r} in {', '.join(map(str, args.sources))}")
+    warn("plot", res.warnings)
+    for p in _plots(res, args, parse_labels(args.label), header_line(args._argv)):
         print(p)
     return 0
+
+
+def main(args) -> int:
+    return run_command("plot", lambda: _plot(args))

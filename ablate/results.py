@@ -99,12 +99,23 @@ def _paper_label(fusion: str) -> str | None:
     return registry.fusion_label(fusion) if fusion in registry.list_fusions() else None
 
 
+def split_evaluation(mid: str) -> tuple[str, str]:
+    """("late", "[route_seed=7]") of the method id of a non-standard evaluation,
+    "late [route_seed=7]"; (mid, "") for the standard one."""
+    base, sep, rest = mid.partition(" [")
+    return (base, "[" + rest) if sep and mid.endswith("]") else (mid, "")
+
+
 def method_label(mid: str, labels: dict | None = None) -> str:
     """Readable row label: user labels first, then the fusions' paper labels, e.g.
-    ``spatial,sensor_enc=off`` -> "Ours w/o sensor enc."."""
+    ``spatial,sensor_enc=off`` -> "Ours w/o sensor enc."; an evaluation with other settings
+    keeps what differs: "Late Fusion [route_seed=7]"."""
     labels = labels or {}
     if mid in labels:
         return labels[mid]
+    standard, evaluation = split_evaluation(mid)
+    if evaluation:
+        return f"{method_label(standard, labels)} {evaluation}"
     base, *parts = mid.split(",")
     paper = _paper_label(base)
     if paper is None and not parts:
@@ -125,13 +136,14 @@ def method_label(mid: str, labels: dict | None = None) -> str:
 
 
 def _row_key(mid: str, rows: list[str]) -> tuple:
-    base, *parts = mid.split(",")
+    standard, evaluation = split_evaluation(mid)          # other evaluations follow their method
+    base, *parts = standard.split(",")
     role = registry.fusion_role(base) if base in rows else None
     if role == "baseline" and not parts:                  # above the line, in table order
-        return (0, rows.index(base), 0, mid)
+        return (0, rows.index(base), 0, standard, evaluation)
     group = {"ours": 0, "baseline": 1, "control": 2}.get(role, 3)
     pos = rows.index(base) if role in ("ours", "control") else 0
-    return (1, group, pos, len(parts), mid)
+    return (1, group, pos, len(parts), standard, evaluation)
 
 
 def default_order(methods) -> list[str]:
@@ -983,9 +995,9 @@ def route_bootstrap_compare(routes: pd.DataFrame, suite: str, method: str, refer
 
 def table_frame(results: Results, suite: str, methods=None, *, ci: bool = False, confidence=0.95,
                 n_resamples=2000, metrics=METRICS) -> pd.DataFrame:
-    """Per method (rows, in order) and metric: ``<metric>``, ``<metric>_std``, ``<metric>_n``
-    and, with ``ci``, ``<metric>_lo`` / ``<metric>_hi`` (route x seed bootstrap where route
-    records exist, else a bootstrap over seeds)."""
+    """Per method (rows, in order): ``n_seeds`` (see `seed_count`) and per metric ``<metric>``,
+    ``<metric>_std``, ``<metric>_n`` and, with ``ci``, ``<metric>_lo`` / ``<metric>_hi`` (route x
+    seed bootstrap where route records exist, else a bootstrap over seeds)."""
     summ = summarize(results.runs, suite, metrics)
     methods = list(methods) if methods else results.methods(suite)
     have_routes = methods_with_routes(results, suite)
@@ -995,7 +1007,7 @@ def table_frame(results: Results, suite: str, methods=None, *, ci: bool = False,
         if s.empty:
             raise ValueError(f"no results for method {m!r} on suite {suite!r} "
                              f"(available: {', '.join(results.methods(suite)) or 'none'})")
-        row = {"method": m}
+        row = {"method": m, "n_seeds": seed_count(results.runs, suite, m, metrics)}
         for k in metrics:
             row[k], row[f"{k}_std"], row[f"{k}_n"] = s.at[k, "mean"], s.at[k, "std"], s.at[k, "n"]
             if ci:
@@ -1008,6 +1020,16 @@ def table_frame(results: Results, suite: str, methods=None, *, ci: bool = False,
                 row[f"{k}_lo"], row[f"{k}_hi"] = lo, hi
         rows.append(row)
     return pd.DataFrame(rows).set_index("method")
+
+
+def seed_count(runs: pd.DataFrame, suite: str, method: str, metrics=METRICS) -> float:
+    """How many training seeds the numbers of a method come from: the distinct seeds of its
+    rows that have a value; NaN when a row has no seed (e.g. numbers copied from a paper)."""
+    g = runs[(runs["suite"] == suite) & (runs["method"] == method)]
+    g = g[g[list(metrics)].apply(pd.to_numeric, errors="coerce").notna().any(axis=1)]
+    if g["seed"].isna().any():
+        return np.nan
+    return float(g["seed"].nunique())
 
 
 def methods_with_routes(results: Results, suite: str) -> set:

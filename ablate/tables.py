@@ -19,7 +19,8 @@ from pathlib import Path
 import pandas as pd
 
 from ablate import results as R
-from ablate.report import header_line, parse_labels
+from ablate.files import ensure_dir, write_text_atomic
+from ablate.report import add_source_arguments, default_sources, header_line, parse_labels, run_command, warn
 from fusions.registry import list_fusions
 
 CAPTIONS = {"longest6": "Longest6 Benchmark Results", "town05long": "Town05 Long Benchmark Results"}
@@ -58,6 +59,19 @@ def best_rows(frame: pd.DataFrame, metric: str, digits: int) -> set:
     return {m for m, v in vals.items() if v == best}
 
 
+ONE_SEED_TEX = "$^\\dagger$"
+ONE_SEED_MD = "†"
+ONE_SEED_NOTE = "one seed: no seed variance"
+
+
+def one_seed_rows(frame: pd.DataFrame) -> set:
+    """Methods whose numbers come from a single known training seed (flagged with a dagger and
+    a footnote); rows without a seed (numbers copied from a paper) are not flagged."""
+    if "n_seeds" not in frame:
+        return set()
+    return {m for m, n in frame["n_seeds"].items() if n == 1}
+
+
 def resolve_stat(frame: pd.DataFrame, stat: str, metrics) -> str:
     if stat != "auto":
         return stat
@@ -84,7 +98,10 @@ def split_rows(methods, baselines=None) -> tuple[list, list]:
     """(rows above the separating line, rows below): the baselines (default: the fusions of
     role "baseline" in fusions.registry), then the rest, each in the given order."""
     base = set(baselines) if baselines is not None else set(list_fusions("baseline"))
-    return [m for m in methods if m in base], [m for m in methods if m not in base]
+
+    def above(m):
+        return m in base or R.split_evaluation(m)[0] in base
+    return [m for m in methods if above(m)], [m for m in methods if not above(m)]
 
 
 def _tex_caption(suite: str) -> str:
@@ -104,8 +121,10 @@ def render_latex(frame: pd.DataFrame, suite: str, *, columns="auto", stat="mean"
                                                 for k in metrics])
     above, below = split_rows(list(frame.index), baselines)
 
+    flagged = one_seed_rows(frame)
+
     def row(m):
-        cells = [tex_escape(R.method_label(m, labels))]
+        cells = [tex_escape(R.method_label(m, labels)) + (ONE_SEED_TEX if m in flagged else "")]
         for k in metrics:
             c = _cell(frame, m, k, stat, digits, md=False)
             cells.append(("\\bfseries " + c) if m in bold[k] else c)
@@ -124,8 +143,10 @@ def render_latex(frame: pd.DataFrame, suite: str, *, columns="auto", stat="mean"
         lines.append("\\hline")
     lines += [row(m) for m in below]
     lines += ["\\hline",
-              "\\end{tabular}",
-              f"\\label{{{tex_label or TEX_LABELS.get(suite, 'tab:' + suite)}}}",
+              "\\end{tabular}"]
+    if flagged:
+        lines.append(f"\\par\\smallskip{{\\footnotesize {ONE_SEED_TEX} {ONE_SEED_NOTE}}}")
+    lines += [f"\\label{{{tex_label or TEX_LABELS.get(suite, 'tab:' + suite)}}}",
               "\\end{center}",
               f"\\end{{{env}}}"]
     return "\n".join(lines) + "\n"
@@ -147,20 +168,26 @@ def render_markdown(frame: pd.DataFrame, suite: str, *, columns="auto", stat="me
         lines += [f"**{caption}**", ""]
     lines.append("| Method | " + " | ".join(f"{k} {ARROW_MD[R.HIGHER_IS_BETTER[k]]}" for k in metrics) + " |")
     lines.append("|:--|" + "|".join("--:" for _ in metrics) + "|")
+    flagged = one_seed_rows(frame)
     for m in above + below:
-        cells = [R.method_label(m, labels).replace("|", "\\|")]
+        cells = [R.method_label(m, labels).replace("|", "\\|") + (ONE_SEED_MD if m in flagged else "")]
         for k in metrics:
             c = _cell(frame, m, k, stat, digits, md=True)
             cells.append(f"**{c}**" if m in bold[k] else c)
         lines.append("| " + " | ".join(cells) + " |")
+    if flagged:
+        lines += ["", f"{ONE_SEED_MD} {ONE_SEED_NOTE}"]
     return "\n".join(lines) + "\n"
 
 
 def make_table(sources, suite="longest6", *, fmt="latex", rows=None, labels=None, stat="auto", columns="auto",
                digits=2, caption=None, tex_label=None, baselines=None, confidence=0.95, n_resamples=2000,
-               header_comment=None) -> str:
-    """Load sources and render the table as a string (the API behind `ablate table`)."""
-    res = R.load_sources(sources, suite=suite)
+               header_comment=None, allow_mixed=False, warnings=None) -> str:
+    """Load sources and render the table as a string (the API behind `ablate table`). With
+    `allow_mixed`, what was pooled across code or data revisions is appended to `warnings`."""
+    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
+    if warnings is not None:
+        warnings += res.warnings
     if res.runs.empty or suite not in set(res.runs["suite"]):
         have = ", ".join(res.suites()) if len(res.runs) else "none"
         raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))} (suites: {have})")
@@ -178,9 +205,7 @@ def make_table(sources, suite="longest6", *, fmt="latex", rows=None, labels=None
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("sources", nargs="*", default=["results"],
-                        help="results dirs / run dirs, summary .csv files, CARLA .json files "
-                             "(METHOD=file.json[@SUITE]); default: results")
+    add_source_arguments(parser, "results dirs / run dirs, summary .csv files, CARLA .json files")
     parser.add_argument("--suite", default="longest6", help="suite to tabulate (default: longest6)")
     parser.add_argument("--columns", default="auto", choices=("auto", "full", "scores"),
                         help="full = Table I (DS RC IS + 8 infractions), scores = Table II (DS RC IS); "
@@ -216,32 +241,33 @@ def _methods(text: str | None) -> list[str] | None:
     return [R.canonical_method(x.strip()) for x in text.split(";") if x.strip()]
 
 
-def _table_text(args) -> str:
+def _table_text(args, sources, warnings) -> str:
     header = None if args.no_header else header_line(args._argv)
-    return make_table(args.sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+    return make_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                       labels=parse_labels(args.label), stat=args.stat, columns=args.columns,
                       digits=args.digits, caption=args.caption, tex_label=args.tex_label,
                       baselines=_methods(args.baselines), confidence=args.confidence,
-                      n_resamples=args.n_resamples, header_comment=header)
+                      n_resamples=args.n_resamples, header_comment=header, allow_mixed=args.allow_mixed,
+                      warnings=warnings)
 
 
-def main(args) -> int:
-    try:
-        text = _table_text(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"ablate table: error: {e}", file=sys.stderr)
-        return 2
+def _table(args) -> int:
+    sources, warnings = default_sources(args.sources, "table"), []
+    text = _table_text(args, sources, warnings)
+    warn("table", warnings)
     if args.output:
-        out = Path(args.output)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
-        print(f"wrote {out}", file=sys.stderr)
+        write_text_atomic(ensure_dir(Path(args.output).parent) / Path(args.output).name, text)
+        print(f"wrote {args.output}", file=sys.stderr)
     else:
         sys.stdout.write(text)
     if args.compare:
-        print_comparisons(args.sources, args.suite, R.canonical_method(args.compare), _methods(args.rows),
-                          columns_for(args.suite, args.columns))
+        print_comparisons(sources, args.suite, R.canonical_method(args.compare), _methods(args.rows),
+                          columns_for(args.suite, args.columns), allow_mixed=args.allow_mixed)
     return 0
+
+
+def main(args) -> int:
+    return run_command("table", lambda: _table(args))
 
 
 def _comparison(res, suite, method, reference, metrics) -> str:
@@ -258,9 +284,10 @@ def _comparison(res, suite, method, reference, metrics) -> str:
     return "; ".join(parts) + (f"  ({note})" if note else "")
 
 
-def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, file=None) -> None:
+def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, file=None,
+                      allow_mixed=False) -> None:
     file = file or sys.stderr
-    res = R.load_sources(sources, suite=suite)
+    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
     methods = rows or res.methods(suite)
     print(f"seed-aware paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI over seeds, "
           f"routes and repeats], p of the seed-aware t-test; docs/statistics.md):", file=file)

@@ -46,18 +46,31 @@ def test_paper_table2_reproduced_from_csv():
     assert "\\begin{tabular}{c|ccc}" in tex and "\\label{tab:2}" in tex
 
 
+def without_one_seed_flags(text: str) -> str:
+    """The table without its one-seed daggers and footnote (the golden files predate them)."""
+    lines = [ln for ln in text.splitlines(keepends=True) if T.ONE_SEED_NOTE not in ln]
+    if lines[-1] == "\n" and lines[-2].startswith("|"):               # Markdown: the blank line before it
+        lines.pop()
+    return "".join(lines).replace(T.ONE_SEED_TEX, "").replace(T.ONE_SEED_MD, "")
+
+
 def test_mean_std_and_bold_ties():
     tex = T.make_table([FIX / "seeds.csv"], "longest6")           # auto: several seeds -> +- std
-    check_golden("table1_seeds_std.tex", tex)
-    row = {line.split(" & ")[0]: line.split(" & ") for line in tex.splitlines() if " & " in line}
+    check_golden("table1_seeds_std.tex", without_one_seed_flags(tex))
+    row = {line.split(" & ")[0].replace(T.ONE_SEED_TEX, ""): line.split(" & ")
+           for line in tex.splitlines() if " & " in line}
     # DS 42.00 is a tie between TransFuser and Ours: both bold
     assert row["TransFuser"][1] == "\\bfseries 42.00 $\\pm$ 2.00"
     assert row["Ours"][1] == "\\bfseries 42.00 $\\pm$ 2.00"
     assert not row["Late Fusion"][1].startswith("\\bfseries")
-    # a one-seed row prints its mean only
+    # a one-seed row prints its mean only, flagged; a row without a seed (camera_only) is not
     assert row["Ours w/o sensor enc."][1] == "41.00"
+    assert row["Ours w/o sensor enc."][0] == "Ours w/o sensor enc.$^\\dagger$"
+    assert row["Camera only"][0] == "Camera only"
+    assert "{\\footnotesize $^\\dagger$ one seed: no seed variance}" in tex
     md = T.make_table([FIX / "seeds.csv"], "longest6", fmt="markdown")
-    check_golden("table1_seeds_std.md", md)
+    check_golden("table1_seeds_std.md", without_one_seed_flags(md))
+    assert "| Ours w/o sensor enc.† | 41.00 |" in md and md.endswith("\n\n† one seed: no seed variance\n")
     assert "| TransFuser | **42.00 ± 2.00** |" in md
 
 
@@ -67,7 +80,7 @@ def test_rows_labels_caption_and_ci(tmp_path):
                        labels={"spatial": "Spatial (ours)"}, stat="ci", caption="My caption",
                        baselines=["transfuser"], n_resamples=200)
     labels = [line.split(" & ")[0] for line in tex.splitlines() if " & " in line][1:]
-    assert labels == ["TransFuser", "Spatial (ours)", "Spatial (ours) w/o sensor enc."]
+    assert labels == ["TransFuser", "Spatial (ours)", "Spatial (ours) w/o sensor enc.$^\\dagger$"]  # 1 seed
     assert "\\caption{My caption}" in tex
     assert re.search(r"\d+\.\d\d \{\\scriptsize \[\d+\.\d\d, \d+\.\d\d\]\}", tex)
     t2 = T.make_table([tmp_path], "town05long", stat="std")
