@@ -13,6 +13,7 @@ import os
 import sys
 
 from ablate.config import ConfigError
+from ablate.files import FileError
 
 COMMANDS = {
     "run": ("ablate.pipeline", "collect -> train -> evaluate one run"),
@@ -56,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"ablate {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except FileError as e:          # a full or read-only disk, a path under a regular file
+        print(f"ablate {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except BrokenPipeError:  # output piped into `head` and closed early
         sys.stdout = open(os.devnull, "w")
         return 0

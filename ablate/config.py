@@ -185,7 +185,8 @@ class TrainConfig:
     val_fraction: float = opt(0.1, "fraction of routes held out for validation", ge=0.0, le=0.5)
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
     device: str = opt("cpu", "cpu | cuda", stage=None, choices=("cpu", "cuda"))
-    threads: int = opt(0, "torch intra-op threads, fixed for a whole run; 0 = the cores idle when the run starts", stage=None,
+    threads: int = opt(0, "torch intra-op threads, fixed for a whole run and recorded; 0 = torch's default (the "
+                                 "machine's cores, or the CPUs a sweep gives the run)", stage=None,
                        **POS)
     loader_workers: int = opt(0, "DataLoader worker processes", stage=None, **POS)
     schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the "

@@ -20,7 +20,8 @@ from pathlib import Path
 
 from ablate import config as C
 from ablate.checkpoint import CKPT, CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
-from ablate.files import atomic_write, ensure_dir, read_json, write_json_atomic, write_text_atomic
+from ablate.files import (atomic_write, ensure_dir, read_json, sweep_temp_files, write_json_atomic,
+                          write_text_atomic)
 from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
 
 EXPERT = "expert"
@@ -125,6 +126,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     from ablate.sim.suites import get_suite
 
     out_dir = ensure_dir(Path(out_dir) / "routes").parent
+    sweep_temp_files(out_dir / "routes")
     existing = read_json(out_dir / "metrics.json", "run metrics") if (out_dir / "metrics.json").exists() else {}
     specs = list(get_suite(suite, cfg.world)) if routes is None else list(routes)
     jobs = [(r, k) for r in specs for k in range(int(cfg.eval.repeats))]

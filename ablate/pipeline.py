@@ -23,7 +23,7 @@ from fusions.encodings import POS_ENCODINGS
 from ablate import checkpoint as ck
 from ablate import config as C
 from ablate import data, dataset, evaluate as ev, train as tr
-from ablate.files import FileError, ensure_dir, read_json, write_json_atomic
+from ablate.files import FileError, ensure_dir, read_json, sweep_temp_files, write_json_atomic
 from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage, read_stages,
                              resolve_encodings, run_name, train_hash)
 
@@ -105,7 +105,9 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         ev.check_suite(s, cfg)
     name = run_name(cfg)
     run_dir = Path(cfg.results_dir) / name
-    run_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(run_dir)
+    for d in (run_dir, run_dir / "routes"):
+        sweep_temp_files(d)                              # left by a killed writer
     if not (run_dir / "config.json").exists():          # the run's own settings, written once
         write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     stages = read_stages(run_dir)
