@@ -177,8 +177,12 @@ def checked_number(where: str, key: str, value, lo: float = 0.0, hi: float = mat
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ResultsError(f"{where}: {key} = {value!r} is not a finite number")
     if not lo <= value <= hi:
-        raise ResultsError(f"{where}: {key} = {value!r} is out of range (must be {_range_text(lo, hi)})")
+        raise out_of_range(where, key, value, lo, hi)
     return float(value)
+
+
+def out_of_range(where: str, key: str, shown, lo: float, hi: float) -> ResultsError:
+    return ResultsError(f"{where}: {key} = {shown!r} is out of range (must be {_range_text(lo, hi)})")
 
 
 def checked_metric(where: str, key: str, value) -> float:
@@ -570,7 +574,9 @@ def _csv_number(where: str, key: str, text: str, lo: float, hi: float) -> float:
         raise ResultsError(f"{where}: {key} = {text!r} is not a number") from None
     if not math.isfinite(value):
         raise ResultsError(f"{where}: {key} = {text!r} is not a finite number")
-    return checked_number(where, key, value, lo, hi)
+    if not lo <= value <= hi:
+        raise out_of_range(where, key, text, lo, hi)
+    return value
 
 
 def _csv_record(path: Path, line: int, row: dict) -> dict:
@@ -656,7 +662,8 @@ def _carla_scores(where: str, sc: dict) -> dict:
     missing = [k for k in CARLA_SCORES if k not in sc]
     if missing:
         raise ResultsError(f"{where}: missing key(s) {', '.join('scores.' + k for k in missing)}")
-    out = {col: checked_metric(where, f"scores.{k}", sc[k]) for k, col in CARLA_SCORES.items()}
+    out = {col: checked_number(where, f"scores.{k}", sc[k], *metric_range(col))
+           for k, col in CARLA_SCORES.items()}
     if abs(out["DS"] - out["RC"] * out["IS"]) > DS_TOLERANCE:
         raise ResultsError(f"{where}: scores.score_composed = {out['DS']:g} is not score_route x "
                            f"score_penalty = {out['RC'] * out['IS']:g}")

@@ -39,7 +39,8 @@ def synthetic_records(suite: str, key: str, n_routes: int, quality: float) -> li
 
 
 def write_run(root: Path, fusion: str, seed: int, quality: float, sensor_enc="default", pos_enc="default",
-              suites=(("longest6", 6), ("town05long", 2)), lr=None) -> Path:
+              suites=(("longest6", 6), ("town05long", 2)), lr=None, **extra_metrics) -> Path:
+    """A finished run directory; `extra_metrics` go into its metrics.json (e.g. git_rev, code_hash)."""
     se_cfg = ("on" if sensor_enc else "off") if isinstance(sensor_enc, bool) else sensor_enc
     over = {"fusion": fusion, "seed": seed, "model": {"sensor_enc": se_cfg, "pos_enc": pos_enc}}
     if lr is not None:
@@ -50,7 +51,7 @@ def write_run(root: Path, fusion: str, seed: int, quality: float, sensor_enc="de
     (d / "routes").mkdir(parents=True, exist_ok=True)
     (d / "config.json").write_text(json.dumps(cfg, indent=1))
     metrics = {"run": name, "fusion": fusion, "pos_enc": pos_enc, "sensor_enc": sensor_enc, "seed": seed,
-               "preset": "tiny", "git_rev": "test", "suites": {}, "timings": {}}
+               "preset": "tiny", "git_rev": "test", "suites": {}, "timings": {}, **extra_metrics}
     for suite, n in suites:
         recs = synthetic_records(suite, name, n, quality)
         (d / "routes" / f"{suite}.jsonl").write_text("".join(json.dumps(r.to_dict()) + "\n" for r in recs))
@@ -66,3 +67,17 @@ def make_results(root: Path) -> Path:
             write_run(root, fusion, seed, q)
     write_run(root, "spatial", 0, 0.7, sensor_enc="off")
     return Path(root)
+
+
+def write_evaluation(run: Path, name: str, description: dict, quality: float = 0.3,
+                     suites=(("longest6", 6),)) -> Path:
+    """`<run>/eval/<name>/`: an evaluation of the run's model with non-standard settings."""
+    d = Path(run) / "eval" / name
+    (d / "routes").mkdir(parents=True, exist_ok=True)
+    metrics = {"evaluation": description, "suites": {}}
+    for suite, n in suites:
+        recs = synthetic_records(suite, f"{run.name}/{name}", n, quality)
+        (d / "routes" / f"{suite}.jsonl").write_text("".join(json.dumps(r.to_dict()) + "\n" for r in recs))
+        metrics["suites"][suite] = aggregate(recs)
+    (d / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    return d
