@@ -23,6 +23,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+from ablate.files import read_json
 from ablate.sim.scoring import Event, RouteRecord, off_route_m, off_route_pct, score_route
 
 FORMATS = ("carla",)
@@ -308,12 +309,15 @@ def read_records(eval_dir, suite: str) -> list[RouteRecord]:
         have = ", ".join(suites_in(eval_dir)) or "none"
         raise ExportError(f"{eval_dir}: no route records for suite {suite!r} (routes/{suite}.jsonl); "
                           f"suites there: {have}")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    return [RouteRecord.from_dict(json.loads(ln)) for ln in lines]
+    from ablate.results import ResultsError, read_routes  # noqa: PLC0415 - the tables' checked reader
+    try:
+        return read_routes(eval_dir, suite)
+    except ResultsError as e:
+        raise ExportError(str(e)) from e
 
 
 def _read_json(path: Path) -> dict:
-    return json.loads(path.read_text()) if path.is_file() else {}
+    return read_json(path, "run metrics", error=ExportError) if path.is_file() else {}
 
 
 def _world_config(eval_dir: Path):
@@ -322,7 +326,8 @@ def _world_config(eval_dir: Path):
     if not path.is_file():
         raise ExportError(f"{eval_dir}: no config.json; its world config fixes the suite's route geometry")
     # the world section alone: the rest of a run's config is not needed (nor its model registry)
-    return C.from_dict(C.WorldConfig, json.loads(path.read_text()).get("world", {}), "world.")
+    world = read_json(path, "run config", error=ExportError).get("world", {})
+    return C.from_dict(C.WorldConfig, world, "world.")
 
 
 def export_carla(eval_dir, suite: str, out_dir, world_cfg=None) -> list[Path]:

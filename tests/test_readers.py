@@ -362,3 +362,12 @@ def test_a_one_seed_row_is_flagged_in_latex_and_markdown(tmp_path):
     assert "| Ours w/o sensor enc.† | " in md and md.rstrip().endswith("† one seed: no seed variance")
     assert "no seed variance" not in T.make_table([FIX / "paper_tables.csv"], "longest6")   # no seeds known
 
+
+
+def test_export_reads_routes_files_with_the_same_checks(tmp_path):
+    from ablate import export as X
+    d = write_run(tmp_path, "late", 0, 0.6)
+    f = d / "routes" / "longest6.jsonl"
+    f.write_text(f.read_text()[:-40])
+    with pytest.raises(X.ExportError, match=f"routes file {re.escape(str(f))} line 6 is not valid JSON"):
+        X.read_records(d, "longest6")
