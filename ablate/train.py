@@ -27,10 +27,11 @@ from ablate.checkpoint import (CKPT, CKPT_FORMAT, CheckpointError, build_model, 
 from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, pass_batch,
                             split_routes)
 from ablate.files import atomic_write, write_json_atomic
-from ablate.identity import dataset_dir, resolve_encodings, run_name, train_hash
+from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.schedules import lr_factor
 
 CURVES = "curves.csv"
+PREFETCH = 1        # batches read ahead in a thread while the model steps (0 = none)
 
 
 class TrainingDiverged(RuntimeError):
@@ -68,29 +69,15 @@ def autocast_ctx(cfg, device, bf16: bool | None = None):
     return contextlib.nullcontext()
 
 
-def _cpu_times():
-    with open("/proc/stat") as f:
-        vals = [float(x) for x in f.readline().split()[1:]]
-    return vals[3] + (vals[4] if len(vals) > 4 else 0.0), sum(vals)     # idle + iowait, total
-
-
-def auto_threads(sample_s: float = 0.5) -> int:
-    """Intra-op threads for `train.threads = 0`: the number of cores idle right now (>= 1).
-
-    On a shared machine OpenMP threads that find their core busy spin and stall each other:
-    measured on the quick model with 2 cores contended by other jobs, 2 threads trained at
-    1-5 samples/s and 1 thread at 15-18. So the trainer measures the idle cores (from
-    /proc/stat) once, when a run starts, and keeps that count for the whole run (also across a
-    resume: the checkpoint records it), so that a seed always gives the same model."""
-    n = os.cpu_count() or 1
-    try:
-        i0, t0 = _cpu_times()
-        time.sleep(sample_s)
-        i1, t1 = _cpu_times()
-    except (OSError, ValueError, IndexError):
-        return n
-    idle = (i1 - i0) / max(t1 - t0, 1e-9) * n
-    return int(max(1, min(n, math.floor(idle + 0.25))))
+def default_threads() -> int:
+    """Intra-op threads for `train.threads = 0`: torch's own count (the machine's cores, or the
+    CPUs a sweep gave this run), never the cores idle at the moment: the reduction order of the
+    CPU kernels depends on the count, so a count read off the load would make the same seed
+    give another model. On a busy machine a run may train slower (OpenMP threads spin when
+    their core is taken: measured 1-5 samples/s with 2 threads against 15-18 with 1 on the quick
+    model); `--set train.threads=1` shares the machine."""
+    import torch
+    return torch.get_num_threads()
 
 
 def waypoint_loss(pred, gt):
@@ -144,6 +131,56 @@ def make_optimizer(params, lr: float, weight_decay: float, device):
     return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused)
 
 
+class Prefetch:
+    """Iterate `batches` in a background thread, `depth` batches ahead, so that reading and
+    warping the next batch overlaps the model's step (numpy and torch release the GIL). The
+    batches and their order are those of `batches`; an error in the thread is raised here."""
+
+    _END = object()
+
+    def __init__(self, batches, depth: int = 1):
+        import queue
+        import threading
+        self.queue: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._produce, args=(batches,), daemon=True)
+        self.thread.start()
+
+    def _put(self, item) -> bool:
+        import queue
+        while not self.stop.is_set():
+            try:
+                self.queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def _produce(self, batches) -> None:
+        try:
+            for b in batches:
+                if not self._put(b):
+                    return
+        except BaseException as e:          # noqa: BLE001 - handed to the consumer, raised there
+            self._put(e)
+            return
+        self._put(self._END)
+
+    def __iter__(self):
+        while True:
+            item = self.queue.get()
+            if item is self._END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    def close(self) -> None:
+        """Stop the thread (after an early break) and wait for it."""
+        self.stop.set()
+        self.thread.join()
+
+
 class TrainStep:
     """The trainer's optimiser step on one batch: autocast forward, eq. 2 loss in fp32, a
     finiteness check, backward, gradient-norm clip, fused AdamW. Apart from `Trainer` so that
@@ -195,7 +232,8 @@ class Trainer:
         self._load_data(Path(dataset_dir))
         self.history: list[dict] = []
         self.start_epoch = 0
-        self.threads = int(cfg.train.threads) or auto_threads()
+        self.threads = int(cfg.train.threads) or default_threads()
+        self.prefetch = PREFETCH
 
     def _load_data(self, root: Path) -> None:
         from fusions.calibration import Calibration
@@ -257,27 +295,39 @@ class Trainer:
         if self.device.type == "cpu":
             torch.set_num_threads(self.threads)
 
-    def train_epoch(self, epoch: int):
-        """One pass over the training frames; returns (mean loss, last lr, frames, seconds)."""
+    def _epoch_batches(self, epoch: int):
+        """The epoch's batches in its seeded order, `self.prefetch` batches read ahead."""
         import torch
-        from tqdm import tqdm
-        cfg = self.cfg
         self.train_ds.set_epoch(epoch)
-        g = torch.Generator().manual_seed(int(cfg.seed) * 100003 + epoch)
+        g = torch.Generator().manual_seed(int(self.cfg.seed) * 100003 + epoch)
         order = torch.randperm(len(self.train_ds), generator=g).tolist()
         loader = self._loader(self.train_ds, sampler=order, drop_last=self.drop_last)
+        return Prefetch(loader, self.prefetch) if self.prefetch else loader
+
+    def train_epoch(self, epoch: int, limit: int | None = None):
+        """One pass over the training frames (the first `limit` batches: benchmarks); returns
+        (mean loss, last lr, frames, seconds)."""
+        from tqdm import tqdm
+        cfg = self.cfg
+        batches = self._epoch_batches(epoch)
         self.model.train()
         step, total = epoch * self.steps_per_epoch, self.steps_per_epoch * self.epochs
         t0, tot, n, lr = time.time(), 0.0, 0, cfg.train.lr
-        bar = tqdm(loader, total=self.steps_per_epoch, desc=f"epoch {epoch + 1}/{self.epochs}", unit="batch",
+        bar = tqdm(batches, total=self.steps_per_epoch, desc=f"epoch {epoch + 1}/{self.epochs}", unit="batch",
                    disable=not self.progress, dynamic_ncols=True, leave=False)
-        for bi, batch in enumerate(bar):
-            lr = cfg.train.lr * lr_factor(cfg.train.schedule, step + bi, total, epoch, self.epochs)
-            loss = self.step(to_device(batch, self.device), lr, epoch, bi)
-            k = len(batch["speed"])
-            tot, n = tot + loss * k, n + k
-            bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
-        bar.close()
+        try:
+            for bi, batch in enumerate(bar):
+                lr = cfg.train.lr * lr_factor(cfg.train.schedule, step + bi, total, epoch, self.epochs)
+                loss = self.step(to_device(batch, self.device), lr, epoch, bi)
+                k = len(batch["speed"])
+                tot, n = tot + loss * k, n + k
+                bar.set_postfix(loss=f"{tot / n:.3f}", sps=f"{n / max(time.time() - t0, 1e-6):.0f}")
+                if limit is not None and bi + 1 >= limit:
+                    break
+        finally:
+            bar.close()
+            if isinstance(batches, Prefetch):
+                batches.close()
         return tot / max(n, 1), lr, n, time.time() - t0
 
     def step(self, b: dict, lr: float, epoch: int, bi: int) -> float:
@@ -351,11 +401,17 @@ def main(args) -> int:
     tr = {k: v for k, v in (("device", args.device), ("epochs", args.epochs)) if v is not None}
     if tr:
         extra["train"] = tr
-    cfg = resolve_encodings(C.from_args(args, **extra))
+    own = run_config(args.run_dir) if args.run_dir and not args.config else None
+    if own is not None:      # an existing run trains under its own settings, its directories included
+        cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(own), C.merge(C.parse_set(args.overrides), extra)))
+    else:
+        cfg = C.from_args(args, **extra)
+    cfg = resolve_encodings(cfg)
     ds = Path(args.dataset) if args.dataset else dataset_dir(cfg)
     run_dir = Path(args.run_dir) if args.run_dir else Path(cfg.results_dir) / run_name(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
+    if own is None:
+        write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     try:
         path = train(cfg, ds, run_dir, progress=not args.no_progress)
     except (DataError, CheckpointError, TrainingDiverged) as e:

@@ -1,4 +1,4 @@
-"""`ablate bench model|env|sensors`: speed benchmarks, each in its own module here.
+"""`ablate bench model|train|env|sensors`: speed benchmarks, each in its own module here.
 
 Every benchmark measures its candidates side by side in one process and reports medians and
 ratios, because these machines are noisy; none of them is a unit test.
@@ -8,6 +8,7 @@ import importlib
 
 BENCHES = {
     "model": "ablate.perf.model",
+    "train": "ablate.perf.train",
     "env": "ablate.perf.env",
     "sensors": "ablate.perf.sensors",
 }

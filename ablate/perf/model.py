@@ -3,8 +3,10 @@ bf16 autocast), batch-1 inference latency, and each as a ratio to `REFERENCE` (l
 measured in one run.
 
 Fusions are measured round-robin (every round times each fusion once), so load from other jobs
-hits them alike; figures are medians over rounds. Training = forward, L1 loss, backward, AdamW
-step on a synthetic batch of the preset's sizes. Targets (quick preset, 2 cores): bf16 training
+hits them alike; figures are medians over rounds. Training = the trainer's own step
+(`ablate.train.TrainStep`: channels_last model, autocast forward, eq. 2 loss, backward, gradient
+clip, fused AdamW, the learning-rate schedule) on a synthetic batch of the preset's sizes.
+Targets (quick preset, 2 cores), on the preset's default precision (`train.bf16`): training
 >= 300 samples/s for every fusion, token fusions (`fusions.blocks.TokenFusion` subclasses)
 >= 50% of late's, batch-1 latency <= 15 ms.
 
@@ -22,7 +24,7 @@ import time
 from ablate import config
 
 REFERENCE = "late"                             # the fusion the ratios are to
-TARGETS = {"train_bf16": 300.0, "token_ratio": 0.5, "latency_ms": 15.0}
+TARGETS = {"train": 300.0, "token_ratio": 0.5, "latency_ms": 15.0}    # train: default precision
 VARIABLE = ("model.", "sensors.")              # the fields --vary may change (they change the model)
 
 
@@ -52,32 +54,34 @@ def synthetic_batch(calib, n, n_waypoints, seed=0):
 
 
 class Candidate:
-    """One fusion's model, optimiser and timers."""
+    """One fusion's model, the trainer's step on it, and timers."""
+
+    SCHEDULE_STEPS = 1000          # the cosine schedule's length (its value does not change the cost)
 
     def __init__(self, name, cfg, calib, batch, variant=None):
         import torch
 
-        from ablate.train import make_optimizer
+        from ablate.train import TrainStep
         from fusions.model import build_model, count_parameters
         torch.manual_seed(cfg.seed)
-        self.name, self.batch = name, batch
-        self.model = build_model(cfg.model, calib, name)
-        self.params = count_parameters(self.model)
+        self.name, self.batch, self.cfg = name, batch, cfg
+        model = build_model(cfg.model, calib, name)
+        self.params = count_parameters(model)
         self.variant = variant
-        self.opt = make_optimizer(self.model.parameters(), cfg.train.lr, cfg.train.weight_decay, "cpu")
+        self.stepper = TrainStep(cfg, model, torch.device("cpu"))
+        self.model, self.steps = self.stepper.model, 0
         self.one = {k: v[:1] for k, v in batch.items()}
         self.times = {"fp32": [], "bf16": [], "latency": [], "latency_bf16": []}
 
     def train_step(self, bf16):
-        import torch
-        import torch.nn.functional as F
+        """What `Trainer.train_epoch` does per batch: the scheduled rate, the step, the loss read."""
+        from ablate.schedules import lr_factor
+        train = self.cfg.train
+        lr = train.lr * lr_factor(train.schedule, self.steps % self.SCHEDULE_STEPS, self.SCHEDULE_STEPS, 0, 1)
         self.model.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = self.model(self.batch)
-        loss = F.l1_loss(out, self.batch["waypoints"])
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
+        self.stepper.bf16 = bf16
+        self.stepper(self.batch, lr).item()
+        self.steps += 1
 
     def infer(self, bf16):
         import torch
@@ -101,8 +105,10 @@ class Candidate:
 
     def summary(self, n):
         med = {k: statistics.median(v) for k, v in self.times.items()}
+        precision = "bf16" if self.cfg.train.bf16 else "fp32"
         return {"fusion": self.name, "params": self.params,
                 "train_fp32": n / med["fp32"], "train_bf16": n / med["bf16"],
+                "precision": precision, "train": n / med[precision],
                 "latency_ms": 1e3 * med["latency"], "latency_bf16_ms": 1e3 * med["latency_bf16"]}
 
 
@@ -128,7 +134,7 @@ def run(cfgs, fusions, batch_size, rounds, steps, progress=print):
     rows = [{"variant": c.variant, **c.summary(batch_size)} for c in cands]
     for r in rows:
         late = next((x for x in rows if x["fusion"] == REFERENCE and x["variant"] == r["variant"]), None)
-        for k in ("train_fp32", "train_bf16", "latency_ms"):
+        for k in ("train_fp32", "train_bf16", "train", "latency_ms"):
             r[f"{k}_vs_late"] = r[k] / late[k] if late else None
     return rows
 
@@ -142,11 +148,12 @@ def is_token_fusion(name: str) -> bool:
 def _misses(r) -> list[str]:
     name, t = r["fusion"], TARGETS
     miss = []
-    if r["train_bf16"] < t["train_bf16"]:
-        miss.append(f"{name}: bf16 training {r['train_bf16']:.0f} < {t['train_bf16']:.0f} samples/s")
-    ratio = r["train_bf16_vs_late"]
+    prec = r["precision"]
+    if r["train"] < t["train"]:
+        miss.append(f"{name}: {prec} training {r['train']:.0f} < {t['train']:.0f} samples/s")
+    ratio = r["train_vs_late"]
     if is_token_fusion(name) and ratio is not None and ratio < t["token_ratio"]:
-        miss.append(f"{name}: bf16 training at {ratio:.0%} of late's")
+        miss.append(f"{name}: {prec} training at {ratio:.0%} of late's")
     if r["latency_ms"] > t["latency_ms"]:
         miss.append(f"{name}: batch-1 latency {r['latency_ms']:.1f} > {t['latency_ms']:.0f} ms")
     return miss
@@ -213,7 +220,8 @@ def main(args) -> int:
         print(json.dumps({**meta, "results": rows, "target_misses": miss}, indent=2))
         return 0
     print(f"bench model: preset {cfg.preset}, batch {batch_size}, {meta['threads']} threads, "
-          f"medians of {args.rounds} rounds x {args.steps} steps")
+          f"medians of {args.rounds} rounds x {args.steps} steps; default precision "
+          f"{'bf16' if cfg.train.bf16 else 'fp32'} (the targets' figure)")
     print(format_table(rows))
     if targeted:
         print("targets met" if not miss else "targets missed:\n  " + "\n  ".join(miss))
