@@ -24,8 +24,11 @@ from ablate import config as C
 from ablate.files import FileError, read_json, write_json_atomic
 
 DATA_VERSION = 1
+#: The committed reference study: written only when asked for by name (sweep --reference or
+#: --results-dir results); user runs go to the config's results_dir (runs/ by default).
+REFERENCE_RESULTS = "results"
 #: Committed output directories: changes there are results, not code.
-OUTPUT_DIRS = ("results", "paper_tables")
+OUTPUT_DIRS = (REFERENCE_RESULTS, "paper_tables")
 
 
 def short_hash(obj, n: int) -> str:

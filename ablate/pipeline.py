@@ -42,17 +42,18 @@ def inapplicable_flags(fusion: str, pos_enc_given: bool, sensor_enc_given: bool)
 # ---------------------------------------------------------------------------------------------
 # stages
 # ---------------------------------------------------------------------------------------------
-def _collect(cfg, run_dir: Path, stages: dict, progress: bool, log) -> float:
+def _collect(cfg, run_dir: Path, stages: dict, progress: bool, log) -> float | None:
+    """Seconds this run spent collecting its dataset; None when it reused one already there."""
     dkey, ds_dir = dataset_key(cfg), data.dataset_dir(cfg)
     if stages.get("collect", {}).get("key") == dkey and (ds_dir / "manifest.json").exists():
         log(f"[{run_dir.name}] collect: done (dataset {ds_dir})")
-        return stages["collect"]["s"]
+        return stages["collect"]["s"] or None          # 0: the dataset was reused, not collected here
     fresh = not (ds_dir / "manifest.json").exists()
     log(f"[{run_dir.name}] collect: {'collecting' if fresh else 'reusing cached'} dataset {ds_dir}")
     t0 = time.time()
     data.collect(cfg, progress=progress)
-    seconds = round(time.time() - t0, 2)
-    mark_stage(run_dir, "collect", dkey, seconds)
+    seconds = round(time.time() - t0, 2) if fresh else None
+    mark_stage(run_dir, "collect", dkey, seconds or 0.0)
     return seconds
 
 
@@ -112,14 +113,15 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     stages = read_stages(run_dir)
     t_all = time.time()
-    timings = {"collect_s": _collect(cfg, run_dir, stages, progress, log)}
+    collect_s = _collect(cfg, run_dir, stages, progress, log)
+    timings = {} if collect_s is None else {"collect_s": collect_s}
     timings.update(_train(cfg, run_dir, stages, progress, log))
     results = {}
     for s in suites:
         results[s], timings[f"evaluate_{s}_s"] = _evaluate(cfg, run_dir, s, stages, progress, log)
     eval_s = sum(timings[f"evaluate_{s}_s"] for s in suites)
     timings["evaluate_s"] = round(eval_s, 2)
-    timings["total_s"] = round(timings["collect_s"] + timings["train_s"] + eval_s, 2)
+    timings["total_s"] = round(timings.get("collect_s", 0.0) + timings["train_s"] + eval_s, 2)
     timings["this_invocation_s"] = round(time.time() - t_all, 2)
     ev.merge_metrics(run_dir, {
         "run": name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
@@ -127,7 +129,8 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg), "train_hash": train_hash(cfg),
         "checkpoint_sha256": ck.read_sidecar(run_dir / ck.CKPT)["sha256"], "timings": timings})
     print(ev.summary_table(results, title=f"{name}"), flush=True)
-    print("timings: " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)
+    reused = "" if collect_s is not None else "dataset reused, "
+    print("timings: " + reused + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)
     return run_dir
 
 

@@ -38,7 +38,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
-from ablate.identity import dataset_key, is_finished, run_dir
+from ablate.identity import REFERENCE_RESULTS, dataset_key, is_finished, run_dir
 from fusions import registry
 
 #: Default unit of work and dataset collector; tests and labs may replace them.
@@ -407,6 +407,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reference", action="store_true",
                         help="the reference sweep: 5 fusions x 3 seeds, spatial w/o sensor enc. and w/o pos. enc. "
                              "x 3 seeds, camera_only and lidar_only x 1 seed (ignores the axes above)")
+    parser.add_argument("--results-dir", default=None,
+                        help=f"root of the run directories (default: runs; with --reference: {REFERENCE_RESULTS})")
     parser.add_argument("--backend", default="local", choices=("local", "ray"))
     parser.add_argument("--workers", type=int, default=1,
                         help="local backend: runs at once, each in its own process (0 = in this process)")
@@ -420,7 +422,8 @@ def add_arguments(parser) -> None:
 
 
 def build_configs(args) -> list:
-    base = C.from_args(args)
+    where = args.results_dir or (REFERENCE_RESULTS if args.reference else None)
+    base = C.from_args(args, **({"results_dir": where} if where else {}))
     if args.reference:
         return reference_sweep(base)
     return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc), parse_seeds(args.seeds),

@@ -29,6 +29,7 @@ def smoke(tmp_path_factory):
     return tmp, dirs, r
 
 
+@pytest.mark.slow
 def test_run_end_to_end_writes_the_run_directory(smoke):
     tmp, _, r = smoke
     runs = list((tmp / "results").iterdir())
@@ -54,6 +55,7 @@ def test_run_end_to_end_writes_the_run_directory(smoke):
     assert "DS" in r.stdout and "longest6" in r.stdout          # the summary table
 
 
+@pytest.mark.slow
 def test_rerun_skips_every_stage(smoke):
     tmp, dirs, _ = smoke
     r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *dirs)
@@ -62,6 +64,7 @@ def test_rerun_skips_every_stage(smoke):
         assert stage in r.stderr
 
 
+@pytest.mark.slow
 def test_another_fusion_reuses_the_dataset(smoke):
     tmp, dirs, _ = smoke
     r = ablate("run", "--fusion", "late", *SMALL, "--set", "world.longest6_routes=1", *dirs)
@@ -107,6 +110,7 @@ def test_bad_choice_is_rejected_by_argparse():
     assert r.returncode == 2 and "invalid choice: 'fourier'" in r.stderr
 
 
+@pytest.mark.slow
 def test_evaluate_run_is_deterministic_and_parallel(smoke):
     tmp, _, _ = smoke
     run = next((tmp / "results").glob("spatial-*"))
@@ -164,6 +168,7 @@ def test_interrupted_evaluation_resumes_finished_routes(tmp_path):
     assert len(routes) == 2 and first["n_routes"] == 2
 
 
+@pytest.mark.slow
 def test_rerun_with_a_corrupted_checkpoint_names_it(smoke):
     import shutil
     tmp, dirs, _ = smoke
