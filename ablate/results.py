@@ -225,15 +225,13 @@ def is_evaluation_dir(d: Path) -> bool:
 def find_run_dirs(paths) -> list[Path]:
     """Run directories (those holding metrics.json) at or one level below each path. A run's
     `eval/` evaluations are read only when a path names them (`<run>/eval/<key>` or
-    `<run>/eval`); a directory given twice (under any spelling) is read once."""
+    `<run>/eval`); a directory given twice (under any spelling) is read once. A path that does
+    not exist is a ValueError (a bad argument); an empty directory holds no runs."""
     out = {}
     for p in map(Path, [paths] if isinstance(paths, (str, Path)) else paths):
         if not p.exists():
             raise ValueError(f"no results in {p}: it does not exist")
         found = [p] if (p / "metrics.json").is_file() else sorted(q.parent for q in p.glob("*/metrics.json"))
-        if not found:
-            raise ValueError(f"no results in {p}: no run directory (with a metrics.json) at or one level "
-                             "below it")
         out.update((d.resolve(), d) for d in found)
     return list(out.values())
 
@@ -363,24 +361,39 @@ class RunDir:
 
 
 def _standard_setting(key: str, value, flat_config: dict) -> bool:
-    """An evaluation setting with the value of the run's own (standard) config, or unset."""
-    short = key.rpartition(".")[2]
-    same_field = [v for k, v in flat_config.items() if k == key or k.rpartition(".")[2] == short]
-    if same_field:
-        return any(json.dumps(v, sort_keys=True) == json.dumps(value, sort_keys=True) for v in same_field)
-    return value is None or value is False or value == "none"
+    """An evaluation setting with the value of the run's own (standard) config, or unset there
+    and null. Keys may be dotted ("eval.route_seed") or bare ("route_seed")."""
+    if key in flat_config:
+        same = [flat_config[key]]
+    else:
+        short = key.rpartition(".")[2]
+        same = [v for k, v in flat_config.items() if k.rpartition(".")[2] == short]
+    if not same:
+        return value is None or value is False or value == "none"
+    as_flat = json.dumps(value) if isinstance(value, list) else value          # as _flatten stores it
+    return any(json.dumps(v, sort_keys=True) == json.dumps(as_flat, sort_keys=True) for v in same)
+
+
+def _evaluation_settings(metrics: dict) -> dict:
+    """The settings an evaluation's metrics.json describes: `evaluation` (or `eval_key`) when a
+    dict, and the per-suite `evaluations` entries that `ablate evaluate` writes."""
+    out = {}
+    for k in ("evaluation", "eval_key"):
+        if isinstance(metrics.get(k), dict):
+            out.update(metrics[k])
+    for entry in (metrics.get("evaluations") or {}).values():
+        if isinstance(entry, dict):
+            out.update({k: v for k, v in entry.items() if k != "key"})
+    return out
 
 
 def evaluation_label(metrics: dict, flat_config: dict, d: Path) -> str:
-    """"route_seed=7" for an evaluation in <run>/eval/<key>/: the settings its `evaluation`
-    (or `eval_key`) description gives that differ from the run's config; the directory name
-    when the description says nothing more."""
-    desc = metrics.get("evaluation")
-    desc = desc if isinstance(desc, dict) else metrics.get("eval_key")
-    parts = []
-    if isinstance(desc, dict):
-        parts = [f"{k.rpartition('.')[2]}={v}" for k, v in sorted(desc.items())
-                 if k not in ("suite", "suites", "agent") and not _standard_setting(k, v, flat_config)]
+    """"route_seed=7" for an evaluation in <run>/eval/<key>/: the settings its metrics.json
+    describes that differ from the run's config; the directory name when it says nothing more.
+    A run made before `eval.seed` existed evaluated with its training seed."""
+    standard = {**flat_config, "eval.seed": flat_config.get("eval.seed", flat_config.get("seed"))}
+    parts = [f"{k.rpartition('.')[2]}={v}" for k, v in sorted(_evaluation_settings(metrics).items())
+             if k not in ("suite", "suites", "agent") and not _standard_setting(k, v, standard)]
     return " ".join(parts) or d.name
 
 

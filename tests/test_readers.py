@@ -371,3 +371,18 @@ def test_export_reads_routes_files_with_the_same_checks(tmp_path):
     f.write_text(f.read_text()[:-40])
     with pytest.raises(X.ExportError, match=f"routes file {re.escape(str(f))} line 6 is not valid JSON"):
         X.read_records(d, "longest6")
+
+
+def test_an_evaluation_is_labelled_from_the_settings_ablate_evaluate_records(tmp_path):
+    run = write_run(tmp_path, "late", 0, 0.6)
+    settings = {"key": "abc", "world.suite_version": "v1", "eval.route_seed": 7, "eval.seed": 0,
+                "eval.suites": ["longest6", "town05long"]}
+    ev = write_evaluation(run, "route_seed=7-1a2b3c", {})
+    m = json.loads((ev / "metrics.json").read_text())
+    m.pop("evaluation")
+    m["evaluations"] = {"longest6": settings}
+    (ev / "metrics.json").write_text(json.dumps(m))
+    assert set(R.load_runs(ev).runs["method"]) == {"late [route_seed=7]"}
+    m["evaluations"]["longest6"]["eval.route_seed"] = R.read_run_dir(run).flat.get("eval.route_seed")
+    (ev / "metrics.json").write_text(json.dumps(m))
+    assert set(R.load_runs(ev).runs["method"]) == {"late [route_seed=7-1a2b3c]"}   # nothing differs
