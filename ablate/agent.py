@@ -123,15 +123,8 @@ class ModelAgent:
         self.last = {}
 
     def _batch(self, obs) -> dict:
-        import torch
-        d = self.device
-        return {
-            "camera": torch.as_tensor(np.asarray(obs["camera"], np.uint8), device=d).unsqueeze(0),
-            "lidar": torch.as_tensor(np.asarray(obs["lidar"], np.float32), device=d).unsqueeze(0),
-            "target_point": torch.as_tensor(np.asarray(obs["target_point"], np.float32).reshape(2),
-                                            device=d).unsqueeze(0),
-            "speed": torch.as_tensor(np.asarray(obs["speed"], np.float32).reshape(1), device=d),
-        }
+        """One observation as a batch of 1 (the model's input)."""
+        return observation_batch(obs, self.device)
 
     def _obstacle_ahead(self, obs) -> bool:
         """TransFuser's safety box for creeping: LiDAR returns above ground just ahead."""
@@ -144,18 +137,31 @@ class ModelAgent:
         """Whether the next act() runs the network (the evaluation loop renders sensors only then)."""
         return self.steps % self.every == 0
 
-    def act(self, obs):
-        import torch
+    def due(self) -> bool:
+        """Whether the next act() needs a fresh network output (a batched driver gathers these)."""
+        return self.steps % self.every == 0 or self.wp is None
+
+    def act(self, obs, waypoints=None):
+        """One control step. `waypoints` [T,2]: this step's network output computed elsewhere
+        (a batched forward; only when due()); without it a due step runs the network here."""
         speed = float(np.asarray(obs["speed"]).reshape(()))
-        if self.steps % self.every == 0 or self.wp is None:
-            with torch.inference_mode():
-                self.wp = self.model(self._batch(obs))[0].float().cpu().numpy()
+        if self.due():
+            self.wp = self.predict(obs) if waypoints is None else np.asarray(waypoints, np.float32)
         else:
             # between network runs: the last prediction moved into the current ego frame
             # (straight-line approximation of the ego motion over one control step)
             self.wp = self.wp - np.array([speed / self.sim_hz, 0.0], np.float32)
         self.steps += 1
-        wp = self.wp
+        return self._control(obs, speed, self.wp)
+
+    def predict(self, obs) -> np.ndarray:
+        """The network's waypoints [T,2] for one observation (batch of 1)."""
+        import torch
+        with torch.inference_mode():
+            return self.model(self._batch(obs))[0].float().cpu().numpy()
+
+    def _control(self, obs, speed: float, wp):
+        """Waypoints -> action through this agent's PID controller and its creep rule."""
         desired = None
         if self.cfg.creep:
             self.stopped_s = self.stopped_s + 1.0 / self.sim_hz if speed < 0.1 else 0.0
@@ -168,6 +174,29 @@ class ModelAgent:
         action, info = self.controller.control(wp, speed, obs.get("target_point"), desired_speed=desired)
         self.last = dict(info, waypoints=wp)
         return action
+
+
+def observation_batch(obs, device="cpu") -> dict:
+    """One env observation -> the model's input as a batch of 1: camera uint8 [1,3,H,W], lidar
+    float32 [1,2,Hb,Wb], target_point [1,2], speed [1]."""
+    import torch
+    return {
+        "camera": torch.as_tensor(np.asarray(obs["camera"], np.uint8), device=device).unsqueeze(0),
+        "lidar": torch.as_tensor(np.asarray(obs["lidar"], np.float32), device=device).unsqueeze(0),
+        "target_point": torch.as_tensor(np.asarray(obs["target_point"], np.float32).reshape(2),
+                                        device=device).unsqueeze(0),
+        "speed": torch.as_tensor(np.asarray(obs["speed"], np.float32).reshape(1), device=device),
+    }
+
+
+def predict_batch(model, observations: list, device="cpu") -> np.ndarray:
+    """The network's waypoints for several observations in one forward: [B,T,2] float32.
+    Each row equals the batch-1 output up to float rounding (batched kernels sum in another order)."""
+    import torch
+    singles = [observation_batch(o, device) for o in observations]
+    batch = {k: torch.cat([s[k] for s in singles], 0) for k in singles[0]}   # each [B,...]
+    with torch.inference_mode():
+        return model(batch).float().cpu().numpy()
 
 
 def safety_box_mask(sensor_cfg) -> np.ndarray:

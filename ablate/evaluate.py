@@ -1,12 +1,16 @@
 """`ablate evaluate`: closed-loop evaluation of a checkpoint (or of the expert) over suites.
 
-Each route runs in a worker process that builds its own env and its own copy of the model
-(`torch.set_num_threads(1)` per worker); results are written to `routes/<suite>.jsonl` (one
-RouteRecord per line, in route order) and `metrics.json` (`suites` mapping: DS, RC, IS, the
-eight per-km rates, km_driven, n_routes; see ablate.sim.scoring.aggregate). A route whose
-agent or env raises is recorded with status "Failed - Agent error: ..." and completion 0, and
-the others continue. Deterministic for a seed: every route's env gets `seed = cfg.seed`, and
-the model runs in inference mode on one thread.
+Each worker process (`torch.set_num_threads(1)`) builds its own copy of the model and drives
+its share of the (route, repeat) jobs: by default `BATCH` routes at once in lockstep, one
+batched network call per control step (ablate.batched), or with `batch=1` one route at a time
+with batch-1 calls (`run_route`). Every route has its own env and sensors. Results are written
+to `routes/<suite>.jsonl` (one RouteRecord per line, in route order) and `metrics.json`
+(`suites` mapping: DS, RC, IS, the eight per-km rates, km_driven, n_routes; see
+ablate.sim.scoring.aggregate). A route whose agent or env raises is recorded with status
+"Failed - Agent error: ..." and completion 0, and the others continue. Deterministic for a
+seed and a batch: every route's env gets `seed = eval.seed + repeat`, and the model runs in
+inference mode on one thread (a batched forward rounds differently from a batch of 1, so the
+two paths agree to float rounding, not bit for bit).
 """
 
 from __future__ import annotations
@@ -25,6 +29,9 @@ from ablate.files import (atomic_write, ensure_dir, read_json, sweep_temp_files,
 from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
 
 EXPERT = "expert"
+#: Routes driven in lockstep per process by default (one batched forward per control step);
+#: `ablate bench eval` measured it against one route at a time (docs/statistics.md).
+BATCH = 8
 
 
 # ---------------------------------------------------------------------------------------------
@@ -38,6 +45,13 @@ def make_agent(agent_spec, cfg):
     model, ckpt_cfg = model_from_checkpoint(agent_spec)
     # the controller settings come from the evaluation config, the model from the checkpoint
     return ModelAgent(model, _with_agent(ckpt_cfg, cfg)), True
+
+
+def make_agents(agent_spec, cfg, n: int) -> list:
+    """n ModelAgents on one copy of the checkpoint's model (the slots of a lockstep batch)."""
+    from ablate.agent import ModelAgent
+    model, ckpt_cfg = model_from_checkpoint(agent_spec)
+    return [ModelAgent(model, _with_agent(ckpt_cfg, cfg)) for _ in range(n)]
 
 
 def _with_agent(ckpt_cfg, cfg):
@@ -113,21 +127,37 @@ def _worker_route(job):
     return run_route(_W["cfg"], route, _W["agent"], _W["sensors"], repeat=repeat).to_dict()
 
 
+def _batched_worker(cfg_dict, agent_spec, batch: int, jobs, results) -> None:
+    """A worker process running its own lockstep batch on jobs from the `jobs` queue (None ends
+    it); each record goes back on `results` as ("record", dict), a fatal error as ("fatal", text)."""
+    try:
+        import torch
+        torch.set_num_threads(1)
+        from ablate.batched import drive_batched
+        cfg = C.from_dict(C.RunConfig, cfg_dict)
+        drive_batched(cfg, make_agents(agent_spec, cfg, batch), iter(jobs.get, None),
+                      lambda rec: results.put(("record", rec.to_dict())))
+    except BaseException:   # noqa: BLE001 - reported to the parent, which stops the evaluation
+        results.put(("fatal", traceback.format_exc()))
+
+
 # ---------------------------------------------------------------------------------------------
 # a suite
 # ---------------------------------------------------------------------------------------------
 def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, progress: bool = True,
-             routes: list | None = None) -> dict:
+             routes: list | None = None, batch: int | None = None) -> dict:
     """Evaluate agent_spec ("expert" or a checkpoint path) on `suite`, every route `eval.repeats`
     times; writes out_dir/routes/<suite>.jsonl (route order, then repeat) and merges the suite's
     metrics and its evaluation settings into out_dir/metrics.json. Returns the suite's metrics.
-    An interrupted evaluation of the same agent and settings resumes its finished routes."""
+    An interrupted evaluation of the same agent and settings resumes its finished routes.
+    `batch`: routes driven in lockstep per process (None = BATCH, 1 = one route at a time)."""
     from ablate.sim.scoring import aggregate
     from ablate.sim.suites import get_suite
 
     out_dir = ensure_dir(Path(out_dir) / "routes").parent
     sweep_temp_files(out_dir / "routes")
-    existing = read_json(out_dir / "metrics.json", "run metrics") if (out_dir / "metrics.json").exists() else {}
+    metrics_file = out_dir / "metrics.json"
+    existing = read_json(metrics_file, "run metrics") if metrics_file.exists() else {}
     specs = list(get_suite(suite, cfg.world)) if routes is None else list(routes)
     jobs = [(r, k) for r in specs for k in range(int(cfg.eval.repeats))]
     key = eval_key(cfg, agent_spec, suite)
@@ -135,7 +165,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     t0 = time.time()
     try:
         _run_jobs(cfg, agent_spec, suite, [j for j in jobs if _job_id(*j) not in log.records], log, workers,
-                  progress, total=len(jobs))
+                  progress, total=len(jobs), batch=batch)
     finally:
         log.close()
     ordered = [log.records[_job_id(*j)] for j in jobs if _job_id(*j) in log.records]
@@ -193,10 +223,11 @@ def _header_key(line: str):
         return None
 
 
-def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers, progress: bool, total: int):
-    """Drive the (route, repeat) jobs in this process or on a pool, noting each record."""
+def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers, progress: bool, total: int,
+              batch: int | None = None):
+    """Drive the (route, repeat) jobs in this process or on worker processes, noting each record."""
     from tqdm import tqdm
-    from ablate.sim.scoring import RouteRecord, aggregate, score_route
+    from ablate.sim.scoring import aggregate, score_route
     bar = tqdm(total=total, initial=total - len(todo), desc=f"evaluate {suite}", unit="route",
                disable=not progress, dynamic_ncols=True)
 
@@ -207,28 +238,87 @@ def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers,
         bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
 
     workers = max(1, min(int(cfg.eval.workers if workers is None else workers), max(len(todo), 1)))
+    slots = batch_slots(agent_spec, batch, len(todo), workers)
     try:
         if todo and workers == 1:
-            _drive_here(cfg, agent_spec, todo, note)
+            _drive_here(cfg, agent_spec, todo, note, slots)
+        elif todo and slots == 1:
+            _drive_pool(cfg, agent_spec, todo, note, workers)
         elif todo:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(C.to_dict(cfg), str(agent_spec))) as pool:
-                for d in pool.imap_unordered(_worker_route, todo):
-                    note(RouteRecord.from_dict(d))
+            _drive_batched_workers(cfg, agent_spec, todo, note, workers, slots)
     finally:
         bar.close()
 
 
-def _drive_here(cfg, agent_spec, todo: list, note) -> None:
+def batch_slots(agent_spec, batch: int | None, n_jobs: int, workers: int) -> int:
+    """Routes per process in lockstep: `batch` (default BATCH), never more than a process's share
+    of the jobs (so every worker gets some), and 1 for the expert (it runs no network)."""
+    if str(agent_spec) == EXPERT:
+        return 1
+    want = BATCH if batch is None else int(batch)
+    if want < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    return max(1, min(want, -(-n_jobs // max(workers, 1))))
+
+
+def _drive_here(cfg, agent_spec, todo: list, note, slots: int = 1) -> None:
     import torch
     n_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        if slots > 1:
+            from ablate.batched import drive_batched
+            drive_batched(cfg, make_agents(agent_spec, cfg, slots), todo, note)
+            return
         agent, sensors = make_agent(agent_spec, cfg)
         for route, repeat in todo:
             note(run_route(cfg, route, agent, sensors, repeat=repeat))
     finally:
         torch.set_num_threads(n_threads)
+
+
+def _drive_pool(cfg, agent_spec, todo: list, note, workers: int) -> None:
+    """One route at a time in each of `workers` processes."""
+    from ablate.sim.scoring import RouteRecord
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(C.to_dict(cfg), str(agent_spec))) as pool:
+        for d in pool.imap_unordered(_worker_route, todo):
+            note(RouteRecord.from_dict(d))
+
+
+def _drive_batched_workers(cfg, agent_spec, todo: list, note, workers: int, slots: int) -> None:
+    """`workers` processes, each a lockstep batch of `slots` routes fed from one job queue."""
+    import queue
+    from ablate.sim.scoring import RouteRecord
+    ctx = mp.get_context("spawn")
+    jobs, results = ctx.Queue(), ctx.Queue()
+    for job in todo:
+        jobs.put(job)
+    for _ in range(workers):
+        jobs.put(None)                      # one end marker per worker
+    procs = [ctx.Process(target=_batched_worker, args=(C.to_dict(cfg), str(agent_spec), slots, jobs, results),
+                         daemon=True) for _ in range(workers)]
+    for p in procs:
+        p.start()
+    try:
+        done = 0
+        while done < len(todo):
+            try:
+                kind, payload = results.get(timeout=1.0)
+            except queue.Empty:
+                if not any(p.is_alive() for p in procs) and results.empty():
+                    raise RuntimeError("the evaluation workers stopped before every route was "
+                                       "driven") from None
+                continue
+            if kind == "fatal":
+                raise RuntimeError(f"an evaluation worker failed:\n{payload}")
+            note(RouteRecord.from_dict(payload))
+            done += 1
+    finally:
+        for p in procs:
+            p.join(timeout=5.0)
+            if p.is_alive():
+                p.terminate()
 
 
 def eval_key(cfg, agent_spec, suite: str) -> str:
@@ -277,7 +367,8 @@ def summary_table(suites: dict, title: str = "") -> str:
         for c in SUMMARY_COLS:
             v = m.get(c, float("nan"))
             cells.append(f"{v:>8.3f}" if c == "IS" else f"{v:>8.2f}")
-        lines.append(f"{name:<12}" + "".join(cells) + f"{m.get('km_driven', 0):>8.2f}{m.get('n_routes', 0):>8d}")
+        lines.append(f"{name:<12}" + "".join(cells)
+                     + f"{m.get('km_driven', 0):>8.2f}{m.get('n_routes', 0):>8d}")
     return "\n".join(lines)
 
 
@@ -296,6 +387,9 @@ def add_arguments(p) -> None:
                    "standard evaluation, <run>/eval/<settings>/ for any other; <results_dir>/expert-<preset> "
                    "for the expert)")
     p.add_argument("--workers", type=int, default=None, help="parallel route workers (default: eval.workers)")
+    p.add_argument("--batch", type=int, default=None, metavar="N",
+                   help=f"routes driven in lockstep per worker, one batched network call per step "
+                        f"(default {BATCH}; 1 = one route at a time with batch-1 calls)")
     p.add_argument("--seed", type=int, default=None, help="eval.seed: seed of the evaluation traffic")
     p.add_argument("--repeats", type=int, default=None, help="eval.repeats: drive each route this many times")
     p.add_argument("--route-seed", type=int, default=None,
@@ -329,6 +423,9 @@ def _target(args):
 
 
 def main(args) -> int:
+    if args.batch is not None and args.batch < 1:
+        print(f"ablate evaluate: error: --batch must be >= 1, got {args.batch}", file=sys.stderr)
+        return 2
     try:
         cfg, spec, base = _target(args)
         if spec != EXPERT:
@@ -346,7 +443,8 @@ def main(args) -> int:
     results = {}
     for s in suites:
         t0 = time.time()
-        results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress)
+        results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress,
+                              batch=args.batch)
         if out == base and spec != EXPERT:
             mark_stage(base, f"evaluate:{s}", eval_key(cfg, spec, s), time.time() - t0)   # markers agree
         if args.export == "carla":
