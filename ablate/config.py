@@ -101,7 +101,8 @@ SEED_MAX = 2 ** 32 - 1     # numpy and torch seeds
 @dataclass
 class ModelConfig:
     STAGE: ClassVar[str] = "train"
-    camera_backbone: str = opt("regnety_002", "RegNetY configuration of the camera branch", choices=_backbones)
+    camera_backbone: str = opt("regnety_002", "RegNetY configuration of the camera branch",
+                               choices=_backbones)
     lidar_backbone: str = opt("regnety_002", "RegNetY configuration of the LiDAR branch", choices=_backbones)
     width_mult: float = opt(0.375, "multiplier on backbone stage widths (1.0 = the published model; "
                                    "0.375 meets the CPU speed targets, docs/models.md)", gt=0.0)
@@ -118,7 +119,8 @@ class ModelConfig:
     dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)", ge=0.0, le=0.9)
     n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder", stage="collect", ge=2)
     use_speed: bool = opt(False, "feed the ego speed to the waypoint decoder")
-    pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default (the fusion's own)",
+    pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default "
+                                  "(the fusion's own)",
                        named=True, choices=_pos_encodings)
     sensor_enc: bool | None = opt(None, "learnable sensor encoding: on | off | default (the fusion's own)",
                                   named=True, codec=ON_OFF)
@@ -127,11 +129,14 @@ class ModelConfig:
 @dataclass
 class SensorConfig:
     STAGE: ClassVar[str] = "collect"
-    camera_hw: list = opt([48, 192], "camera image size (H, W) in pixels (TransFuser: 160x704)", length=2, ge=8)
+    camera_hw: list = opt([48, 192], "camera image size (H, W) in pixels (TransFuser: 160x704)",
+                          length=2, ge=8)
     camera_hfov_deg: float = opt(100.0, "camera horizontal field of view in degrees", gt=0.0, le=170.0)
-    camera_pose: list = opt([1.3, 0.0, 2.3, 0.0], "camera pose in the ego frame: x, y, z (m), pitch down (deg)",
+    camera_pose: list = opt([1.3, 0.0, 2.3, 0.0],
+                            "camera pose in the ego frame: x, y, z (m), pitch down (deg)",
                             length=4)
-    bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)", length=2, ge=8)
+    bev_hw: list = opt([64, 64], "LiDAR BEV grid size (Hb, Wb) in cells (TransFuser: 256x256)",
+                       length=2, ge=8)
     bev_x_range: list = opt([-8.0, 40.0], "BEV extent along ego x (forward), metres", length=2)
     bev_y_range: list = opt([-24.0, 24.0], "BEV extent along ego y (left), metres", length=2)
     lidar_channels: int = opt(32, "LiDAR elevation channels, evenly spaced over lidar_elev_deg", ge=2)
@@ -145,7 +150,8 @@ class SensorConfig:
 @dataclass
 class WorldConfig:
     STAGE: ClassVar[str] = "collect"
-    route_length_m: float = opt(400.0, "target length of an evaluation route, metres (paper: ~1500)", gt=0.0)
+    route_length_m: float = opt(400.0, "target length of an evaluation route, metres (paper: ~1500)",
+                                gt=0.0)
     longest6_routes: int = opt(36, "routes in the longest6 suite (6 maps x 6)", stage="evaluate", **ONE)
     town05_routes: int = opt(10, "routes in the town05long suite", stage="evaluate", **ONE)
     town05_length_factor: float = opt(2.0, "town05long routes are this many times route_length_m",
@@ -162,7 +168,8 @@ class DataConfig:
     frame_hz: float = opt(2.0, "frames recorded per simulated second during collection", gt=0.0)
     shard_frames: int = opt(256, "frames per shard file", **ONE)
     workers: int = opt(2, "parallel collection workers", stage=None, **ONE)
-    augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels", stage="train")
+    augment: bool = opt(True, "small consistent yaw/shift augmentation of camera, LiDAR and labels",
+                        stage="train")
     aug_yaw_deg: float = opt(5.0, "max yaw of the augmentation, degrees (bounded so the camera shift fits)",
                              stage="train", ge=0.0, le=30.0)
     aug_prob: float = opt(0.9, "probability a training frame is augmented (TransFuser: 0.9)", stage="train",
@@ -172,7 +179,8 @@ class DataConfig:
     perturb_steer: float = opt(0.3, "size of a perturbation: added steering, fraction of the max angle",
                                **FRACTION)
     perturb_s: float = opt(0.8, "duration of a perturbation, seconds", gt=0.0)
-    data_dir: str = opt("data", "root of the cached datasets (one directory per data config)", stage=None)
+    data_dir: str = opt("data", "root of the cached datasets (one directory per data config)",
+                        stage=None)
 
 
 @dataclass
@@ -185,12 +193,12 @@ class TrainConfig:
     val_fraction: float = opt(0.1, "fraction of routes held out for validation", ge=0.0, le=0.5)
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
     device: str = opt("cpu", "cpu | cuda", stage=None, choices=("cpu", "cuda"))
-    threads: int = opt(0, "torch intra-op threads, fixed for a whole run and recorded; 0 = torch's default (the "
-                                 "machine's cores, or the CPUs a sweep gives the run)", stage=None,
+    threads: int = opt(0, "torch intra-op threads, fixed for a whole run and recorded; 0 = torch's default "
+                          "(the machine's cores, or the CPUs a sweep gives the run)", stage=None,
                        **POS)
     loader_workers: int = opt(0, "DataLoader worker processes", stage=None, **POS)
-    schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 of the "
-                        "epochs) | constant", choices=_schedules)
+    schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 "
+                        "of the epochs) | constant", choices=_schedules)
     grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping", ge=0.0)
 
 
@@ -199,7 +207,8 @@ class AgentConfig:
     STAGE: ClassVar[str] = "evaluate"
     creep: bool = opt(True, "TransFuser's stuck/creep rule: after a long stop, creep forward")
     max_speed: float = opt(20.0, "speed cap of the controller, m/s (highway limit: 18)", gt=0.0)
-    turn_kp: float = opt(2.0, "turn PID P gain (error: aim-point bearing / 90 deg; output: fraction of max steer)")
+    turn_kp: float = opt(2.0, "turn PID P gain (error: aim-point bearing / 90 deg; "
+                              "output: fraction of max steer)")
     turn_ki: float = opt(0.3, "turn PID I gain (integral = mean of the last turn_n errors)")
     turn_kd: float = opt(0.5, "turn PID D gain (per control step difference)")
     turn_n: int = opt(20, "turn PID window, steps", **ONE)
@@ -209,18 +218,24 @@ class AgentConfig:
     speed_n: int = opt(20, "speed PID window, steps", **ONE)
     clip_delta: float = opt(2.0, "speed error clip, m/s (TransFuser: 0.25, one-sided)", gt=0.0)
     max_throttle: float = opt(0.75, "max acceleration command (TransFuser: 0.75)", **FRACTION)
-    max_decel: float = opt(0.4, "max deceleration command of the speed loop without the brake rule", **FRACTION)
-    brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s (TransFuser: 0.4)",
+    max_decel: float = opt(0.4, "max deceleration command of the speed loop without the brake rule",
+                           **FRACTION)
+    brake_speed: float = opt(0.4, "desired speed below which the brake rule stops the car, m/s "
+                                  "(TransFuser: 0.4)",
                              ge=0.0)
     brake_ratio: float = opt(1.1, "speed / desired speed above which the brake rule brakes (TransFuser: 1.1)",
                              gt=0.0)
-    brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)", **FRACTION)
-    creep_after_s: float = opt(40.0, "stopped this long, the creep rule starts (TransFuser: 55 s; Block: 90 s)",
+    brake_decel: float = opt(0.6, "deceleration command of an overspeed brake (a full stop uses 1.0)",
+                             **FRACTION)
+    creep_after_s: float = opt(40.0, "stopped this long, the creep rule starts "
+                                     "(TransFuser: 55 s; Block: 90 s)",
                                gt=0.0)
     creep_s: float = opt(1.5, "creep duration, s (TransFuser: 1.5 s)", ge=0.0)
     creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)", ge=0.0)
-    model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)", **ONE)
-    aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point when it needs less steering")
+    model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)",
+                           **ONE)
+    aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point "
+                                  "when it needs less steering")
 
 
 @dataclass
@@ -274,8 +289,8 @@ _PRESET_OVERRIDES = {
         "eval": {"workers": 1},
     },
     "paper": {
-        "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4, "width_mult": 1.0,
-                  "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
+        "model": {"camera_backbone": "regnety_032", "lidar_backbone": "regnety_032", "n_layers": 4,
+                  "width_mult": 1.0, "camera_tokens": [5, 22], "lidar_tokens": [8, 8], "dropout": 0.1},
         "sensors": {"camera_hw": [160, 704], "camera_hfov_deg": 132.0, "bev_hw": [256, 256],
                     "lidar_channels": 64, "lidar_azimuths": 512},
         "world": {"route_length_m": 1500.0, "train_routes": 200},
@@ -320,8 +335,10 @@ def _check_value(key: str, value, meta: dict) -> None:
     for v in items:
         _check_bounds(key, v, meta)
         if choices is not None and v not in choices:
-            noun = key.rpartition(".")[2].removesuffix("s") if isinstance(value, list) else key.rpartition(".")[2]
-            raise ConfigError(f"config key '{key}': unknown {noun} '{v}' (known: {', '.join(map(str, choices))})")
+            noun = (key.rpartition(".")[2].removesuffix("s") if isinstance(value, list)
+                    else key.rpartition(".")[2])
+            raise ConfigError(f"config key '{key}': unknown {noun} '{v}' "
+                              f"(known: {', '.join(map(str, choices))})")
 
 
 def from_dict(cls, data: dict, prefix: str = ""):

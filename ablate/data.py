@@ -93,7 +93,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         while True:
             if n_steps % frame_every == 0:
                 frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid))
-            action = perturb.apply(n_steps, float(np.asarray(obs["speed"])), np.array(expert.act(), np.float32))
+            action = perturb.apply(n_steps, float(np.asarray(obs["speed"])),
+                                   np.array(expert.act(), np.float32))
             env.set_sensors((n_steps + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
@@ -136,7 +137,8 @@ class Perturbations:
     def apply(self, step: int, speed: float, action: np.ndarray) -> np.ndarray:
         if step / self.sim_hz >= self.next_t and speed > 2.0:
             self.end = step + max(1, int(round(self.cfg.perturb_s * self.sim_hz)))
-            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.5, 1.0) * self.cfg.perturb_steer)
+            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.5, 1.0)
+                                * self.cfg.perturb_steer)
             self.bursts.append((step, self.end))
             self.next_t = self.end / self.sim_hz + self.rng.exponential(self.every)
         if step < self.end:
@@ -286,7 +288,8 @@ def collect(cfg, progress: bool = True, workers: int | None = None, verify: bool
         damaged = damaged_routes(root, checksums=verify)
         if not damaged:
             return root
-        print(f"ablate collect: re-collecting {len(damaged)} damaged route(s) of {root}: {damaged}", file=sys.stderr)
+        print(f"ablate collect: re-collecting {len(damaged)} damaged route(s) of {root}: {damaged}",
+              file=sys.stderr)
         _reopen(root, damaged)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -338,10 +341,12 @@ def collect(cfg, progress: bool = True, workers: int | None = None, verify: bool
 # ---------------------------------------------------------------------------------------------
 def add_arguments(p) -> None:
     C.add_config_arguments(p)
-    p.add_argument("--workers", type=int, default=None, help="parallel collection workers (default: data.workers)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel collection workers (default: data.workers)")
     p.add_argument("--data-dir", default=None, help="root of the cached datasets (default: data.data_dir)")
-    p.add_argument("--verify", action="store_true", help="check every shard's checksum of an existing dataset and "
-                   "re-collect the routes whose shards are missing or corrupt")
+    p.add_argument("--verify", action="store_true",
+                   help="check every shard's checksum of an existing dataset and "
+                        "re-collect the routes whose shards are missing or corrupt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

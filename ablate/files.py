@@ -25,7 +25,8 @@ class FileError(RuntimeError):
 
 def _os_message(path: Path, e: OSError) -> str:
     why = {errno.ENOSPC: "the disk is full", errno.EROFS: "the file system is read-only",
-           errno.EACCES: "permission denied", errno.ENOTDIR: "a parent of it is a regular file, not a directory",
+           errno.EACCES: "permission denied",
+           errno.ENOTDIR: "a parent of it is a regular file, not a directory",
            errno.EDQUOT: "the disk quota is exceeded"}.get(e.errno, e.strerror or str(e))
     return f"cannot write {path}: {why}"
 

@@ -61,7 +61,8 @@ def _section(cfg, name: str, pred) -> dict:
 def dataset_spec(cfg) -> dict:
     """The config subset that determines the recorded data."""
     return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors),
-            "world": _section(cfg, "world", C.changes_dataset), "data": _section(cfg, "data", C.changes_dataset),
+            "world": _section(cfg, "world", C.changes_dataset),
+            "data": _section(cfg, "data", C.changes_dataset),
             "n_waypoints": int(cfg.model.n_waypoints)}
 
 
@@ -189,14 +190,16 @@ def is_finished(cfg, rd: Path | None = None) -> bool:
         m = read_json(rd / "metrics.json", "run metrics")
     except FileError:
         return False
-    return m.get("train_hash") == train_hash(cfg) and all(s in (m.get("suites") or {}) for s in cfg.eval.suites)
+    return (m.get("train_hash") == train_hash(cfg)
+            and all(s in (m.get("suites") or {}) for s in cfg.eval.suites))
 
 
 def read_stages(run: Path) -> dict:
     """The stage markers of a run (stages.json): stage -> {"key", "s", "at"}. A marker only
     lets work be skipped, so an unreadable file means every stage is redone."""
     try:
-        return read_json(Path(run) / "stages.json", "stage markers") if (Path(run) / "stages.json").exists() else {}
+        return (read_json(Path(run) / "stages.json", "stage markers")
+                if (Path(run) / "stages.json").exists() else {})
     except FileError:
         return {}
 

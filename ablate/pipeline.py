@@ -126,7 +126,8 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     ev.merge_metrics(run_dir, {
         "run": name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
         "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
-        "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg), "train_hash": train_hash(cfg),
+        "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg),
+        "train_hash": train_hash(cfg),
         "checkpoint_sha256": ck.read_sidecar(run_dir / ck.CKPT)["sha256"], "timings": timings})
     print(ev.summary_table(results, title=f"{name}"), flush=True)
     reused = "" if collect_s is not None else "dataset reused, "
@@ -188,14 +189,15 @@ def config_from_args(args):
     if args.suite:
         extra.setdefault("eval", {})["suites"] = list(args.suite)
     cfg = C.from_args(args, **extra)
-    msgs = inapplicable_flags(cfg.fusion, args.pos_enc is not None or args.no_pos_enc, args.sensor_enc is not None)
+    msgs = inapplicable_flags(cfg.fusion, args.pos_enc is not None or args.no_pos_enc,
+                              args.sensor_enc is not None)
     if msgs:
         raise C.ConfigError("; ".join(msgs))
     if cfg.train.device == "cuda":
         import torch
         if not torch.cuda.is_available():
-            raise C.ConfigError("--device cuda: CUDA is not available on this machine (torch.cuda.is_available() "
-                                "is False)")
+            raise C.ConfigError("--device cuda: CUDA is not available on this machine "
+                                "(torch.cuda.is_available() is False)")
     return cfg
 
 

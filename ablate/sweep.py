@@ -169,15 +169,18 @@ def execute(runner, cfg_dict: dict, threads: int = 0) -> dict:
         out = _resolve(runner)(cfg)
         rd = Path(out) if out else rd
         (rd / ERROR_FILE).unlink(missing_ok=True)
-        return {"run": rd.name, "run_dir": str(rd), "status": "done", "seconds": time.time() - t0, "error": ""}
+        return {"run": rd.name, "run_dir": str(rd), "status": "done", "seconds": time.time() - t0,
+                "error": ""}
     except KeyboardInterrupt:
-        _write_error(rd, f"run {rd.name} interrupted after {time.time() - t0:.1f} s; rerun the sweep to resume\n")
+        _write_error(rd, f"run {rd.name} interrupted after {time.time() - t0:.1f} s; "
+                         "rerun the sweep to resume\n")
         raise
     except (Exception, SystemExit) as e:  # noqa: BLE001 - recorded, the sweep goes on
         tb = traceback.format_exc()
         _write_error(rd, f"run {rd.name} failed after {time.time() - t0:.1f} s\n{tb}")
         msg = f"{type(e).__name__}: {e}".splitlines()[0][:300]
-        return {"run": rd.name, "run_dir": str(rd), "status": "failed", "seconds": time.time() - t0, "error": msg}
+        return {"run": rd.name, "run_dir": str(rd), "status": "failed", "seconds": time.time() - t0,
+                "error": msg}
 
 
 def _child(runner, cfg_dict, threads, conn) -> None:
@@ -312,8 +315,8 @@ def sweep(cfgs, *, backend="local", workers=1, runner=None, collector=None, coll
                 tb = traceback.format_exc()
                 for job in group:
                     _write_error(job.run_dir, f"{why}\n{tb}")
-                    rows[job.run_dir] = {"run": job.run_dir.name, "run_dir": str(job.run_dir), "status": "failed",
-                                         "seconds": 0.0, "error": why}
+                    rows[job.run_dir] = {"run": job.run_dir.name, "run_dir": str(job.run_dir),
+                                         "status": "failed", "seconds": 0.0, "error": why}
                 todo = [j for j in todo if j not in group]
     n_done = [0]
 
@@ -366,7 +369,8 @@ def format_summary(rows) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table]
     counts = {k: sum(r["status"] == k for r in rows) for k in ("done", "skipped", "failed")}
     lines.append(f"{len(rows)} runs: {counts['done']} done, {counts['skipped']} skipped (finished before), "
-                 f"{counts['failed']} failed" + ("; see error.txt in their run directories" if counts["failed"] else ""))
+                 f"{counts['failed']} failed"
+                 + ("; see error.txt in their run directories" if counts["failed"] else ""))
     failed = [r for r in rows if r["status"] == "failed"]
     for r in failed:
         lines.append(f"  failed {r['run']}: {r['error']}")
@@ -383,9 +387,11 @@ def write_summary(rows, path) -> None:
     suites = list(dict.fromkeys(s for r in rows for s in r["suites"]))
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["run", "fusion", "seed", "status", "resumed", "seconds", "error"] + [f"DS_{s}" for s in suites])
+        w.writerow(["run", "fusion", "seed", "status", "resumed", "seconds", "error"]
+                   + [f"DS_{s}" for s in suites])
         for r in rows:
-            w.writerow([r["run"], r["fusion"], r["seed"], r["status"], r["resumed"], f"{r['seconds']:.1f}", r["error"]]
+            w.writerow([r["run"], r["fusion"], r["seed"], r["status"], r["resumed"], f"{r['seconds']:.1f}",
+                        r["error"]]
                        + [r["suites"].get(s, "") for s in suites])
 
 
@@ -400,22 +406,29 @@ def add_arguments(parser) -> None:
     parser.add_argument("--fusions", default=paper, help=f"comma-separated fusions (default: {paper})")
     parser.add_argument("--pos-enc", default="default",
                         help="comma-separated positional encodings: default,sinusoidal,learned,none")
-    parser.add_argument("--sensor-enc", default="default", help="comma-separated sensor encodings: default,on,off")
+    parser.add_argument("--sensor-enc", default="default",
+                        help="comma-separated sensor encodings: default,on,off")
     parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2 or 0-2 (default: 0)")
     parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
-                        help="an extra grid axis over any config field, e.g. --grid train.lr=1e-3,3e-4 (repeatable)")
+                        help="an extra grid axis over any config field, e.g. --grid train.lr=1e-3,3e-4 "
+                             "(repeatable)")
     parser.add_argument("--reference", action="store_true",
-                        help="the reference sweep: 5 fusions x 3 seeds, spatial w/o sensor enc. and w/o pos. enc. "
-                             "x 3 seeds, camera_only and lidar_only x 1 seed (ignores the axes above)")
+                        help="the reference sweep: 5 fusions x 3 seeds, spatial w/o sensor enc. and "
+                             "w/o pos. enc. x 3 seeds, camera_only and lidar_only x 1 seed "
+                             "(ignores the axes above)")
     parser.add_argument("--results-dir", default=None,
-                        help=f"root of the run directories (default: runs; with --reference: {REFERENCE_RESULTS})")
+                        help="root of the run directories "
+                             f"(default: runs; with --reference: {REFERENCE_RESULTS})")
     parser.add_argument("--backend", default="local", choices=("local", "ray"))
     parser.add_argument("--workers", type=int, default=1,
                         help="local backend: runs at once, each in its own process (0 = in this process)")
-    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local instance)")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster address (default: start a local instance)")
     parser.add_argument("--cpus-per-run", type=float, default=None,
-                        help="CPUs per run (torch threads locally; Ray num_cpus). Default: cores / workers locally, 1 on Ray")
-    parser.add_argument("--gpus-per-run", type=float, default=0, help="Ray num_gpus per run (default 0)")
+                        help="CPUs per run (torch threads locally; Ray num_cpus). "
+                             "Default: cores / workers locally, 1 on Ray")
+    parser.add_argument("--gpus-per-run", type=float, default=0,
+                        help="Ray num_gpus per run (default 0)")
     parser.add_argument("--no-collect", action="store_true", help="do not pre-collect the shared datasets")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     parser.add_argument("--summary", default=None, help="also write the summary to this .csv or .json file")
@@ -426,8 +439,8 @@ def build_configs(args) -> list:
     base = C.from_args(args, **({"results_dir": where} if where else {}))
     if args.reference:
         return reference_sweep(base)
-    return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc), parse_seeds(args.seeds),
-                  parse_grid(args.grid))
+    return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc),
+                  parse_seeds(args.seeds), parse_grid(args.grid))
 
 
 def main(args) -> int:

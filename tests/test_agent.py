@@ -134,7 +134,8 @@ def _obs(cfg, speed=0.0):
 
 def test_creep_rule_after_a_long_stop():
     cfg = C.preset("tiny")
-    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, creep=True, creep_after_s=2.0, creep_s=1.0))
+    cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, creep=True, creep_after_s=2.0,
+                                                             creep_s=1.0))
     agent = ModelAgent(_ConstModel(np.zeros((4, 2))), cfg)
     acts = [agent.act(_obs(cfg)) for _ in range(40)]
     acc = np.array([a[0] for a in acts])

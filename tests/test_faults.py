@@ -19,7 +19,8 @@ SMALL = ["--preset", "tiny", "--set", "world.train_routes=2", "--set", "world.lo
 
 
 def ablate(*args):
-    return subprocess.run([sys.executable, "-m", "ablate", *args], capture_output=True, text=True, timeout=600)
+    return subprocess.run([sys.executable, "-m", "ablate", *args], capture_output=True, text=True,
+                          timeout=600)
 
 
 def snapshot(run):

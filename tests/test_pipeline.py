@@ -44,7 +44,8 @@ def test_run_end_to_end_writes_the_run_directory(smoke):
         (run.name, "spatial", "sinusoidal", False, 0, "tiny")
     assert m["git_rev"]
     s = m["suites"]["longest6"]
-    for k in ("DS", "RC", "IS", "Ped", "Veh", "Stat", "Red", "OR", "Dev", "TO", "Block", "km_driven", "n_routes"):
+    for k in ("DS", "RC", "IS", "Ped", "Veh", "Stat", "Red", "OR", "Dev", "TO", "Block", "km_driven",
+              "n_routes"):
         assert k in s
     assert s["n_routes"] == 2
     assert set(m["timings"]) >= {"collect_s", "train_s", "evaluate_s"}

@@ -125,7 +125,8 @@ except ImportError:
     ray = None
 
 
-@pytest.mark.skipif(ray is None and not os.environ.get("CI"), reason="ray not installed (required when CI is set)")
+@pytest.mark.skipif(ray is None and not os.environ.get("CI"),
+                    reason="ray not installed (required when CI is set)")
 def test_ray_backend_local_instance(tmp_path):
     assert ray is not None, "the Ray backend test needs Ray under CI: pip install ray"
     _ray = ray
@@ -139,7 +140,8 @@ def test_ray_backend_local_instance(tmp_path):
     finally:
         _ray.shutdown()
     st = {(r["fusion"], r["seed"]): r["status"] for r in rows}
-    assert st == {("late", 0): "done", ("late", 1): "done", ("geometric", 0): "failed", ("geometric", 1): "failed"}
+    assert st == {("late", 0): "done", ("late", 1): "done", ("geometric", 0): "failed",
+                  ("geometric", 1): "failed"}
     assert (S.run_dir(cfgs[2]) / S.ERROR_FILE).exists()
 
 
