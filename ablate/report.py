@@ -8,6 +8,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from ablate import config as C
 from ablate import results as R
 from ablate.files import FileError
 
@@ -34,7 +35,7 @@ def parse_labels(items) -> dict:
 
 
 #: Where `ablate run` writes a user's runs (the committed reference study is `results/`).
-USER_RUNS = "runs"
+USER_RUNS = C.RunConfig().results_dir
 
 
 def default_sources(sources, command: str) -> list:

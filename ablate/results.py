@@ -402,13 +402,24 @@ def read_run_dir(d: Path) -> RunDir:
     metrics over the run's identity, and the run's config), each checked to be a JSON object."""
     if not is_evaluation_dir(d):
         config = _read_object(d / "config.json", "run config")
-        return RunDir(d, _read_object(d / "metrics.json", "run metrics"), config, _flatten(config))
+        metrics = _read_object(d / "metrics.json", "run metrics")
+        return RunDir(d, metrics, config, _flatten(_with_defaults(config)))
     run = d.parent.parent
     identity = {k: v for k, v in _read_object(run / "metrics.json", "run metrics").items() if k != "suites"}
     metrics = {**identity, **_read_object(d / "metrics.json", "evaluation metrics")}
     config = _read_object(run / "config.json", "run config")
-    flat = _flatten(config)
+    flat = _flatten(_with_defaults(config))
     return RunDir(d, metrics, config, flat, evaluation_label(metrics, flat, d))
+
+
+def _with_defaults(config: dict) -> dict:
+    """A run's config with the fields added since it was written at their defaults, so a field
+    that did not exist yet does not read as a difference between runs; a config this version
+    cannot read (a removed or plugin field) is compared as written."""
+    try:
+        return C.to_dict(C.from_dict(C.RunConfig, config))
+    except C.ConfigError:
+        return config
 
 
 def _checked_suite_metrics(path: Path, suite: str, entry) -> dict:

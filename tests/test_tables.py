@@ -46,17 +46,9 @@ def test_paper_table2_reproduced_from_csv():
     assert "\\begin{tabular}{c|ccc}" in tex and "\\label{tab:2}" in tex
 
 
-def without_one_seed_flags(text: str) -> str:
-    """The table without its one-seed daggers and footnote (the golden files predate them)."""
-    lines = [ln for ln in text.splitlines(keepends=True) if T.ONE_SEED_NOTE not in ln]
-    if lines[-1] == "\n" and lines[-2].startswith("|"):               # Markdown: the blank line before it
-        lines.pop()
-    return "".join(lines).replace(T.ONE_SEED_TEX, "").replace(T.ONE_SEED_MD, "")
-
-
 def test_mean_std_and_bold_ties():
     tex = T.make_table([FIX / "seeds.csv"], "longest6")           # auto: several seeds -> +- std
-    check_golden("table1_seeds_std.tex", without_one_seed_flags(tex))
+    check_golden("table1_seeds_std.tex", tex)
     row = {line.split(" & ")[0].replace(T.ONE_SEED_TEX, ""): line.split(" & ")
            for line in tex.splitlines() if " & " in line}
     # DS 42.00 is a tie between TransFuser and Ours: both bold
@@ -69,7 +61,7 @@ def test_mean_std_and_bold_ties():
     assert row["Camera only"][0] == "Camera only"
     assert "{\\footnotesize $^\\dagger$ one seed: no seed variance}" in tex
     md = T.make_table([FIX / "seeds.csv"], "longest6", fmt="markdown")
-    check_golden("table1_seeds_std.md", without_one_seed_flags(md))
+    check_golden("table1_seeds_std.md", md)
     assert "| Ours w/o sensor enc.† | 41.00 |" in md and md.endswith("\n\n† one seed: no seed variance\n")
     assert "| TransFuser | **42.00 ± 2.00** |" in md
 
