@@ -46,3 +46,14 @@ def test_bench_model_bad_vary_names_the_flag(capsys):
 def test_bench_model_vary_refuses_fields_it_cannot_measure(capsys):
     assert main(["bench", "model", "--preset", "tiny", "--vary", "train.batch_size=8,16"]) == 2
     assert "only model., sensors." in capsys.readouterr().err
+
+
+def test_bench_train_tiny_json(capsys):
+    assert main(["bench", "train", "--preset", "tiny", "--fusions", "late", "--rounds", "1", "--steps", "2",
+                 "--threads", "1", "--prefetch", "0,1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rows = out["results"]
+    assert [(r["fusion"], r["prefetch"]) for r in rows] == [("late", 0), ("late", 1)]
+    assert all(r["model"] > 0 and r["trainer"] > 0 and r["precision"] == "fp32" for r in rows)
+    assert all(abs(r["ratio"] - r["trainer"] / r["model"]) < 1e-9 for r in rows)
+    assert out["dataset"] == "synthetic" and len(out["load_average"]) == 3

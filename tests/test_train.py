@@ -48,10 +48,12 @@ def test_resume_after_interruption_is_exact(tmp_path):
     assert not checkpoint.checkpoint_complete(part, cfg)
     train.train(cfg, ds, part, progress=False)
     assert checkpoint.checkpoint_complete(part, cfg)
-    a, b = checkpoint.load_checkpoint(full / "checkpoint.pt"), checkpoint.load_checkpoint(part / "checkpoint.pt")
+    a = checkpoint.load_checkpoint(full / "checkpoint.pt")
+    b = checkpoint.load_checkpoint(part / "checkpoint.pt")
     assert a["epoch"] == b["epoch"] == 3
     for k in a["model"]:
-        assert torch.equal(a["model"][k], b["model"][k]), f"resumed run differs from the uninterrupted one at {k}"
+        assert torch.equal(a["model"][k], b["model"][k]), \
+            f"resumed run differs from the uninterrupted one at {k}"
     assert [r["train_loss"] for r in a["history"]] == [r["train_loss"] for r in b["history"]]
     assert len(list(csv.DictReader(open(part / "curves.csv")))) == 3
     # the validation split is by route
@@ -162,3 +164,48 @@ def test_other_config_refuses_to_resume(tmp_path):
     other = tiny_cfg(tmp_path, epochs=1, lr=5e-4)
     with pytest.raises(checkpoint.CheckpointError, match="different config"):
         train.train(other, ds, tmp_path / "run", progress=False)
+
+
+def test_read_ahead_gives_the_same_batches_and_the_same_model(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, epochs=2)
+    ds = synth(cfg, tmp_path, routes=3, frames=12)
+    trainer = train.Trainer(cfg, ds, tmp_path / "batches", progress=False)
+    epochs = {}
+    for depth in (0, 1, 3):
+        trainer.prefetch = depth
+        epochs[depth] = list(trainer._epoch_batches(1))
+    assert len(epochs[0]) == trainer.steps_per_epoch
+    for depth in (1, 3):
+        assert len(epochs[depth]) == len(epochs[0])
+        for a, b in zip(epochs[0], epochs[depth]):
+            assert all(torch.equal(a[k], b[k]) for k in a), f"read-ahead {depth} changed a batch"
+    weights = []
+    for depth in (0, 1):
+        monkeypatch.setattr(train, "PREFETCH", depth)
+        ck = train.train(cfg, ds, tmp_path / f"run{depth}", progress=False)
+        weights.append(checkpoint.load_checkpoint(ck)["model"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_read_ahead_raises_the_loaders_error_and_stops_early():
+    def batches():
+        yield {"x": 1}
+        raise train.DataError("shard gone")
+    with pytest.raises(train.DataError, match="shard gone"):
+        list(train.Prefetch(batches()))
+    endless = train.Prefetch(iter(lambda: {"x": 1}, None), depth=2)
+    assert next(iter(endless)) == {"x": 1}
+    endless.close()                                     # an early break does not leave it running
+    assert not endless.thread.is_alive()
+
+
+def test_the_batch_loader_trains_like_per_frame_collation(tmp_path, monkeypatch):
+    """Same seed, same thread count -> the same weights as stacking augmented frames one by one."""
+    from torch.utils.data import default_collate
+    cfg = tiny_cfg(tmp_path, epochs=1)
+    ds = synth(cfg, tmp_path, routes=3, frames=12)
+    a = checkpoint.load_checkpoint(train.train(cfg, ds, tmp_path / "batched", progress=False))["model"]
+    monkeypatch.setattr(dataset.ShardDataset, "__getitems__",
+                        lambda self, idx: default_collate([self[i] for i in idx]))
+    b = checkpoint.load_checkpoint(train.train(cfg, ds, tmp_path / "per_frame", progress=False))["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
