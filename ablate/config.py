@@ -276,7 +276,7 @@ class RunConfig:
 _PRESET_OVERRIDES = {
     "quick": {
         "model": {"stem": "patch4"},
-        "train": {"epochs": 4},
+        "train": {"epochs": 4, "bf16": False},      # fp32 trains faster at this size (docs/models.md)
     },
     "tiny": {
         "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25,
