@@ -6,12 +6,18 @@
 - `TokenStage`, `TokenFusion`: multi-scale token fusion (`transfuser`, `latent`, `spatial`).
 - `LateJoinFusion`: no exchange, encodings on the last maps, `SumJoin` (`late` and the
   single-sensor controls).
+- `record_attention`, `record_join_inputs`: forward hooks that record, while their context is
+  open, the attention weights of every `TokenStage` and the maps every `SumJoin` joins (for
+  `ablate explain`). They add nothing to a forward outside their context and change no output.
 
 CPU notes: attention is `F.scaled_dot_product_attention` in fp32 and explicit matmuls in bf16
 (see `attention`); dropout modules are skipped entirely when p = 0.
 """
 
 from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -243,3 +249,87 @@ class LateJoinFusion(Fusion):
         tc = self.cam_enc(to_tokens(cam)) if self.cam_enc is not None else None   # [B,N,C]
         tl = self.lid_enc(to_tokens(lidar)) if self.lid_enc is not None else None
         return self.joiner(cam, lidar, tc, tl)
+
+
+# --------------------------------------------------------------------------- recording (explain)
+def attention_weights(attn: SelfAttention, x: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(hs)) of `attn` on its input x [B,T,C] -> [B,nh,T,T] float32.
+    Recomputed from the input, so the recorded forward runs its own kernel unchanged."""
+    B, T, C = x.shape
+    q, k, _ = attn.qkv(x).view(B, T, 3, attn.n_heads, C // attn.n_heads).permute(2, 0, 3, 1, 4)
+    q, k = q.float(), k.float()                               # [B,nh,T,hs]
+    return ((q @ k.transpose(-2, -1)) * q.shape[-1] ** -0.5).softmax(-1)
+
+
+@dataclass
+class StageAttention:
+    """The attention of one TokenStage: tokens are [camera (cam_grid, row-major) | LiDAR
+    (lid_grid, row-major)]; `layers[l]` is [B,nh,T,T] (query, key), T = Nc + Nl."""
+
+    stage: int
+    cam_grid: tuple
+    lid_grid: tuple
+    layers: list = field(default_factory=list)
+
+    @property
+    def n_cam(self) -> int:
+        return self.cam_grid[0] * self.cam_grid[1]
+
+
+def token_stages(model: nn.Module) -> list:
+    """The TokenStage modules of a model in forward order (found by class, never by name)."""
+    return [m for m in model.modules() if isinstance(m, TokenStage)]
+
+
+@contextlib.contextmanager
+def record_attention(model: nn.Module):
+    """Within the context, every forward of `model` fills a list of StageAttention, one per
+    TokenStage in forward order (empty for a fusion without token stages). The weights of the
+    last forward are kept (each forward overwrites them). Hooks are removed on exit."""
+    stages = [StageAttention(s, tuple(m.cam_pool.grid), tuple(m.lid_pool.grid))
+              for s, m in enumerate(token_stages(model))]
+    handles = []
+    for rec, stage in zip(stages, token_stages(model), strict=True):
+        blocks = [b for b in stage.transformer.blocks if isinstance(b, Block)]
+        rec.layers = [None] * len(blocks)
+        for layer, block in enumerate(blocks):
+            handles.append(block.attn.register_forward_hook(_attention_hook(rec, layer)))
+    try:
+        yield stages
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def _attention_hook(rec: StageAttention, layer: int):
+    def hook(module, inputs, output):
+        with torch.no_grad():
+            rec.layers[layer] = attention_weights(module, inputs[0].detach())
+    return hook
+
+
+@dataclass
+class JoinInputs:
+    """The last camera and LiDAR maps a `SumJoin` received ([B,C,H,W], None for an absent branch)."""
+
+    camera: torch.Tensor | None = None
+    lidar: torch.Tensor | None = None
+
+
+@contextlib.contextmanager
+def record_join_inputs(model: nn.Module):
+    """Within the context, each forward of `model` stores the maps its SumJoin joins (each
+    branch's last feature map, after the last exchange) in the yielded JoinInputs; the tensors
+    stay in the graph, so a gradient can be taken with respect to them (Grad-CAM)."""
+    joins = [m for m in model.modules() if isinstance(m, SumJoin)]
+    if len(joins) != 1:
+        raise ValueError(f"expected one SumJoin in the model, found {len(joins)}")
+    out = JoinInputs()
+
+    def hook(module, args):
+        out.camera, out.lidar = args[0], args[1]
+    handle = joins[0].register_forward_pre_hook(hook)
+    try:
+        yield out
+    finally:
+        handle.remove()
