@@ -2,9 +2,11 @@
 
 import math
 
+import numpy as np
 import pytest
 
-from ablate.sim.scoring import KINDS, Event, EventLog, RouteRecord, aggregate, score_route
+from ablate.sim.scoring import (KINDS, AgentBlockedTest, Event, EventLog, InRouteTest, LeaderboardEventLog,
+                                OutsideRouteLanesTest, ProgressBlockTest, RouteRecord, aggregate, score_route)
 
 
 def rec(completion=1.0, length_m=1000.0, events=(), off_route_m=0.0, status="Completed", rid=0):
@@ -133,3 +135,141 @@ def test_aggregate_empty_and_zero_km():
     assert a["n_routes"] == 0 and math.isnan(a["DS"])
     z = aggregate([rec(completion=0.0, events=[ev("Veh", actor=1)])])
     assert z["km_driven"] == 0.0 and z["Veh"] == pytest.approx(1000.0)
+
+
+# ------------------------------------------------------------- leaderboard 1.0 criteria (suite v2)
+DT = 0.1
+
+
+def test_frozen_in_contact_with_one_cone_for_150_s_is_one_event():
+    log = LeaderboardEventLog()
+    n = 0
+    for k in range(1, 1501):                      # 150 s at 10 Hz, the cone touched every tick
+        n += log.add("Stat", k * DT, 10.0, 5.0, actor_id=42)
+        log.update(k * DT, 10.0, 5.0)
+    assert n == 1 and log.count("Stat") == 1
+
+
+def test_repeated_hits_on_one_vehicle():
+    log = LeaderboardEventLog()
+    assert log.add("Veh", 0.0, 0.0, 0.0, actor_id=7)
+    log.update(0.0, 0.0, 0.0)
+    log.update(3.0, 6.0, 0.0)                     # 6 m away: the location is forgotten
+    assert not log.add("Veh", 3.0, 6.0, 0.0, actor_id=7)      # the last actor, within 5 s
+    log.update(5.0, 6.0, 0.0)
+    assert not log.add("Veh", 5.0, 6.0, 0.0, actor_id=7)      # 5 s is not "more than 5 s"
+    log.update(5.1, 6.0, 0.0)
+    assert log.add("Veh", 5.1, 6.0, 0.0, actor_id=7)          # id forgotten, far from the first hit
+    log.update(10.3, 7.0, 0.0)
+    assert not log.add("Veh", 10.3, 7.0, 0.0, actor_id=7)     # id forgotten, but 1 m from the last hit
+    assert log.count("Veh") == 2
+
+
+def test_two_collisions_2_m_apart_with_different_actors_count_once():
+    log = LeaderboardEventLog()
+    assert log.add("Veh", 0.0, 0.0, 0.0, actor_id=1)
+    log.update(0.0, 0.0, 0.0)
+    assert not log.add("Ped", 0.5, 2.0, 0.0, actor_id=2)      # 2 m <= 3 m from a registered hit
+    assert log.add("Stat", 0.6, 3.5, 0.0, actor_id=3)         # 3.5 m: a new collision
+    assert [e.kind for e in log] == ["Veh", "Stat"]
+
+
+def test_a_location_is_forgotten_beyond_5_m_and_kept_within():
+    log = LeaderboardEventLog()
+    log.add("Stat", 0.0, 0.0, 0.0, actor_id=1)
+    log.update(1.0, 5.0, 0.0)                     # exactly 5 m: kept
+    assert not log.add("Veh", 2.0, 1.0, 0.0, actor_id=2)
+    log.update(3.0, 5.5, 0.0)                     # 5.5 m: forgotten
+    assert log.add("Veh", 4.0, 1.0, 0.0, actor_id=2)
+
+
+def test_map_layout_hits_are_deduplicated_by_location_only():
+    log = LeaderboardEventLog()
+    assert log.add("Stat", 0.0, 0.0, 0.0, actor_id=1_000_003, layout=True)
+    log.update(0.0, 0.0, 0.0)
+    assert not log.add("Stat", 0.5, 2.0, 0.0, actor_id=1_000_003, layout=True)
+    assert log.add("Stat", 1.0, 4.0, 0.0, actor_id=1_000_003, layout=True)   # an actor would be ignored
+    a = LeaderboardEventLog()
+    a.add("Stat", 0.0, 0.0, 0.0, actor_id=9)
+    assert not a.add("Stat", 1.0, 4.0, 0.0, actor_id=9)
+
+
+def test_red_light_never_twice_in_a_row_for_one_light():
+    log = LeaderboardEventLog()
+    assert log.add("Red", 0.0, 0, 0, actor_id="J1:0")
+    assert not log.add("Red", 60.0, 0, 0, actor_id="J1:0")
+    assert log.add("Red", 70.0, 0, 0, actor_id="J2:1")
+    assert log.add("Red", 80.0, 0, 0, actor_id="J1:0")
+    assert log.add("OR", 80.0, 0, 0, value=3.0) and log.add("OR", 80.1, 0, 0, value=3.0)
+
+
+def _stand_still(test, until_s: float) -> bool:
+    t = 0.0
+    while t < until_s - 1e-9:
+        t = round(t + DT, 6)
+        test.update(t, 0.0, 0.0)
+    return test.blocked(t)
+
+
+def test_agent_blocked_at_181_s_not_at_179_s():
+    assert not _stand_still(AgentBlockedTest(), 179.0)
+    assert not _stand_still(AgentBlockedTest(), 180.1)     # 180 s since the first tick at 0.1 s
+    assert _stand_still(AgentBlockedTest(), 180.2)
+    assert _stand_still(AgentBlockedTest(), 181.0)
+
+
+def test_agent_blocked_timer_restarts_at_the_speed_threshold():
+    b = AgentBlockedTest()
+    b.update(0.1, 0.0, 0.0)
+    b.update(100.0, 0.0, 0.1)                     # 0.1 m/s is not below 0.1 m/s
+    b.update(279.0, 0.0, 0.09)
+    assert not b.blocked(279.0)
+    b.update(280.1, 0.0, 0.0)
+    assert b.blocked(280.1)
+
+
+def test_v1_block_is_no_progress_for_90_s():
+    b = ProgressBlockTest(90.0, 1.0)
+    b.restart(0.0, 0.0)
+    b.update(50.0, 0.9, 5.0)                      # moving but 0.9 m of progress: no reset
+    assert not b.blocked(90.0) and b.blocked(90.1)
+    b.update(91.0, 1.0, 0.0)
+    assert not b.blocked(181.0) and b.blocked(181.1)
+
+
+def _straight(n=1001):
+    xy = np.stack([np.arange(n, dtype=float), np.zeros(n)], 1)
+    return xy, np.arange(n, dtype=float), np.zeros(n)
+
+
+def test_in_route_30_m_from_the_route_is_a_deviation():
+    xy, s, _ = _straight()
+    assert not InRouteTest(xy, s).deviated(0.0, 29.9)
+    assert InRouteTest(xy, s).deviated(0.0, 30.0)
+
+
+def test_in_route_more_than_30_percent_driven_beyond_15_m():
+    xy, s, _ = _straight()                        # 1000 m route
+    test = InRouteTest(xy, s)
+    assert not test.deviated(0.0, 20.0)
+    for x in range(1, 301):                       # 300 m beside the route, 20 m away: 30 %, allowed
+        assert not test.deviated(float(x), 20.0)
+    assert test.out_route_m == 300.0
+    assert test.deviated(301.0, 20.0)             # 30.1 %
+    back = InRouteTest(xy, s)
+    for x in range(1, 400):                       # 14 m away is the safe route: never counted
+        assert not back.deviated(float(x), 14.0)
+    assert back.out_route_m == 0.0
+
+
+def test_outside_route_lanes_counts_route_metres_passed_outside():
+    xy, _, hd = _straight()
+    test = OutsideRouteLanesTest(xy, hd)
+    for x in np.arange(0.5, 10.01, 0.5):          # 10 m outside, then 10 m inside
+        test.update(float(x), 4.0, outside=True)
+    for x in np.arange(10.5, 20.01, 0.5):
+        test.update(float(x), 0.0, outside=False)
+    # a point counts once the ego is past it: 9 m passed outside (points 1..9), 10 inside (10..19)
+    assert test.wrong_m == pytest.approx(9.0) and test.total_m == pytest.approx(19.0)
+    r = rec(completion=test.total_m / 1000.0, off_route_m=test.wrong_m)
+    assert score_route(r)["IS"] == pytest.approx(1 - 9.0 / 19.0)    # statistics_manager: x (1 - %/100)

@@ -74,8 +74,10 @@ class EventLog:
         self.events: list[Event] = []
         self._last: dict[tuple, float] = {}
 
-    def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0) -> bool:
-        """Record an event; returns True if it was counted, False if it was a repeat."""
+    def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0,
+            layout: bool = False) -> bool:
+        """Record an event; returns True if it was counted, False if it was a repeat. ``layout``
+        (a hit on the map itself: pole, railing) matters only to the leaderboard's log."""
         ev = Event(kind, float(t), float(x), float(y), actor_id, float(value))
         if actor_id is not None:
             key = (kind, actor_id)
@@ -86,6 +88,9 @@ class EventLog:
         self.events.append(ev)
         return True
 
+    def update(self, t: float, x: float, y: float) -> None:
+        """Once per step, after the step's events: nothing to forget in this log."""
+
     def count(self, kind: str) -> int:
         return sum(e.kind == kind for e in self.events)
 
@@ -94,6 +99,178 @@ class EventLog:
 
     def __iter__(self):
         return iter(self.events)
+
+
+# --------------------------------------------------------------------------- leaderboard 1.0 criteria
+# scenario_runner's atomic_criteria.py (branch leaderboard-1.0), as route_scenario.py of the
+# leaderboard (branch leaderboard-1.0) sets them up; docs/scoring.md lists where we depart.
+COLLISION_KINDS = ("Ped", "Veh", "Stat")
+
+
+class CollisionTest:
+    """Which hits are collisions (CollisionTest): a hit on the actor of the last registered
+    collision is ignored until more than MAX_ID_TIME has passed since that collision; a hit with
+    the ego within MIN_AREA of a registered collision location is ignored, whatever it hits; a
+    location is forgotten once the ego is more than MAX_AREA from it. Hits on the map layout
+    (CARLA's actor id 0) never become the last actor."""
+
+    MIN_AREA = 3.0          # m
+    MAX_AREA = 5.0          # m
+    MAX_ID_TIME = 5.0       # s
+
+    def __init__(self):
+        self.registered: list[tuple[float, float]] = []
+        self.last_id = None
+        self.collision_time = None
+
+    def admit(self, t: float, x: float, y: float, actor_id, layout: bool) -> bool:
+        """Whether a hit with the ego at (x, y) is a new collision; registers it if so."""
+        if actor_id is not None and not layout and actor_id == self.last_id:
+            return False
+        if any(np.hypot(x - rx, y - ry) <= self.MIN_AREA for rx, ry in self.registered):
+            return False
+        self.registered.append((x, y))
+        self.collision_time = t
+        if not layout:
+            self.last_id = actor_id
+        return True
+
+    def update(self, t: float, x: float, y: float) -> None:
+        """Once per tick: forget far locations and, after MAX_ID_TIME, the last actor."""
+        self.registered = [(rx, ry) for rx, ry in self.registered
+                           if np.hypot(x - rx, y - ry) <= self.MAX_AREA]
+        if self.last_id is not None and t - self.collision_time > self.MAX_ID_TIME:
+            self.last_id = None
+
+
+class LeaderboardEventLog(EventLog):
+    """The events as leaderboard 1.0 counts them: collisions through CollisionTest, a red light
+    never twice in a row for the same light (RunningRedLightTest's last light id), every other
+    event as it comes."""
+
+    def __init__(self):
+        super().__init__(window_s=0.0)
+        self.collisions = CollisionTest()
+        self.last_red_light = None
+
+    def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0,
+            layout: bool = False) -> bool:
+        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value))
+        if kind in COLLISION_KINDS and not self.collisions.admit(ev.t, ev.x, ev.y, actor_id, layout):
+            return False
+        if kind == "Red":
+            if actor_id is not None and actor_id == self.last_red_light:
+                return False
+            self.last_red_light = actor_id
+        self.events.append(ev)
+        return True
+
+    def update(self, t: float, x: float, y: float) -> None:
+        self.collisions.update(float(t), float(x), float(y))
+
+
+class ProgressBlockTest:
+    """Suite v1's Block: less than ``min_progress_m`` of route progress for more than ``limit_s``."""
+
+    def __init__(self, limit_s: float, min_progress_m: float):
+        self.limit_s, self.min_progress_m = float(limit_s), float(min_progress_m)
+        self.last_t, self.last_s = 0.0, 0.0
+
+    def restart(self, t: float, progress_m: float) -> None:
+        self.last_t, self.last_s = float(t), float(progress_m)
+
+    def update(self, t: float, progress_m: float, speed: float) -> None:
+        if progress_m - self.last_s >= self.min_progress_m:
+            self.restart(t, progress_m)
+
+    def blocked(self, t: float) -> bool:
+        return t - self.last_t > self.limit_s
+
+
+class AgentBlockedTest:
+    """ActorSpeedAboveThresholdTest as route_scenario.py sets it up ("AgentBlockedTest"): the
+    route ends once the speed has stayed below SPEED_THRESHOLD for more than MAX_TIME since the
+    last tick at or above it (the first tick counts as such)."""
+
+    SPEED_THRESHOLD = 0.1   # m/s
+    MAX_TIME = 180.0        # s
+
+    def __init__(self):
+        self.last_valid_t = None
+
+    def restart(self, t: float, progress_m: float) -> None:
+        self.last_valid_t = float(t)
+
+    def update(self, t: float, progress_m: float, speed: float) -> None:
+        if speed >= self.SPEED_THRESHOLD or self.last_valid_t is None:
+            self.last_valid_t = float(t)
+
+    def blocked(self, t: float) -> bool:
+        return self.last_valid_t is not None and t - self.last_valid_t > self.MAX_TIME
+
+
+class InRouteTest:
+    """Route deviation (InRouteTest, offroad_max = 30 m as route_scenario.py sets it): the ego's
+    nearest route point is searched among the current one and the WINDOW next; farther than
+    OFFROAD_MAX from all of them is a deviation, and so is having advanced, while farther than
+    OFFROAD_MIN, along more than MAX_ROUTE_PERCENTAGE of the route. ``accum_m`` are the route's
+    cumulative lengths at its points."""
+
+    OFFROAD_MAX = 30.0
+    OFFROAD_MIN = OFFROAD_MAX / 2
+    MAX_ROUTE_PERCENTAGE = 30.0
+    WINDOW = 5
+
+    def __init__(self, route_xy, accum_m):
+        self.xy = np.asarray(route_xy, np.float64)
+        self.accum = np.asarray(accum_m, np.float64)
+        self.index = 0
+        self.out_route_m = 0.0
+        self.in_safe_route = True
+
+    def deviated(self, x: float, y: float) -> bool:
+        stop = min(self.index + self.WINDOW + 1, len(self.xy))
+        d = np.hypot(self.xy[self.index:stop, 0] - x, self.xy[self.index:stop, 1] - y)
+        k = len(d) - 1 - int(np.argmin(d[::-1]))       # ties go to the later point, as there
+        closest, shortest = self.index + k, float(d[k])
+        off_route = shortest >= self.OFFROAD_MAX
+        if not off_route:
+            self.in_safe_route = shortest < self.OFFROAD_MIN
+        if closest != self.index:
+            if not self.in_safe_route:
+                self.out_route_m += float(self.accum[closest] - self.accum[self.index])
+                off_route = off_route or 100.0 * self.out_route_m / self.accum[-1] > self.MAX_ROUTE_PERCENTAGE
+            self.index = closest
+        return off_route
+
+
+class OutsideRouteLanesTest:
+    """The route distance driven outside the driving lanes or on a wrong-way lane
+    (OutsideRouteLanesTest): a route point counts as passed once the ego is ahead of it along the
+    route's heading there (checked for the WINDOW next points each tick); the route length passed
+    while outside is the off-route distance, as a percentage of the route length passed."""
+
+    WINDOW = 3
+
+    def __init__(self, route_xy, route_heading):
+        self.xy = np.asarray(route_xy, np.float64)
+        self.dir = np.stack([np.cos(route_heading), np.sin(route_heading)], 1)
+        self.index = 0
+        self.total_m = 0.0
+        self.wrong_m = 0.0
+
+    def update(self, x: float, y: float, outside: bool) -> float:
+        """Advance along the route; returns the route metres passed this tick while outside."""
+        passed = 0.0
+        for i in range(self.index + 1, min(self.index + self.WINDOW + 1, len(self.xy))):
+            if (x - self.xy[i, 0]) * self.dir[i, 0] + (y - self.xy[i, 1]) * self.dir[i, 1] > 0:
+                passed += float(np.hypot(*(self.xy[i] - self.xy[self.index])))
+                self.index = i
+        self.total_m += passed
+        if outside:
+            self.wrong_m += passed
+            return passed
+        return 0.0
 
 
 @dataclass
