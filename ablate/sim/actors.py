@@ -140,6 +140,12 @@ class TrafficVehicle(IDMVehicle, Actor):
         self.heading = ln.lane.heading_at(self.s) + np.arctan2(dlat / dt, max(self.speed, 1.0))
         self.stopped_s = self.stopped_s + dt if self.speed < 0.2 else 0.0
 
+    def stop_on_contact(self) -> None:
+        """Hit by the ego where contacts are solid: stops at once and stays stopped (a crashed
+        vehicle brakes fully in _traffic_act), instead of sliding on into the ego."""
+        self.crashed = True
+        self.speed, self.accel = 0.0, 0.0
+
     def change_lane(self, new_lane: int) -> None:
         ln = self.world.lanes[new_lane]
         s, lat = ln.lane.local_coordinates(self.position)
