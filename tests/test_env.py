@@ -39,8 +39,7 @@ def place_on_route(env, s, speed=0.0):
     env.ego.speed = speed
     env.idx = k
     env.progress = float(r.s[k])
-    env._last_progress_s, env._last_progress_t = env.progress, env.t
-    env._front_prev = env._front()
+    env.restart_trackers()
     env.actors._rebuild(env.ego)
 
 
@@ -248,7 +247,7 @@ def test_same_seed_same_rollout():
                 break
         return out
     a, b = roll(0), roll(0)
-    assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b))
+    assert len(a) == len(b) and all(np.allclose(x, y) for x, y in zip(a, b, strict=True))
 
 
 def test_world_to_ego_of_target_matches_obs():

@@ -25,6 +25,8 @@ with kwargs ``route`` (index), ``preset``, ``sensors``, ``seed``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -34,7 +36,8 @@ from ablate.sim.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstac
 from ablate.sim.frames import world_to_ego, world_yaw_to_ego
 from ablate.sim.scenarios import attach_scenarios
 from ablate.sim.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
-from ablate.sim.scoring import EventLog, RouteRecord
+from ablate.sim.scoring import (AgentBlockedTest, EventLog, InRouteTest, LeaderboardEventLog,
+                                OutsideRouteLanesTest, ProgressBlockTest, RouteRecord)
 from ablate.sim.suites import RouteSpec, get_route
 from ablate.sim.world import get_world, plan_route
 
@@ -47,6 +50,11 @@ TO_SPEED = 2.0              # m/s
 COLLISION_WINDOW_S = 5.0    # repeat hits on one actor within this window count once
 SCENE_RANGE_M = 80.0        # boxes and light heads exported to the Scene within this range
 OR_MIN_M = 0.5              # off-route stretches shorter than this are ignored
+# suite v2 (leaderboard 1.0, docs/scoring.md)
+RED_LIGHT_RANGE_M = 15.0    # RunningRedLightTest: lights farther than this from the ego are not checked
+ALLOWED_OUT_M = 1.3         # OutsideRouteLanesTest: the ego's centre this far beyond a lane's edge is outside
+WRONG_WAY_COS = math.cos(math.radians(120.0))   # OutsideRouteLanesTest: lane vs ego yaw beyond 120 deg
+CONTACT_BISECTIONS = 6      # a contact stops the ego within step / 2^6 of the obstacle
 
 _route_cache: dict = {}
 
@@ -92,6 +100,41 @@ def _seg_cross(p0, p1, q0, q1) -> bool:
     return (orient(p0, p1, q0) * orient(p0, p1, q1) < 0) and (orient(q0, q1, p0) * orient(q0, q1, p1) < 0)
 
 
+def _seg_touch(p0, p1, q0, q1) -> bool:
+    """Whether two segments meet, touching included (shapely's non-empty intersection)."""
+    def orient(a, b, c):
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    def within(a, b, c):        # c, collinear with a-b, lies on it
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+    o1, o2, o3, o4 = orient(p0, p1, q0), orient(p0, p1, q1), orient(q0, q1, p0), orient(q0, q1, p1)
+    if o1 * o2 < 0 and o3 * o4 < 0:
+        return True
+    return any(o == 0 and within(a, b, c) for o, a, b, c in
+               ((o1, p0, p1, q0), (o2, p0, p1, q1), (o3, q0, q1, p0), (o4, q0, q1, p1)))
+
+
+@dataclass(frozen=True)
+class Rules:
+    """What a suite version changes in how the env judges the drive (docs/scoring.md): v1 keeps
+    the rules the committed results were scored with, v2 follows leaderboard 1.0 and adds
+    contact physics."""
+
+    new_log: Callable[[], EventLog]
+    new_block_test: Callable
+    check_red_light: Callable[["DrivingEnv"], None]
+    check_off_route: Callable[["DrivingEnv"], None]
+    deviated: Callable[["DrivingEnv", float], bool]
+    min_off_route_m: float
+    solid_contacts: bool        # no driving through anything; hit pedestrians stay standing
+
+
+def rules_for(version: str) -> Rules:
+    if version not in RULES:
+        raise KeyError(f"no scoring rules for suite version '{version}' (known: {', '.join(RULES)})")
+    return RULES[version]
+
+
 class DrivingEnv(gym.Env):
     metadata = {"render_modes": []}
 
@@ -105,6 +148,7 @@ class DrivingEnv(gym.Env):
         self._render = True
         self._init_seed = seed
         self._seeded = False
+        self.rules = rules_for(cfg.world.suite_version)
         self.world = get_world(route.map_name, route.map_seed)
         self.route = _route_for(route)
         obs = {"target_point": spaces.Box(-1e3, 1e3, (2,), np.float32),
@@ -141,7 +185,7 @@ class DrivingEnv(gym.Env):
         fb = self.world.fixed_boxes
         self._fixed = [StaticObstacle(xy, yaw, size, 1_000_000 + i, color, label=kind)
                        for i, (xy, yaw, size, z0, kind, color) in enumerate(fb)]
-        for ob, (_, _, _, _, kind, _) in zip(self._fixed, fb):
+        for ob, (_, _, _, _, kind, _) in zip(self._fixed, fb, strict=True):
             ob.box_kind = POLE if kind == "pole" else STATIC
         self._fixed_xy = np.array([o.position for o in self._fixed]) if self._fixed else np.zeros((0, 2))
         self._fixed_r = np.array([o.size[0] / 2 + 3.0 for o in self._fixed]) if self._fixed else np.zeros(0)
@@ -166,16 +210,26 @@ class DrivingEnv(gym.Env):
         self.t = 0.0
         self.idx = 0
         self.progress = 0.0
-        self.log = EventLog(COLLISION_WINDOW_S)
+        self.log = self.rules.new_log()
+        self.block = self.rules.new_block_test()
+        self.in_route = InRouteTest(r.xy, r.s)
+        self.route_lanes = OutsideRouteLanesTest(r.xy, r.heading)
         self.off_route_m = 0.0
         self._or_run = 0.0
-        self._last_progress_t = 0.0
-        self._last_progress_s = 0.0
+        self.ego_speed = self.ego.speed
         self.status = None
         self.done = False
         self.new_events = []
-        self._front_prev = self._front()
+        self.restart_trackers()
         return self._obs(), self._info()
+
+    def restart_trackers(self) -> None:
+        """Restart what follows the ego from step to step (Block timer, line crossings, route
+        criteria) at its current pose: after reset, or after a test moves the ego."""
+        self.block.restart(self.t, self.progress)
+        self._front_prev = self._front()
+        self._tail_prev = self._tail()[1]
+        self.in_route.index = self.route_lanes.index = self.idx
 
     def step(self, action):
         if self.ego is None:
@@ -189,24 +243,23 @@ class DrivingEnv(gym.Env):
         acc = a[0] * (EgoVehicle.MAX_ACCEL if a[0] >= 0 else EgoVehicle.MAX_BRAKE)
         self.ego.act({"acceleration": float(acc), "steering": float(a[1] * EgoVehicle.MAX_STEER)})
         self.actors.step(self.ego, self.t)
-        self.ego.step(self.dt)
+        hits = self._move_ego()
         self.t += self.dt
-        self._check_events()
+        self._check_events(hits)
         prev = self.progress
         i, dist = self.route.nearest(self.ego.position, self.idx)
         if i > self.idx and dist < DEV_M:
             self.idx = i
         self.progress = float(self.route.s[self.idx])
         reward = self.progress - prev
-        if self.progress - self._last_progress_s >= BLOCK_PROGRESS_M:
-            self._last_progress_s, self._last_progress_t = self.progress, self.t
+        self.block.update(self.t, self.progress, self.ego_speed)
         if self.progress >= self.route.length - 3.0:
             self.progress = self.route.length
             return self._end("Completed", True, reward=reward)
-        if dist > DEV_M:
+        if self.rules.deviated(self, dist):
             self._add("Dev")
             return self._end("Failed - Dev", True, reward=reward)
-        if self.t - self._last_progress_t > BLOCK_S:
+        if self.block.blocked(self.t):
             self._add("Block")
             return self._end("Failed - Block", True, reward=reward)
         if self.t >= self.time_budget:
@@ -214,57 +267,142 @@ class DrivingEnv(gym.Env):
             return self._end("Failed - TO", True, reward=reward)
         return self._obs(), float(reward), False, False, self._info()
 
-    # ------------------------------------------------------------------ events
-    def _front(self):
+    # ------------------------------------------------------------------ motion and contact
+    def _move_ego(self) -> list:
+        """Step the ego; returns what it touches at its new pose. With solid contacts a touch
+        stops the ego where the step first meets the obstacle (CARLA's physics: no driving
+        through), and ``ego_speed`` is the speed actually driven, for AgentBlockedTest."""
         e = self.ego
-        return e.position + (e.LENGTH / 2) * np.array([math.cos(e.heading), math.sin(e.heading)])
+        p0, h0 = e.position.copy(), float(e.heading)
+        e.step(self.dt)
+        hits = self._contacts()
+        if self.rules.solid_contacts and hits:
+            self._stop_at_contact(p0, h0, hits)
+        self.ego_speed = float(np.hypot(*(e.position - p0))) / self.dt
+        return hits
 
-    def _add(self, kind, actor_id=None, value=0.0) -> None:
-        x, y = float(self.ego.position[0]), float(self.ego.position[1])
-        if self.log.add(kind, self.t, x, y, actor_id, value):
-            self.new_events.append(kind)
+    def _stop_at_contact(self, p0, h0: float, hits) -> None:
+        e = self.ego
+        p1, h1 = e.position.copy(), float(e.heading)
+        f = min(self._free_fraction(p0, h0, p1, h1, o) for o, _ in hits)
+        if f < 1.0:
+            e.position = p0 + f * (p1 - p0)
+            e.heading = h0 + f * (h1 - h0)
+            e.speed = 0.0
 
-    def _check_events(self) -> None:
-        self._check_collisions()
-        self._check_red_light()
-        self._check_off_route()
+    def _free_fraction(self, p0, h0: float, p1, h1: float, o) -> float:
+        """The share of the step the ego can drive before touching o (bisection). Already in
+        touch (o moved into the ego): the step is allowed only if it moves away from o."""
+        size = (self.ego.LENGTH, self.ego.WIDTH)
+        if obb_overlap(p0, h0, size, o.position, o.heading, o.size[:2]):
+            away = np.hypot(*(p1 - o.position)) > np.hypot(*(p0 - o.position))
+            return 1.0 if away else 0.0
+        lo, hi = 0.0, 1.0
+        for _ in range(CONTACT_BISECTIONS):
+            mid = (lo + hi) / 2
+            pose = (p0 + mid * (p1 - p0), h0 + mid * (h1 - h0))
+            if obb_overlap(*pose, size, o.position, o.heading, o.size[:2]):
+                hi = mid
+            else:
+                lo = mid
+        return lo
 
-    def _check_collisions(self) -> None:
-        """Collisions with actors (grid) and fixed boxes (poles, railings)."""
+    def _contacts(self) -> list:
+        """(object, is map layout) of everything the ego's box overlaps: actors, then the map's
+        poles and railings. Hit pedestrians lie down and are passed over unless contacts are solid."""
         e = self.ego
         esize = (e.LENGTH, e.WIDTH)
+        hits = []
         for o in self.actors.grid.query(e.position, 9.0):
-            if getattr(o, "done", False) and isinstance(o, Pedestrian) and getattr(o, "hit", False):
+            if self._lying_down(o):
                 continue
             if obb_overlap(e.position, e.heading, esize, o.position, o.heading, o.size[:2]):
-                self._add(_collision_kind(o), o.actor_id)
-                if isinstance(o, TrafficVehicle):
-                    o.crashed = True
-                if isinstance(o, Pedestrian):
-                    o.hit, o.done, o.walking = True, True, False
+                hits.append((o, False))
         if len(self._fixed):
             d = np.hypot(*(self._fixed_xy - e.position[None]).T)
             for k in np.nonzero(d < self._fixed_r)[0]:
                 o = self._fixed[k]
                 if obb_overlap(e.position, e.heading, esize, o.position, o.heading, o.size[:2]):
-                    self._add("Stat", o.actor_id)
+                    hits.append((o, True))
+        return hits
 
-    def _check_red_light(self) -> None:
-        """Red light: the front crosses a stop line (entering the junction) on red."""
+    def _lying_down(self, o) -> bool:
+        return (not self.rules.solid_contacts and isinstance(o, Pedestrian) and getattr(o, "done", False)
+                and getattr(o, "hit", False))
+
+    # ------------------------------------------------------------------ events
+    def _front(self):
+        e = self.ego
+        return e.position + (e.LENGTH / 2) * np.array([math.cos(e.heading), math.sin(e.heading)])
+
+    def _tail(self):
+        """RunningRedLightTest's tail segment: from 0.8 half-lengths behind the centre to 1 m
+        behind the rear bumper (near point, far point)."""
+        e = self.ego
+        fwd = np.array([math.cos(e.heading), math.sin(e.heading)])
+        half = e.LENGTH / 2
+        return e.position - 0.8 * half * fwd, e.position - (half + 1.0) * fwd
+
+    def _add(self, kind, actor_id=None, value=0.0, layout=False) -> None:
+        x, y = float(self.ego.position[0]), float(self.ego.position[1])
+        if self.log.add(kind, self.t, x, y, actor_id, value, layout):
+            self.new_events.append(kind)
+
+    def _check_events(self, hits) -> None:
+        self._charge_collisions(hits)
+        self.rules.check_red_light(self)
+        self.rules.check_off_route(self)
+        self.log.update(self.t, float(self.ego.position[0]), float(self.ego.position[1]))
+
+    def _charge_collisions(self, hits) -> None:
+        """Collision events, and what a hit does: traffic stops, a pedestrian stops walking."""
+        for o, layout in hits:
+            if layout:
+                self._add("Stat", o.actor_id, layout=True)
+                continue
+            self._add(_collision_kind(o), o.actor_id)
+            if isinstance(o, TrafficVehicle):
+                if self.rules.solid_contacts:
+                    o.stop_on_contact()
+                o.crashed = True
+            if isinstance(o, Pedestrian):
+                o.hit, o.done, o.walking = True, True, False
+
+    def _near_stop_lines(self, xy, radius: float):
+        if not len(self._sl_mid):
+            return []
+        d = np.hypot(*(self._sl_mid - xy[None]).T)
+        return [self._stoplines[k] for k in np.nonzero(d < radius)[0]]
+
+    def _red_light_at_front(self) -> None:
+        """Suite v1: the front crosses a stop line (entering the junction) on red."""
         front = self._front()
-        if len(self._sl_mid):
-            d = np.hypot(*(self._sl_mid - front[None]).T)
-            for k in np.nonzero(d < 12.0)[0]:
-                pa, pb, j, arm = self._stoplines[k]
-                if _seg_cross(self._front_prev, front, pa, pb):
-                    J = self.world.junctions[j]
-                    u = (J.centre - (pa + pb) / 2)
-                    if float(u @ (front - self._front_prev)) > 0 and J.state(arm, self.t) == RED:
-                        self._add("Red", f"J{j}:{arm}")
+        for pa, pb, j, arm in self._near_stop_lines(front, 12.0):
+            if _seg_cross(self._front_prev, front, pa, pb):
+                J = self.world.junctions[j]
+                u = (J.centre - (pa + pb) / 2)
+                if float(u @ (front - self._front_prev)) > 0 and J.state(arm, self.t) == RED:
+                    self._add("Red", f"J{j}:{arm}")
         self._front_prev = front
 
+    def _red_light_at_rear(self) -> None:
+        """RunningRedLightTest: the tail segment over the stop line of a red light within
+        RED_LIGHT_RANGE_M, the ego heading into the junction. Swept from the last step's far
+        point to this step's near point, so no step jumps over the 1.5 m long segment."""
+        near, far = self._tail()
+        e = self.ego
+        fwd = np.array([math.cos(e.heading), math.sin(e.heading)])
+        for pa, pb, j, arm in self._near_stop_lines(e.position, RED_LIGHT_RANGE_M):
+            J = self.world.junctions[j]
+            if J.state(arm, self.t) != RED or float((J.centre - (pa + pb) / 2) @ fwd) <= 0:
+                continue
+            if _seg_touch(self._tail_prev, near, pa, pb):
+                self._add("Red", f"J{j}:{arm}")
+        self._tail_prev = far
+
     def _check_off_route(self) -> None:
-        """Off-route: not on a lane driven in this direction (stretches add up until back on)."""
+        """Suite v1 off-route: not on a lane driven in this direction, measured by the ego's
+        odometer (stretches add up until back on)."""
         e = self.ego
         moved = e.speed * self.dt
         if not self.world.on_route_lanes(e.position, e.heading):
@@ -272,8 +410,34 @@ class DrivingEnv(gym.Env):
         elif self._or_run > 0:
             self._flush_or()
 
+    def _check_route_lanes(self) -> None:
+        """OutsideRouteLanesTest: the route length passed while outside the driving lanes or on
+        a wrong-way lane."""
+        e = self.ego
+        outside = self._outside_lanes(e.position, e.heading)
+        self._or_run += self.route_lanes.update(float(e.position[0]), float(e.position[1]), outside)
+        if not outside and self._or_run > 0:
+            self._flush_or()
+
+    def _outside_lanes(self, xy, heading: float) -> bool:
+        """The ego's centre more than ALLOWED_OUT_M beyond the edge of the nearest driving lane,
+        or that lane (outside junctions) runs against the ego by more than 120 degrees."""
+        w = self.world
+        cand = w.grid.near(xy, 4.0)
+        if len(cand) == 0:
+            return True
+        d = np.asarray(xy)[None] - w.s_pts[cand]
+        k = int(np.argmin(d[:, 0] ** 2 + d[:, 1] ** 2))
+        n = cand[k]
+        h = w.s_hd[n]
+        lat = abs(math.cos(h) * d[k, 1] - math.sin(h) * d[k, 0])
+        ln = w.lanes[int(w.s_lane[n])]
+        if lat > ln.lane.width_at(float(w.s_s[n])) / 2 + ALLOWED_OUT_M:
+            return True
+        return ln.kind != "connector" and math.cos(h - heading) < WRONG_WAY_COS
+
     def _flush_or(self) -> None:
-        if self._or_run >= OR_MIN_M:
+        if self._or_run > 0 and self._or_run >= self.rules.min_off_route_m:
             self.off_route_m += self._or_run
             self._add("OR", None, self._or_run)
         self._or_run = 0.0
@@ -340,7 +504,8 @@ class DrivingEnv(gym.Env):
         if len(self._fixed):
             d = np.hypot(*(self._fixed_xy - e.position[None]).T)
             fixed = [self._fixed[k] for k in np.nonzero(d < SCENE_RANGE_M + self._fixed_r)[0]]
-        objs = [o for o in objs if not (isinstance(o, Pedestrian) and getattr(o, "hit", False))] + fixed
+        objs = [o for o in objs if not (isinstance(o, Pedestrian) and getattr(o, "hit", False)
+                                        and not self.rules.solid_contacts)] + fixed
         n = len(objs)
         if not n:
             return Boxes.empty()
@@ -370,6 +535,18 @@ class DrivingEnv(gym.Env):
         facing = world_yaw_to_ego(np.array([h[1] for h in heads]), e.heading)
         return LightHeads(np.concatenate([exy, xyz[:, 2:]], 1).astype(np.float32), facing.astype(np.float32),
                           np.array([h[2] for h in heads], np.uint8))
+
+
+RULES = {
+    "v1": Rules(new_log=lambda: EventLog(COLLISION_WINDOW_S),
+                new_block_test=lambda: ProgressBlockTest(BLOCK_S, BLOCK_PROGRESS_M),
+                check_red_light=DrivingEnv._red_light_at_front, check_off_route=DrivingEnv._check_off_route,
+                deviated=lambda env, dist: dist > DEV_M, min_off_route_m=OR_MIN_M, solid_contacts=False),
+    "v2": Rules(new_log=LeaderboardEventLog, new_block_test=AgentBlockedTest,
+                check_red_light=DrivingEnv._red_light_at_rear, check_off_route=DrivingEnv._check_route_lanes,
+                deviated=lambda env, dist: env.in_route.deviated(*map(float, env.ego.position)),
+                min_off_route_m=0.0, solid_contacts=True),
+}
 
 
 def make_env(suite: str, route: int = 0, preset: str = "quick", sensors: bool = True, seed: int | None = None,

@@ -1,0 +1,243 @@
+"""Suite v2 in the env: contact physics (nothing is driven through; a pinned ego ends blocked; a
+hit car stops) and the leaderboard's red-light and route-deviation rules, against suite v1."""
+
+import numpy as np
+import pytest
+
+from ablate import config as C
+from ablate.sim import env as E
+from ablate.sim import suites
+from ablate.sim.actors import StaticObstacle, TrafficVehicle
+from ablate.sim.scene import GREEN, POLE, RED
+from ablate.sim.scoring import AgentBlockedTest
+
+V2 = C.preset("tiny", {"world": {"suite_version": "v2"}})
+V1 = C.preset("tiny")
+FULL_THROTTLE = np.array([1.0, 0.0], np.float32)
+
+
+@pytest.fixture(autouse=True)
+def _v2_known(monkeypatch):
+    if "v2" not in suites.VERSIONS:
+        monkeypatch.setattr(suites, "VERSIONS", (*suites.VERSIONS, "v2"))
+
+
+def make(cfg, index=0):
+    env = E.DrivingEnv(suites.get_route("longest6", index, cfg.world), cfg, sensors=False)
+    env.reset()
+    env.actors.vehicles.clear()
+    env.actors.peds.clear()
+    env.actors.statics.clear()
+    env.actors.static_buckets.clear()
+    env.actors.scenario_hooks.clear()
+    env.actors.target_vehicles = lambda xy: 0
+    env.actors.spawn_peds = lambda *a, **k: None
+    env.time_budget = 1e9
+    return env
+
+
+def place_on_route(env, s, speed=0.0):
+    r = env.route
+    k = int(np.searchsorted(r.s, s))
+    env.ego.position = r.xy[k].copy()
+    env.ego.heading = float(r.heading[k])
+    env.ego.speed = speed
+    env.idx = k
+    env.progress = float(r.s[k])
+    env.restart_trackers()
+    env.actors._rebuild(env.ego)
+
+
+def ahead(env, d):
+    e = env.ego
+    return e.position + d * np.array([np.cos(e.heading), np.sin(e.heading)])
+
+
+def put_static(env, size, label, d=12.0):
+    ob = StaticObstacle(ahead(env, d), env.ego.heading, size, 555, (255, 120, 0), label=label)
+    env.actors.add_static(ob)
+    env.actors._rebuild(env.ego)
+    return ob
+
+
+def put_pole(env, d=12.0):
+    """A light pole of the map (layout) on the ego's path."""
+    ob = StaticObstacle(ahead(env, d), env.ego.heading, (0.25, 0.25, 4.0), 1_000_999, (90, 90, 90),
+                        label="pole")
+    ob.box_kind = POLE
+    env._fixed.append(ob)
+    env._fixed_xy = np.array([o.position for o in env._fixed])
+    env._fixed_r = np.array([o.size[0] / 2 + 3.0 for o in env._fixed])
+    return ob
+
+
+def front_gap(env, ob) -> float:
+    """Distance from the ego's front bumper to the obstacle's rear face, along the ego's heading."""
+    e = env.ego
+    fwd = np.array([np.cos(e.heading), np.sin(e.heading)])
+    return float((ob.position - e.position) @ fwd) - e.LENGTH / 2 - ob.size[0] / 2
+
+
+def drive(env, action, seconds):
+    info = {}
+    for _ in range(int(round(seconds / env.dt))):
+        _, _, term, _, info = env.step(action)
+        if term:
+            break
+    return info
+
+
+OBSTACLES = {"parked car": lambda env: put_static(env, (4.4, 1.8, 1.5), "parked"),
+             "cone": lambda env: put_static(env, (0.4, 0.4, 0.7), "cone"),
+             "pole": put_pole}
+
+
+@pytest.mark.parametrize("what", list(OBSTACLES))
+def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what):
+    env = make(V2)
+    place_on_route(env, 20.0, speed=5.0)
+    ob = OBSTACLES[what](env)
+    drive(env, FULL_THROTTLE, 4.0)
+    assert -1e-6 < front_gap(env, ob) < 0.05                  # stopped at contact, not through
+    assert env.ego_speed < AgentBlockedTest.SPEED_THRESHOLD
+    info = drive(env, FULL_THROTTLE, 200.0)                   # pinned, full throttle, 150 s and more
+    rec = info["record"]
+    assert rec.status == "Failed - Block"
+    assert [e.kind for e in rec.events] == ["Stat", "Block"]  # one Stat for the whole contact
+    t_contact = rec.events[0].t                               # blocked 180 s after the contact stop
+    assert t_contact - 0.2 < rec.duration_s - AgentBlockedTest.MAX_TIME < t_contact + 0.5
+    assert front_gap(env, ob) > -1e-6
+
+
+def test_v1_drives_through_the_same_cone():
+    env = make(V1)
+    place_on_route(env, 20.0, speed=5.0)
+    ob = put_static(env, (0.4, 0.4, 0.7), "cone")
+    drive(env, FULL_THROTTLE, 4.0)
+    assert front_gap(env, ob) < -5.0
+    assert env.log.count("Stat") == 1
+
+
+def test_a_hit_traffic_car_stops_and_the_ego_stops_at_it():
+    env = make(V2)
+    place_on_route(env, 20.0, speed=10.0)
+    k = int(np.searchsorted(env.route.s, 32.0))
+    lane = int(env.route.lane[k])
+    s_lane, _ = env.world.lanes[lane].lane.local_coordinates(env.route.xy[k])
+    car = TrafficVehicle(env.world, lane, float(s_lane), 2.0, env.rng, 4321)
+    car.forced_brake = (1e9, 0.0)
+    env.actors.vehicles.append(car)
+    env.actors._rebuild(env.ego)
+    drive(env, FULL_THROTTLE, 3.0)
+    assert env.log.count("Veh") == 1 and car.crashed
+    at_hit = car.position.copy()
+    drive(env, FULL_THROTTLE, 5.0)
+    assert car.speed == 0.0 and np.allclose(car.position, at_hit)
+    assert not E.obb_overlap(env.ego.position, env.ego.heading, (env.ego.LENGTH, env.ego.WIDTH),
+                             car.position, car.heading, car.size[:2])
+    assert env.log.count("Veh") == 1
+
+
+def _route_with_stop(cfg):
+    for i in range(cfg.world.longest6_routes):
+        env = make(cfg, i)
+        if env.route.stops:
+            return env
+    pytest.skip("no tiny route crosses a signalised junction")
+
+
+def _red_for(env, seconds):
+    s_stop, j, arm = env.route.stops[0]
+    J = env.world.junctions[j]
+    ts = np.arange(0, 400, 0.5)
+    t = next(t for t in ts if all(J.state(arm, t + d) == RED for d in np.arange(0, seconds, 0.5)))
+    return s_stop, float(t)
+
+
+def put_front_before_line(env, d, speed):
+    """The ego on the route, its front bumper d metres before the first stop line."""
+    s_stop, j, arm = env.route.stops[0]
+    place_on_route(env, s_stop - E.EgoVehicle.LENGTH / 2 - d, speed=speed)
+    u = line_normal(env)
+    pa = env.world.junctions[j].stop_lines[arm][0]
+    env.ego.position = env.ego.position - (float((env._front() - pa) @ u) + d) * u
+    env.restart_trackers()
+
+
+def line_normal(env):
+    _, j, arm = env.route.stops[0]
+    J = env.world.junctions[j]
+    pa, pb = J.stop_lines[arm]
+    u = J.centre - (pa + pb) / 2
+    return u / np.linalg.norm(u)
+
+
+def past_line(env, p) -> float:
+    _, j, arm = env.route.stops[0]
+    return float((p - env.world.junctions[j].stop_lines[arm][0]) @ line_normal(env))
+
+
+@pytest.mark.parametrize("cfg,reds", [(V1, 1), (V2, 0)], ids=["v1", "v2"])
+def test_red_light_front_across_but_rear_not(cfg, reds):
+    env = _route_with_stop(cfg)
+    env.t = _red_for(env, 10.0)[1]
+    put_front_before_line(env, 1.0, speed=4.0)
+    drive(env, np.array([-1.0, 0.0], np.float32), 5.0)        # 1.2 m to stop: the front ends 0.2 m across
+    # 0.2 m, give or take the lane's angle to the line
+    assert past_line(env, env._front()) == pytest.approx(0.2, abs=0.03)
+    assert past_line(env, env._tail()[0]) < 0.0
+    assert env.log.count("Red") == reds
+
+
+def test_v2_red_light_is_the_rear_crossing_once():
+    env = _route_with_stop(V2)
+    env.t = _red_for(env, 6.0)[1]
+    put_front_before_line(env, 1.0, speed=4.0)
+    near_when_charged = None
+    for _ in range(30):
+        env.step(np.array([0.0, 0.0], np.float32))
+        if "Red" in env.new_events:
+            near_when_charged = past_line(env, env._tail()[0])
+    assert env.log.count("Red") == 1
+    # charged on the step where the tail segment reaches the line: the near point over, the front 4 m over
+    assert 0.0 <= near_when_charged < 0.4 + 1e-6
+    assert not env.log.add("Red", env.t, 0, 0, actor_id=env.log.last_red_light)     # same light again
+
+
+def test_green_is_never_red_in_v2():
+    env = _route_with_stop(V2)
+    s_stop, j, arm = env.route.stops[0]
+    J = env.world.junctions[j]
+    env.t = float(next(t for t in np.arange(0, 400, 0.5)
+                       if all(J.state(arm, t + d) == GREEN for d in np.arange(0, 4, 0.5))))
+    place_on_route(env, s_stop - E.EgoVehicle.LENGTH / 2 - 2.0, speed=6.0)
+    drive(env, np.array([0.0, 0.0], np.float32), 3.0)
+    assert env.log.count("Red") == 0
+
+
+@pytest.mark.parametrize("cfg,offset,status", [(V1, 20.0, "Failed - Dev"), (V2, 20.0, None),
+                                               (V2, 31.0, "Failed - Dev")],
+                         ids=["v1-20m", "v2-20m", "v2-31m"])
+def test_route_deviation_at_30_m_in_v2(cfg, offset, status):
+    env = make(cfg)
+    place_on_route(env, 20.0)
+    e = env.ego
+    e.position = e.position + offset * np.array([-np.sin(e.heading), np.cos(e.heading)])
+    _, _, term, _, info = env.step(np.array([-1.0, 0.0], np.float32))
+    assert (info["record"].status if term else None) == status
+
+
+def test_v2_off_route_is_route_distance_on_the_wrong_way_lane():
+    env = make(V2)
+    place_on_route(env, 15.0, speed=6.0)
+    assert not env._outside_lanes(env.ego.position, env.ego.heading)
+    e = env.ego
+    assert env._outside_lanes(e.position, e.heading + np.pi)          # against the lane: wrong way
+    r, k0 = env.route, env.idx
+    for k in range(k0 + 1, k0 + 21):              # facing backwards, half a metre past 20 route points
+        fwd = np.array([np.cos(r.heading[k]), np.sin(r.heading[k])])
+        e.position, e.heading, e.speed = r.xy[k] + 0.5 * fwd, float(r.heading[k]) + np.pi, 0.0
+        env.step(np.array([-1.0, 0.0], np.float32))
+    env._flush_or()
+    assert env.off_route_m == pytest.approx(float(r.s[k0 + 20] - r.s[k0]), abs=0.1)
+    assert env.log.count("OR") == 1
