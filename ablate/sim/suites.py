@@ -15,7 +15,7 @@ from ablate.sim.scene import DAYLIGHTS, WEATHERS
 from ablate.sim.world import MAPS, stable_seed
 
 SUITES = ("longest6", "town05long", "train")
-VERSIONS = ("v1",)
+VERSIONS = ("v1", "v2")      # v2: the scenarios of scenarios.SCENARIO_SETS["v2"] on new seeds
 LONGEST6_MAPS = ("town01", "town02", "town03", "town04", "town05", "town06")
 # seed ranges (v1): evaluation suites and training never share a route or traffic seed
 _BASE = {"longest6": 10_000, "town05long": 20_000, "train": 50_000}

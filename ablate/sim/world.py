@@ -20,6 +20,8 @@ Routes (`plan_route`) are dense polylines over the lane graph.
 from __future__ import annotations
 
 import bisect
+import copy
+import dataclasses
 import functools
 import zlib
 from dataclasses import dataclass, field
@@ -175,29 +177,78 @@ class Junction:
     heads: list = field(default_factory=list)        # (xyz world, facing yaw, arm)
     arm_lanes: dict = field(default_factory=dict)    # arm -> (n_in, n_out)
 
+    phases: tuple | None = None   # arms green together, per phase; None: one arm per phase
+
     @property
     def cycle(self) -> float:
         return LIGHT_GREEN_S + LIGHT_YELLOW_S + LIGHT_ALLRED_S
 
+    def phase_groups(self) -> tuple:
+        """The arms that get green together, phase by phase (protected: one arm each)."""
+        return self.phases if self.phases is not None else tuple((a,) for a in range(len(self.arms)))
+
+    def phase_of(self, arm: int) -> int:
+        return next(k for k, g in enumerate(self.phase_groups()) if arm in g)
+
+    def shares_green(self, arm: int, other: int) -> bool:
+        """Whether approaches `arm` and `other` are green at the same time (permissive)."""
+        return self.signalised and arm != other and other in self.phase_groups()[self.phase_of(arm)]
+
     def state(self, arm: int, t: float) -> int:
-        """Light state of approach `arm` at time t: one approach at a time gets green
-        (protected phases, conflict-free), then yellow, then all-red."""
+        """Light state of approach `arm` at time t: the phases get green in turn (by default
+        one approach at a time: protected, conflict-free), then yellow, then all-red."""
         if not self.signalised:
             return GREEN
         cyc = self.cycle
-        tt = (t + self.offset) % (cyc * len(self.arms))
+        n = len(self.arms) if self.phases is None else len(self.phases)
+        tt = (t + self.offset) % (cyc * n)
         active = int(tt // cyc)
         r = tt - active * cyc
-        if active != arm:
+        if (active != arm) if self.phases is None else (arm not in self.phases[active]):
             return RED
         return GREEN if r < LIGHT_GREEN_S else YELLOW if r < LIGHT_GREEN_S + LIGHT_YELLOW_S else RED
 
     def time_to_change(self, arm: int, t: float) -> float:
+        groups = self.phase_groups()
         cyc = self.cycle
-        tt = (t + self.offset) % (cyc * len(self.arms))
-        start = arm * cyc
-        r = (tt - start) % (cyc * len(self.arms))
+        tt = (t + self.offset) % (cyc * len(groups))
+        start = self.phase_of(arm) * cyc
+        r = (tt - start) % (cyc * len(groups))
         return (LIGHT_GREEN_S - r) if r < LIGHT_GREEN_S else 0.0
+
+    def yellow_at(self, arm: int, t_yellow: float) -> None:
+        """Re-time the cycle so that `arm` turns yellow at time t_yellow (it is green until then)."""
+        groups = self.phase_groups()
+        cyc = self.cycle
+        self.offset = float((self.phase_of(arm) * cyc + LIGHT_GREEN_S - t_yellow) % (cyc * len(groups)))
+
+
+def permissive_phases(J: Junction) -> tuple:
+    """Opposite approaches share their green (left turns yield to oncoming traffic); an arm
+    without an opposite one keeps its own phase."""
+    groups, done = [], set()
+    for a, d in enumerate(J.arms):
+        if a in done:
+            continue
+        opp = [b for b, e in enumerate(J.arms) if e == OPP[d] and b not in done]
+        group = (a, opp[0]) if opp else (a,)
+        done.update(group)
+        groups.append(group)
+    return tuple(groups)
+
+
+def phased_world(world: "World", phasing: str) -> "World":
+    """The world with its own copies of the junctions under `phasing` ("protected": the map as
+    built; "permissive": opposite approaches green together). The copies belong to the caller
+    (an episode may re-time its lights), the lanes, raster and boxes stay shared."""
+    if phasing == "protected":
+        return world
+    if phasing != "permissive":
+        raise ValueError(f"unknown phasing {phasing!r} (known: protected, permissive)")
+    view = copy.copy(world)
+    view.junctions = [dataclasses.replace(J, phases=permissive_phases(J) if J.signalised else None)
+                      for J in world.junctions]
+    return view
 
 
 @dataclass
