@@ -51,6 +51,9 @@ LAMP_MIN_COS = 0.5       # a head is seen lit within 60 deg of the direction it 
 GROUND_MAX_M = 2000.0    # ground beyond this is sky (horizon)
 BOX_MAX_M = 300.0        # boxes beyond this are not drawn
 MIP_LEVELS = 5           # ground texture pyramid: 2x .. 32x the raster cell
+SEEN_K_SIGMA = 3.0       # a pixel shows an object if it differs from the frame without it by 3 sigma
+SEEN_BOX_PX = 4          # ... and an object is seen when this many of its pixels do
+SEEN_LAMP_PX = 2         # a lit lamp is small: this many pixels
 
 # Surface albedo (linear 0..1 RGB) by MapRaster class.
 PALETTE = np.zeros((256, 3), np.float32)
@@ -159,8 +162,21 @@ class BoxHits:
     sin_yaw: np.ndarray
 
 
+@dataclass
+class Seen:
+    """What one frame shows: per box and per light head of the scene, whether it is seen."""
+    boxes: np.ndarray       # bool [N]
+    lights: np.ndarray      # bool [L]
+
+
+def _copy_layers(layers: Layers) -> Layers:
+    return Layers(*(a.copy() for a in (layers.albedo, layers.light, layers.emit, layers.glow, layers.fog,
+                                       layers.zbuf)))
+
+
 class Camera:
-    """`Camera(calibration)`; `render(scene, rng)` -> uint8 [3,H,W] RGB image."""
+    """`Camera(calibration)`; `render(scene, rng)` -> uint8 [3,H,W] RGB image; `seen(scene)`:
+    which boxes and light heads that image shows above its noise."""
 
     def __init__(self, calibration):
         self.calib = calibration
@@ -241,6 +257,41 @@ class Camera:
         self._draw_boxes(scene.boxes, layers, lighting)
         self._draw_lights(scene, layers, bg["amb"], weather)
         return self._compose(layers, bg, weather, rng)
+
+    # ------------------------------------------------------------------ what the frame shows
+    def seen(self, scene: Scene) -> "Seen":
+        """Which boxes and light heads the frame shows: a box (a lit lamp) counts as seen when
+        at least SEEN_BOX_PX (SEEN_LAMP_PX) of the pixels it wins differ from the same frame
+        without it by more than SEEN_K_SIGMA noise sigmas (noise-free frames, no rain)."""
+        weather, day = conditions_of(scene)
+        bg = self._background(weather, day)
+        ground = Layers(albedo=np.zeros((self._P, 3), np.float32), light=bg["light"].copy(),
+                        emit=bg["emit"].copy(), glow=np.zeros(self._P, bool), fog=bg["fog"].copy(),
+                        zbuf=bg["zbuf"].copy())
+        self._draw_ground(scene, ground, weather)
+        lighting = Lighting(amb=bg["amb"], sun=self._sun_in_ego(scene, day, bg["sun_elev"]),
+                            sun_w=bg["sun_w"], day=day, weather=weather)
+        boxes_only = _copy_layers(ground)
+        drawn = self._draw_boxes(scene.boxes, boxes_only, lighting)
+        full = _copy_layers(boxes_only)
+        lamps = self._draw_lights(scene, full, bg["amb"], weather)
+        lights_only = _copy_layers(ground)
+        self._draw_lights(scene, lights_only, bg["amb"], weather)
+        img_full = self._shade(full, bg, weather)
+        thresh = SEEN_K_SIGMA * self.noise_sigma(weather, bg["amb"]) / 255.0
+        box_seen = np.zeros(len(scene.boxes), bool)
+        if drawn is not None:
+            idx, hits = drawn
+            diff = np.abs(img_full[hits.pix] - self._shade(lights_only, bg, weather)[hits.pix]).max(1)
+            counts = np.bincount(hits.box[diff > thresh], minlength=len(idx))
+            box_seen[idx] = counts >= SEEN_BOX_PX
+        light_seen = np.zeros(len(scene.lights.state), bool)
+        if lamps:
+            img_boxes = self._shade(boxes_only, bg, weather)
+            for i, lp in lamps.items():
+                diff = np.abs(img_full[lp] - img_boxes[lp]).max(1) if len(lp) else np.zeros(0)
+                light_seen[i] = int((diff > thresh).sum()) >= SEEN_LAMP_PX
+        return Seen(box_seen, light_seen)
 
     @staticmethod
     def _sun_in_ego(scene: Scene, day: Daylight, sun_elev: float) -> np.ndarray:
@@ -367,13 +418,14 @@ class Camera:
                 (np.hypot(boxes.xy[:, 0], boxes.xy[:, 1]) - reach < BOX_MAX_M)
         return np.nonzero(keep)[0]
 
-    def _draw_boxes(self, boxes: Boxes, layers: Layers, lighting: Lighting) -> None:
+    def _draw_boxes(self, boxes: Boxes, layers: Layers, lighting: Lighting):
+        """Draw the boxes into the layers; (indices drawn, their BoxHits) or None if none is seen."""
         idx = self.visible_boxes(boxes)
         if len(idx) == 0:
-            return
+            return None
         hits = self.box_hits(boxes, idx, layers.zbuf)
         if hits is None:
-            return
+            return None
         col = boxes.color[idx][hits.box].astype(np.float32) / 255.0
         emit = np.zeros((len(hits.pix), 3), np.float32)
         _paint_details(col, emit, hits, boxes.kind[idx][hits.box], boxes.braking[idx][hits.box],
@@ -388,6 +440,7 @@ class Camera:
         layers.emit[pix] = emit
         layers.glow[pix] = emit.max(1) > 0.3
         layers.fog[pix, 0] = self._fog(hits.depth * self._dir_norm[pix], lighting.weather)
+        return idx, hits
 
     def box_hits(self, boxes: Boxes, idx: np.ndarray, zbuf: np.ndarray) -> BoxHits | None:
         """Ray-cast boxes[idx] into the pixels of their screen rectangles and keep, per pixel,
@@ -462,18 +515,21 @@ class Camera:
         return r.astype(np.int64)
 
     # ------------------------------------------------------------------ traffic lights
-    def _draw_lights(self, scene: Scene, layers: Layers, amb: float, weather: Weather) -> None:
+    def _draw_lights(self, scene: Scene, layers: Layers, amb: float, weather: Weather) -> dict:
+        """Draw the heads facing the camera; {head index: its lit lamp pixels}."""
         lights = scene.lights
+        lamps = {}
         if len(lights.state) == 0:
-            return
+            return lamps
         uv, depth = self.calib.project(lights.xyz.astype(np.float64))
         to_cam = self._origin[None, :2] - lights.xyz[:, :2]
         facing = np.cos(lights.facing) * to_cam[:, 0] + np.sin(lights.facing) * to_cam[:, 1]
         facing = facing / np.maximum(np.hypot(to_cam[:, 0], to_cam[:, 1]), 1e-6)
         for i in np.nonzero((depth > 0.5) & (facing > LAMP_MIN_COS))[0]:
-            self._draw_head(layers, uv[i], depth[i], int(lights.state[i]), amb, weather)
+            lamps[int(i)] = self._draw_head(layers, uv[i], depth[i], int(lights.state[i]), amb, weather)
+        return lamps
 
-    def _draw_head(self, layers: Layers, uv, depth, state: int, amb: float, weather: Weather) -> None:
+    def _draw_head(self, layers: Layers, uv, depth, state: int, amb: float, weather: Weather) -> np.ndarray:
         """One head: a dark housing, one lamp wide (plus a rim) and three lamps tall, centred
         on uv, with the lamp of `state` lit; depth-tested with 1 m of slack for its pole."""
         h, w = self.calib.image_hw
@@ -486,7 +542,7 @@ class Camera:
         u0, u1 = int(max(0, math.floor(hu0))), int(min(w, math.ceil(hu1)))
         v0, v1 = int(max(0, math.floor(hv0))), int(min(h, math.ceil(hv1)))
         if u0 >= u1 or v0 >= v1:
-            return
+            return np.zeros(0, np.int64)
         uu, vv = np.meshgrid(np.arange(u0, u1) + 0.5, np.arange(v0, v1) + 0.5)
         pix = (vv.astype(np.int64) * w + uu.astype(np.int64)).ravel()
         uu, vv = uu.ravel(), vv.ravel()
@@ -504,11 +560,30 @@ class Camera:
         layers.emit[lp] = _LAMP_RGB.get(state, (1, 1, 1))
         layers.albedo[lp] = 0.0
         layers.glow[lp] = True
+        return lp
 
     # ------------------------------------------------------------------ composition
     def _compose(self, layers: Layers, bg: dict, weather: Weather, rng) -> np.ndarray:
         """Lighting, fog, saturation, rain and noise -> uint8 [3,H,W]."""
         h, w = self.calib.image_hw
+        img = self._shade(layers, bg, weather).reshape(h, w, 3)
+        if weather.rain > 0:
+            _rain_streaks(img, rng, weather.rain, bg["amb"])
+        sigma = self.noise_sigma(weather, bg["amb"])
+        oy, ox = rng.integers(0, 32, size=2)
+        img *= 255.0
+        img += self._noise[oy:oy + h, ox:ox + w] * np.float32(sigma)
+        np.clip(img, 0.0, 255.0, out=img)
+        return np.ascontiguousarray(img.astype(np.uint8).transpose(2, 0, 1))
+
+    @staticmethod
+    def noise_sigma(weather: Weather, amb: float) -> float:
+        """Pixel noise sigma in 0..255 units: grows in the dark."""
+        return 255.0 * weather.cam_noise * (1.0 + (1.0 - min(1.0, amb)))
+
+    @staticmethod
+    def _shade(layers: Layers, bg: dict, weather: Weather) -> np.ndarray:
+        """Lighting, fog and saturation -> float32 [P,3] linear 0..1 (no rain, no noise)."""
         img = layers.albedo * layers.light
         img *= bg["tint"]
         img += layers.emit
@@ -521,15 +596,7 @@ class Camera:
             img -= luma
             img *= np.float32(weather.saturation)
             img += luma
-        img = img.reshape(h, w, 3)
-        if weather.rain > 0:
-            _rain_streaks(img, rng, weather.rain, bg["amb"])
-        sigma = 255.0 * weather.cam_noise * (1.0 + (1.0 - min(1.0, bg["amb"])))
-        oy, ox = rng.integers(0, 32, size=2)
-        img *= 255.0
-        img += self._noise[oy:oy + h, ox:ox + w] * np.float32(sigma)
-        np.clip(img, 0.0, 255.0, out=img)
-        return np.ascontiguousarray(img.astype(np.uint8).transpose(2, 0, 1))
+        return img
 
 
 # ------------------------------------------------------------------ box helpers

@@ -25,6 +25,8 @@ from ablate.sim.scene import Boxes, Scene, not_ego
 
 BEV_SPLIT_Z = 0.2        # metres over road level: the two BEV height bins are below / above
 BEV_CLIP = 5             # counts per cell are clipped here and divided by it
+SEEN_MIN_POINTS = 3      # an object counts as seen when this many returns fall on it
+SEEN_MARGIN_M = 0.15     # returns this close to a box (plus 3 range-noise sigmas) fall on it
 
 
 class Lidar:
@@ -72,6 +74,31 @@ class Lidar:
             if clutter is not None:
                 pts = np.concatenate([pts, clutter], 0)
         return pts.astype(np.float32)
+
+    @staticmethod
+    def box_returns(points: np.ndarray, boxes: Boxes, sigma: float = 0.0) -> np.ndarray:
+        """int [N]: how many of the returns fall on each box (inside its footprint grown by
+        SEEN_MARGIN_M + 3 sigma of range noise, between its bottom and top, off the road)."""
+        counts = np.zeros(len(boxes), np.int64)
+        if len(boxes) == 0 or len(points) == 0:
+            return counts
+        grow = SEEN_MARGIN_M + 3.0 * sigma
+        p = points[points[:, 2] > 0.1].astype(np.float64)
+        for i in np.nonzero(not_ego(boxes))[0]:
+            c, s = math.cos(float(boxes.yaw[i])), math.sin(float(boxes.yaw[i]))
+            d = p[:, :2] - boxes.xy[i].astype(np.float64)
+            lx, ly = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+            hx, hy = boxes.size[i, 0] / 2 + grow, boxes.size[i, 1] / 2 + grow
+            z0 = float(boxes.z0[i])
+            on = (np.abs(lx) <= hx) & (np.abs(ly) <= hy) & (p[:, 2] >= z0 - grow) & \
+                 (p[:, 2] <= z0 + boxes.size[i, 2] + grow)
+            counts[i] = int(on.sum())
+        return counts
+
+    def seen(self, scene: Scene, points: np.ndarray) -> np.ndarray:
+        """bool [N]: the boxes of scene that points (this sweep of it) return enough points from."""
+        weather, _ = conditions_of(scene)
+        return self.box_returns(points, scene.boxes, weather.lidar_sigma) >= SEEN_MIN_POINTS
 
     def _ground_ranges(self, scene: Scene, ca, sa, rmax: float) -> np.ndarray:
         """Horizontal distance s [C,A] of each ray's ground return; inf = none."""
