@@ -29,7 +29,7 @@ import numpy as np
 from ablate.sim.actors import EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle, idm
 from ablate.sim.env import obb_overlap
 from ablate.sim.scene import RED, YELLOW
-from ablate.sim.world import LANE_W
+from ablate.sim.world import LANE_W, OPP
 
 BRAKE_START_M = 25.0     # never starts braking for a red light earlier than this before the line
 A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
@@ -37,6 +37,7 @@ B_COMF = 2.5             # comfortable deceleration, m/s^2
 YELLOW_B = 3.5           # stops for yellow only if it can with this deceleration
 TAUS_VEHICLE = (0.5, 1.0, 1.5, 2.0, 2.5)          # prediction times of vehicles, s
 TAUS_PEDESTRIAN = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # and of pedestrians
+ONCOMING_GAP_S = 5.0     # an unprotected left turn waits for oncoming traffic closer than this
 
 
 def _smooth(x):
@@ -123,10 +124,12 @@ class _Path:
 
 
 class Expert:
-    """`Expert(env)`; `act(obs=None) -> float32 [2]` action in the env's convention."""
+    """`Expert(env, blind=None)`; `act(obs=None) -> float32 [2]` action in the env's convention.
+    blind="camera" / "lidar": the same rules on what the other sensor alone shows (perception.py)."""
 
-    def __init__(self, env):
+    def __init__(self, env, blind: str | None = None):
         self.env = env
+        self.blind = blind
         self.reset()
 
     def reset(self) -> None:
@@ -134,6 +137,30 @@ class Expert:
         self.committed = set()   # stop-line indices where it decided to go on yellow
         self.committed_changes = {}   # route lane changes under way -> route s of the commitment
         self._zone_ids = {}      # static id -> route s where its zone ends (long routes pass twice)
+        self.perception = None
+        if self.blind is not None:
+            from ablate.sim.perception import Perception
+            self.perception = Perception(self.env, self.blind)
+
+    # ---------------------------------------------------------------- what it knows
+    def _known(self, objs) -> list:
+        """The objects it knows of: all of them, or those its one sensor shows."""
+        return list(objs) if self.perception is None else self.perception.filter(objs)
+
+    def _light_state(self, J, arm: int):
+        """The light of an approach as it knows it (None: unknown, e.g. no camera)."""
+        if self.perception is None:
+            return J.state(arm, self.env.t)
+        return self.perception.light(J.idx, arm)
+
+    def _occupants(self, j: int) -> set:
+        """Arms of the vehicles it knows to be in junction j."""
+        env = self.env
+        if self.perception is None:
+            return env.actors.junction_occupants.get(j, set())
+        w = env.world
+        return {w.lanes[v.lane_id].arm for v in self._known(env.actors.vehicles)
+                if w.lanes[v.lane_id].kind == "connector" and w.lanes[v.lane_id].junction == j}
 
     # ---------------------------------------------------------------- helpers
     def _path(self, ahead: float):
@@ -183,12 +210,14 @@ class Expert:
     # ---------------------------------------------------------------- main
     def act(self, obs=None) -> np.ndarray:
         """The next action; obs is ignored (the expert reads the simulator state)."""
+        if self.perception is not None:
+            self.perception.update()
         v = float(self.env.ego.speed)
         path = self._window(v)
         off, hold_gap = self._lateral_offset(path)
         P = path.P0 + off[:, None] * path.normals
         v_ref = self._reference_speed(path)
-        objs = self.env.actors.grid.query(self.env.ego.position, 60.0)
+        objs = self._known(self.env.actors.grid.query(self.env.ego.position, 60.0))
         gaps = self._corridor_gaps(objs, P, path, v)
         steer, swing_gap = self._steer_clear(objs, P, path, off, v)
         if swing_gap is not None:
@@ -436,7 +465,7 @@ class Expert:
             if d > max(BRAKE_START_M, 45.0):
                 return None
             J = w.junctions[j]
-            st = J.state(arm, env.t)
+            st = self._light_state(J, arm)
             if n in self.committed:
                 return None
             if st == YELLOW:
@@ -449,7 +478,7 @@ class Expert:
                 return max(d, 0.0) if d <= BRAKE_START_M else None
             # green: wait if the junction holds another approach or the exit has no room
             if d < 12.0:
-                occ = env.actors.junction_occupants.get(j, set())
+                occ = self._occupants(j)
                 ego_arm = None
                 el = env.actors.ego_lane
                 if el is not None:
@@ -459,6 +488,8 @@ class Expert:
                 if ego_arm is None and any(a != arm for a in occ):
                     return max(d, 0.0)
                 if ego_arm is None and self._exit_blocked(s_stop):
+                    return max(d, 0.0)
+                if ego_arm is None and self._oncoming_conflict(s_stop, J, arm):
                     return max(d, 0.0)
                 if J.time_to_change(arm, env.t) < 0.0:
                     return None
@@ -477,7 +508,7 @@ class Expert:
                 seen_conn = True
             elif seen_conn:
                 for (s2, o) in env.actors.buckets.get(ln.idx, ()):
-                    if o is env.ego:
+                    if o is env.ego or (self.perception is not None and not self.perception.knows(o)):
                         continue
                     if s2 < 10.0 and getattr(o, "speed", 0.0) < 1.5:
                         return True
@@ -515,7 +546,7 @@ class Expert:
         """(route s, static, path index) of the not yet planned blocking statics on the path
         ahead that lie within 20 m of the first one, nearest first; None if there are none."""
         env = self.env
-        sts = [o for o in env.actors.statics
+        sts = [o for o in self._known(env.actors.statics)
                if o.blocking and self._zone_ids.get(o.actor_id, -1e9) + 25.0 < ego_s]
         if not sts:
             return None
@@ -558,7 +589,8 @@ class Expert:
         beside us, followers far enough back for their closing speed (3 s), leaders ahead."""
         env = self.env
         v_e = float(env.ego.speed)
-        objs = [x for x in env.actors.grid.query(env.ego.position, 70.0) if isinstance(x, TrafficVehicle)]
+        objs = [x for x in self._known(env.actors.grid.query(env.ego.position, 70.0))
+                if isinstance(x, TrafficVehicle)]
         if not objs:
             return True
         pts = np.array([x.position for x in objs])
@@ -575,3 +607,23 @@ class Expert:
                 if rel < 10.0 + max(0.0, v_e - x.speed) * 2.0 or x.speed < 1.0:
                     return False
         return True
+
+    def _oncoming_conflict(self, s_stop, J, arm: int) -> bool:
+        """At an unprotected left turn (the opposite approach has green too): an oncoming
+        vehicle it knows of is in the box or would reach it within ONCOMING_GAP_S."""
+        env = self.env
+        w = env.world
+        k = min(int(np.searchsorted(env.route.s, s_stop + 1.0)), len(env.route.s) - 1)
+        conn = w.lanes[int(env.route.lane[k])]
+        opp = [b for b, dn in enumerate(J.arms) if dn == OPP[J.arms[arm]]]
+        if conn.turn != "L" or not opp or not J.shares_green(arm, opp[0]):
+            return False
+        for v in self._known(env.actors.vehicles):
+            ln = w.lanes[v.lane_id]
+            if ln.junction != J.idx or ln.arm != opp[0] or v.speed < 1.0:
+                continue
+            if ln.kind == "connector" and ln.turn != "L":
+                return True
+            if ln.kind == "road" and (ln.length - v.s) / max(v.speed, 0.5) < ONCOMING_GAP_S:
+                return True
+        return False

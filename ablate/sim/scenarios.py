@@ -277,9 +277,11 @@ class OccludedPed(Scenario):
 
 
 def attach_scenarios(env) -> list:
-    """Plan the route's events (deterministic from the env's traffic rng) and hook them into
-    the actor manager."""
-    events = _plan(env)
+    """Plan the route's events (deterministic from the env's traffic rng) under the scenario set
+    of the route's suite version and hook them into the actor manager."""
+    from ablate.sim.scenarios_v2 import SCENARIO_SETS     # the v2 families build on this module
+    policy = SCENARIO_SETS[env.cfg.world.suite_version]
+    events = policy.plan(env)
 
     def hook(actors, ego, t):
         for ev in events:
@@ -290,14 +292,15 @@ def attach_scenarios(env) -> list:
     return events
 
 
-def _plan(env) -> list:
+def _plan(env, used: list | None = None) -> list:
     """About one event per EVENT_SPACING_M of route, kinds in a random order, each placed
-    where it can happen and at least 60 m from the others (up to 12 attempts)."""
+    where it can happen and at least 60 m from the others (up to 12 attempts); `used` holds
+    route positions already taken by other events (extended with this plan's)."""
     r = env.route
     rng = env.rng
     n_events = max(1, int(round(r.length / EVENT_SPACING_M)))
     events = []
-    used = []
+    used = [] if used is None else used
 
     def free_at(s):
         return all(abs(s - u) > 60.0 for u in used) and 40.0 < s < r.length - 30.0

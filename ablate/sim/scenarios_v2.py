@@ -1,0 +1,310 @@
+"""The scenario set of each suite version, and the v2 families that make each sensor necessary
+(docs/benchmark.md gives their frequencies):
+
+* ``late_light`` (camera-only cue): the light of a signalised stop line turns yellow as the ego
+  approaches, timed so that it reaches the line in the red; the approach is emptied ahead of it,
+  so it arrives first in line with no queue and no cross traffic timed to it;
+* ``permissive_left`` (global context): v2 junctions give opposite approaches green together,
+  so every left turn at a signalised junction is unprotected; at some of them an oncoming car
+  is timed to meet the ego in the box and a pedestrian crosses the street it turns into;
+* ``unlit_ped`` / ``unlit_obstacle`` (LiDAR-only cues, at dusk, night, fog and hard rain):
+  a pedestrian in dark clothes crosses mid-block from the far kerb, outside the headlight cone,
+  and a dark object lies in a lane of a multi-lane road, both the colour of the unlit road.
+
+`SCENARIO_SETS[version].plan(env)` is the only place the version chooses what happens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ablate.sim.actors import Pedestrian, StaticObstacle, TrafficVehicle
+from ablate.sim.scenarios import Scenario, _plan
+from ablate.sim.world import LANE_W, OPP, TOWN_SPEED, get_world, phased_world
+
+DARK_DAYLIGHTS = ("dusk", "night")
+DARK_WEATHERS = ("fog", "hard_rain")
+LATE_LIGHT_P = 0.85          # share of a route's signalised stop lines that get a late light
+LATE_TRIGGER_M = 80.0        # the light is re-timed when the ego is this far from the line
+LATE_RED_S = (3.6, 5.0)      # the yellow starts this long (at the ego's speed) before the line
+PERMISSIVE_P = 0.7           # share of unprotected left turns with an oncoming car and a pedestrian
+UNLIT_SPACING_M = 110.0      # one unlit pedestrian per this many metres of town road (dark routes)
+UNLIT_OBSTACLE_P = 0.8       # chance of one unlit obstacle on a dark route with a multi-lane road
+UNLIT_COLOUR = (69, 69, 74)  # dark clothes / a dark object: the albedo of asphalt (no contrast to the road)
+HALF_EGO = 2.3
+
+
+def dark_route(spec) -> bool:
+    return spec.daylight in DARK_DAYLIGHTS or spec.weather in DARK_WEATHERS
+
+
+# ------------------------------------------------------------------ camera-only: late lights
+class LateLight(Scenario):
+    """The ego's light turns yellow `lead_s` seconds (at its speed) before the stop line."""
+    kind = "late_light"
+
+    def __init__(self, env, stop, lead_s: float):
+        super().__init__(env, stop[0] - LATE_TRIGGER_M)
+        self.stop, self.lead_s = stop, float(lead_s)
+        self.approach = set()
+
+    def update(self, actors, ego, t):
+        d = self.stop[0] - self.env.progress - HALF_EGO
+        if d < 0.0:
+            self.done = True
+        elif not self.fired:
+            self._retime(actors, ego, t, d)
+        else:
+            self._keep_clear(actors, ego, min_ahead=35.0)
+
+    def _retime(self, actors, ego, t, d: float) -> None:
+        if self.env.progress < self.s_trigger:
+            return
+        if d < 30.0:
+            self.fired = self.done = True        # too close to re-time without a surprise
+            return
+        _, j, arm = self.stop
+        J = self.env.world.junctions[j]
+        v = max(float(ego.speed), 5.0)
+        t_yellow = (d - v * self.lead_s) / v
+        other = actors.junction_occupants.get(j, set()) - set(J.phase_groups()[J.phase_of(arm)])
+        if not 0.0 <= t_yellow <= 10.0 or other:
+            return                                # not yet / the box is not clear
+        J.yellow_at(arm, t + t_yellow)
+        self.approach = self._approach_lanes()
+        self._keep_clear(actors, ego, min_ahead=0.0)
+        self.fired = self.executed = True
+
+    def _approach_lanes(self) -> set:
+        """The lanes of every road the route takes from the ego to the stop line."""
+        env = self.env
+        r, w = env.route, env.world
+        k_stop = int(np.searchsorted(r.s, self.stop[0]))
+        out = set()
+        for lid in set(int(x) for x in r.lane[env.idx:k_stop]):
+            ln = w.lanes[lid]
+            if ln.kind == "road":
+                out.update(w.roads[ln.road])
+        return out
+
+    def _keep_clear(self, actors, ego, min_ahead: float) -> None:
+        """Nobody ahead of the ego on the approach (farther than min_ahead): it arrives first."""
+        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        gone = [v for v in actors.vehicles if v.lane_id in self.approach
+                and float((v.position - ego.position) @ fwd) > max(min_ahead, 3.0)]
+        for v in gone:
+            actors.vehicles.remove(v)
+
+
+def _plan_late_lights(env, used: list) -> list:
+    rng = env.rng
+    out = []
+    for st in env.route.stops:
+        if st[0] > 50.0 and rng.random() < LATE_LIGHT_P:
+            out.append(LateLight(env, st, rng.uniform(*LATE_RED_S)))
+            used.append(st[0])
+    return out
+
+
+# ------------------------------------------------------------------ global context: permissive left
+class PermissiveLeft(Scenario):
+    """An oncoming car timed to reach the box with the ego, and a pedestrian crossing the
+    street the ego turns into, at an unprotected left turn."""
+    kind = "permissive_left"
+
+    def __init__(self, env, stop, oncoming_lane: int, crosswalk):
+        super().__init__(env, stop[0] - 55.0)
+        self.stop, self.oncoming_lane, self.crosswalk = stop, oncoming_lane, crosswalk
+        self.ped = None
+
+    def update(self, actors, ego, t):
+        d = self.stop[0] - self.env.progress - HALF_EGO
+        if not self.fired:
+            if self.env.progress >= self.s_trigger:
+                self.fired = True
+                self.executed = self._spawn_car(actors, ego, d) | self._spawn_ped(actors)
+            return
+        if self.ped is not None and not self.ped.walking and d < 14.0:
+            self.ped.walking, self.ped.wait = True, 0.0
+        if d < -10.0:
+            self.done = True
+
+    def _spawn_car(self, actors, ego, d: float) -> bool:
+        w = self.env.world
+        ln = w.lanes[self.oncoming_lane]
+        t_e = max(d, 1.0) / max(float(ego.speed), 5.0)
+        s = ln.length - TOWN_SPEED * t_e
+        if s < 5.0 or not actors._free(ln.idx, s, 10.0):
+            return False
+        car = TrafficVehicle(w, ln.idx, s, TOWN_SPEED, actors.rng, actors.new_id())
+        straight = [c for c in ln.succ if w.lanes[c].turn == "S"]
+        car.plan = [straight[0]] + list(w.lanes[straight[0]].succ[:1])
+        car.ensure_plan()
+        car.lc_timer = -1e9
+        actors.vehicles.append(car)
+        return True
+
+    def _spawn_ped(self, actors) -> bool:
+        if self.crosswalk is None:
+            return False
+        c = self.crosswalk
+        a, b = (c.a, c.b) if actors.rng.random() < 0.5 else (c.b, c.a)
+        u = (b - a) / np.linalg.norm(b - a)
+        self.ped = Pedestrian([a, b, b + u], 1.3, actors.new_id(), actors.rng, wait=1e9, role="crosswalk")
+        self.ped.forced = True
+        actors.peds.append(self.ped)
+        return True
+
+
+def _left_turn_at(env, stop):
+    """(oncoming straight lane, exit crosswalk) of a left turn at stop, or None."""
+    r, w = env.route, env.world
+    k = min(int(np.searchsorted(r.s, stop[0] + 1.0)), len(r.s) - 1)
+    conn = w.lanes[int(r.lane[k])]
+    _, j, arm = stop
+    J = w.junctions[j]
+    if conn.kind != "connector" or conn.turn != "L":
+        return None
+    opp = [b for b, dn in enumerate(J.arms) if dn == OPP[J.arms[arm]]]
+    if not opp or not J.shares_green(arm, opp[0]):
+        return None
+    lanes = [ln for ln in w.lanes if ln.kind == "road" and ln.junction == j and ln.arm == opp[0]
+             and any(w.lanes[c].turn == "S" for c in ln.succ)]
+    if not lanes:
+        return None
+    end = conn.lane.position(conn.length, 0.0)
+    cws = [c for c in w.crosswalks if c.junction == j]
+    cw = min(cws, key=lambda c: float(np.hypot(*((c.a + c.b) / 2 - end)))) if cws else None
+    return min(lanes, key=lambda ln: ln.pos).idx, cw
+
+
+def _plan_permissive_lefts(env, used: list) -> list:
+    rng = env.rng
+    out = []
+    for st in env.route.stops:
+        found = _left_turn_at(env, st)
+        if found is not None and st[0] > 60.0 and rng.random() < PERMISSIVE_P:
+            out.append(PermissiveLeft(env, st, *found))
+            used.append(st[0])
+    return out
+
+
+# ------------------------------------------------------------------ LiDAR-only: unlit pedestrians, obstacles
+class UnlitPed(Scenario):
+    """A pedestrian in dark clothes waits on the far kerb and crosses mid-block when the ego is
+    where a driver who sees it start can stop comfortably."""
+    kind = "unlit_ped"
+
+    def __init__(self, env, route_s: float, ped: Pedestrian, walk_to_lane_m: float):
+        super().__init__(env, route_s - 90.0)
+        self.route_s, self.ped, self.walk_m = route_s, ped, walk_to_lane_m
+
+    def update(self, actors, ego, t):
+        if self.env.progress < self.s_trigger:
+            return
+        v = max(float(ego.speed), 4.0)
+        # it reaches the ego's lane about when the ego would reach it
+        start = v * (self.walk_m / self.ped.speed_pref + 0.5) + HALF_EGO
+        if self.env.progress + start >= self.route_s:
+            self.ped.walking, self.ped.wait = True, 0.0
+            self.fired = self.done = self.executed = True
+
+
+def _plan_unlit_peds(env, used: list) -> list:
+    r, w = env.route, env.world
+    rng = env.rng
+    out, taken = [], list(used)
+    for k in rng.permutation(np.arange(0, len(r.s), 10)):
+        s_route = float(r.s[k])
+        ln = w.lanes[int(r.lane[k])]
+        if len(out) >= max(1, int(r.length / UNLIT_SPACING_M)):
+            break
+        if not (ln.kind == "road" and ln.speed <= TOWN_SPEED + 0.1 and 60.0 < s_route < r.length - 30.0):
+            continue
+        s_l, _ = ln.lane.local_coordinates(r.xy[k])
+        if not 15.0 < s_l < ln.length - 15.0 or any(abs(s_route - u) < 35.0 for u in taken):
+            continue
+        n = len(w.roads[ln.road])
+        far = LANE_W / 2 + ln.pos * LANE_W + n * LANE_W + 1.5      # the far kerb, left of the ego
+        near = LANE_W / 2 + (n - 1 - ln.pos) * LANE_W + 1.5
+        a, b = ln.lane.position(s_l, -far), ln.lane.position(s_l, near)
+        ped = Pedestrian([a, b, b + (b - a) / np.linalg.norm(b - a)], float(rng.uniform(1.2, 1.6)),
+                         env.actors.new_id(), rng, wait=1e9, role="jaywalk")
+        ped.color, ped.forced = UNLIT_COLOUR, True
+        env.actors.peds.append(ped)
+        out.append(UnlitPed(env, s_route, ped, far - LANE_W / 2))
+        taken.append(s_route)
+    used.extend(taken[len(used):])
+    return out
+
+
+class UnlitObstacle(Scenario):
+    """A dark object lying in a lane (placed at reset; nothing to trigger)."""
+    kind = "unlit_obstacle"
+
+    def __init__(self, env, route_s: float, obstacle: StaticObstacle):
+        super().__init__(env, route_s)
+        self.obstacle = obstacle
+        self.fired = self.done = self.executed = True
+
+    def update(self, actors, ego, t):
+        pass
+
+
+def _plan_unlit_obstacle(env, used: list) -> list:
+    """In the route's lane of a multi-lane road (its neighbour lane is the way round)."""
+    r, w = env.route, env.world
+    rng = env.rng
+    if rng.random() >= UNLIT_OBSTACLE_P:
+        return []
+    cands = []
+    for k in range(0, len(r.s), 5):
+        ln = w.lanes[int(r.lane[k])]
+        s_route = float(r.s[k])
+        if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and 70.0 < s_route < r.length - 40.0 \
+                and all(abs(s_route - u) > 40.0 for u in used):
+            s_l = ln.lane.local_coordinates(r.xy[k])[0]
+            if 30.0 < s_l < ln.length - 40.0 and all(w.lanes[g].succ for g in w.roads[ln.road]):
+                cands.append((s_route, ln, s_l))
+    if not cands:
+        return []
+    s_route, ln, s_l = cands[int(rng.integers(len(cands)))]
+    ob = StaticObstacle(ln.lane.position(s_l, 0.0), ln.lane.heading_at(s_l), (1.2, 1.4, 0.8),
+                        env.actors.new_id(), UNLIT_COLOUR, ln.idx, s_l, True, "debris")
+    env.actors.add_static(ob)
+    used.append(s_route)
+    return [UnlitObstacle(env, s_route, ob)]
+
+
+# ------------------------------------------------------------------ the sets
+@dataclass(frozen=True)
+class ScenarioSet:
+    """What a suite version puts on its routes: the junction phasing and the event families
+    (planned in this order, each keeping clear of the route positions the earlier ones took),
+    then the v1 adversarial events where there is room."""
+    phasing: str
+    families: tuple = ()
+    dark_families: tuple = ()     # only on routes at dusk, night, fog or hard rain
+
+    def plan(self, env) -> list:
+        if self.phasing != "protected":
+            base = get_world(env.spec_route.map_name, env.spec_route.map_seed)
+            env.world = env.actors.world = phased_world(base, self.phasing)
+        used: list = []
+        events = []
+        for family in self.families:
+            events += family(env, used)
+        events += _plan(env, used)
+        if dark_route(env.spec_route):
+            for family in self.dark_families:
+                events += family(env, used)
+        return events
+
+
+SCENARIO_SETS = {
+    "v1": ScenarioSet("protected"),
+    "v2": ScenarioSet("permissive", (_plan_late_lights, _plan_permissive_lefts),
+                      (_plan_unlit_peds, _plan_unlit_obstacle)),
+}
