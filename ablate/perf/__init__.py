@@ -11,6 +11,7 @@ BENCHES = {
     "train": "ablate.perf.train",
     "env": "ablate.perf.env",
     "sensors": "ablate.perf.sensors",
+    "eval": "ablate.perf.eval",
 }
 
 
