@@ -8,6 +8,9 @@
 * ``weather`` — a method's DS by weather x daylight (mean over the routes of each cell and
   over seeds), annotated with the routes per cell; the title says when a cell is a single
   route (or one map), where weather cannot be told apart from the route.
+* ``robustness`` — DS per corruption (clean first) per method, error bars = the seed-aware
+  95% interval (ablate.stats.method_ci); read from each run's clean evaluation and its
+  corrupted evaluations in ``<run>/eval/`` (``ablate table --robustness``, docs/robustness.md).
 
 Every figure is written as PNG and PDF, by default next to the results read (see `out_dir`).
 """
@@ -157,7 +160,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     colors = _colors(len(methods))
     fig, axes = plt.subplots(1, 3, figsize=(11, 0.45 * len(methods) + 1.6), sharey=True)
     y = np.arange(len(methods))[::-1]
-    for ax, k in zip(axes, R.SCORES):
+    for ax, k in zip(axes, R.SCORES, strict=True):
         vals = np.array([mean[m].get(k, np.nan) for m in methods], float)
         err = np.zeros((2, len(methods)))
         for i, m in enumerate(methods):
@@ -166,7 +169,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
                 err[:, i] = [max(vals[i] - lo, 0), max(hi - vals[i], 0)]
         ax.barh(y, vals, xerr=err, color=colors, capsize=3, error_kw={"elinewidth": 0.9})
         xmax = 1.0 if k == "IS" else 100.0
-        for yi, v in zip(y, vals):
+        for yi, v in zip(y, vals, strict=True):
             if not np.isnan(v):
                 ax.text(0.015 * xmax, yi, f"{v:.2f}" if k == "IS" else f"{v:.1f}", fontsize=8, va="center",
                         ha="left", color="white", fontweight="bold")
@@ -241,9 +244,39 @@ def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None,
     return save(fig, out_base, header)
 
 
+def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_resamples=1000,
+                    header=None, allow_mixed=False) -> list[Path]:
+    """Grouped bars: DS per corruption column per method, seed-aware 95% intervals."""
+    from ablate import tables as T
+    res, columns = T.robustness_results(sources, allow_mixed)
+    if len(columns) == 1:
+        raise ValueError(f"no corrupted evaluations in {', '.join(map(str, sources))}")
+    frame = T.robustness_frame(res, columns, suite, rows=methods, n_resamples=n_resamples)
+    fig, ax = plt.subplots(figsize=(1.6 * len(columns) + 3, 4.2))
+    width = 0.8 / max(len(frame.index), 1)
+    x = np.arange(len(columns))
+    for i, (m, color) in enumerate(zip(frame.index, _colors(len(frame.index)), strict=True)):
+        vals = np.array([frame.at[m, c] for c in columns], float)
+        lo = np.array([frame.at[m, f"{c}_lo"] for c in columns], float)
+        hi = np.array([frame.at[m, f"{c}_hi"] for c in columns], float)
+        err = np.nan_to_num(np.stack([vals - lo, hi - vals]).clip(min=0))
+        ax.bar(x + (i - (len(frame.index) - 1) / 2) * width, vals, width, yerr=err, capsize=2, color=color,
+               label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
+    _bar_axis(ax, x, [c.replace(":", "\n", 1).replace(" + ", "\n+ ") for c in columns], "driving score")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8, ncol=min(len(frame.index), 4))
+    ax.set_title(f"{suite}: DS under sensor corruption, mean over seeds with seed-aware 95% intervals",
+                 fontsize=10)
+    fig.tight_layout()
+    return save(fig, out_base, header)
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
-    parser.add_argument("--kind", default="all", choices=("all", "infractions", "scores", "weather"))
+    parser.add_argument("--kind", default="all",
+                        choices=("all", "infractions", "scores", "weather", "robustness"),
+                        help="robustness: DS per corruption from the runs' corrupted evaluations "
+                             "(with all: drawn when there are any)")
     parser.add_argument("--suite", default="longest6")
     parser.add_argument("--method", default="spatial", help="method of the weather plot (default: spatial)")
     parser.add_argument("--rows", default=None, help="';'-separated methods in order (default: all)")
@@ -272,7 +305,21 @@ def _plots(res, args, labels, header) -> list[Path]:
             if args.kind == "weather":
                 raise
             print(f"ablate plot: skipping the weather plot: {e}", file=sys.stderr)
+    if args.kind in ("all", "robustness"):
+        written += _robustness(args, methods, labels, header, out)
     return written
+
+
+def _robustness(args, methods, labels, header, out) -> list[Path]:
+    """The robustness figure; with --kind all, skipped with a note when nothing is corrupted."""
+    try:
+        return plot_robustness(args.sources, args.suite, out / f"robustness_{args.suite}", methods, labels,
+                               args.n_resamples, header, args.allow_mixed)
+    except ValueError as e:
+        if args.kind == "robustness":
+            raise
+        print(f"ablate plot: skipping the robustness plot: {e}", file=sys.stderr)
+        return []
 
 
 def out_dir(sources, given=None) -> Path:

@@ -8,6 +8,12 @@ closing ``\\hline``; the best value of each column in ``\\bfseries`` (ties all b
 for DS/RC/IS, lowest for the infractions), compared at the printed precision.
 
 Sources: results directories, summary CSVs, CARLA leaderboard JSON (see ablate.results).
+
+`--robustness`: DS per corruption per method instead (`robustness_table`): the clean column
+is each run's own evaluation, every other column the run's `<run>/eval/<settings>/`
+evaluations whose settings differ from the run's only by `eval.corrupt` (ablate/corrupt.py,
+docs/robustness.md); each cell is the mean over seeds with the seed-aware interval of
+`ablate.stats.method_ci` (seeds, routes, repeats) and its difference from the clean column.
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from ablate import results as R
@@ -204,6 +211,169 @@ def make_table(sources, suite="longest6", *, fmt="latex", rows=None, labels=None
     return render_latex(frame, suite, tex_label=tex_label, **kw)
 
 
+# --------------------------------------------------------------------------- robustness
+CLEAN = "clean"
+CORRUPT_KEYS = ("eval.corrupt", "corrupt")
+
+
+def evaluation_corruption(metrics: dict):
+    """The `eval.corrupt` value an evaluation's metrics.json records (its `evaluation` /
+    `eval_key` description or the per-suite `evaluations` entries), else None."""
+    found = None
+    entries = [metrics.get(k) for k in ("evaluation", "eval_key")]
+    entries += list((metrics.get("evaluations") or {}).values())
+    for entry in entries:
+        if isinstance(entry, dict):
+            found = next((entry[k] for k in CORRUPT_KEYS if k in entry), found)
+    return found
+
+
+def corruption_name(specs) -> str:
+    """The column of a list of specs: their canonical spellings joined by ' + '."""
+    from ablate.corrupt import parse_specs
+    return " + ".join(c.spec for c in parse_specs(specs))
+
+
+def _corrupted_evaluations(runs: list, named: list) -> tuple[dict, list]:
+    """({evaluation dir: column} of the corrupted evaluations of `runs` and those `named`,
+    warnings for those that differ from their run in more than the corruption)."""
+    evals = list(named) + [q.parent for d in runs for q in sorted((d / R.EVAL_DIR).glob("*/metrics.json"))]
+    out, warnings = {}, []
+    for d in dict((e.resolve(), e) for e in evals).values():
+        run = R.read_run_dir(d)
+        specs = evaluation_corruption(run.metrics)
+        if not specs:
+            continue
+        if run.evaluation != f"corrupt={specs}":        # the label lists every differing setting
+            warnings.append(f"{d} is left out: it differs from its run in more than its corruption "
+                            f"({run.evaluation})")
+            continue
+        out[d] = corruption_name(specs)
+    return out, warnings
+
+
+def robustness_results(sources, allow_mixed: bool = False) -> tuple[R.Results, list]:
+    """The clean and corrupted evaluations of the runs in `sources` (run directories or roots
+    holding them; a named `<run>/eval/<key>` is read too), as Results whose corrupted method
+    ids are `<method> [<corruption>]`, and the columns in order (clean first)."""
+    dirs = R.find_run_dirs(sources)
+    runs = [d for d in dirs if not R.is_evaluation_dir(d)]
+    column_of, warnings = _corrupted_evaluations(runs, [d for d in dirs if R.is_evaluation_dir(d)])
+    res = R.load_runs(runs + list(column_of), allow_mixed=allow_mixed)
+    res.warnings += warnings
+    by_source = {str(d): c for d, c in column_of.items()}
+    rename = {}
+    for mid, src in zip(res.runs["method"], res.runs["source"], strict=True):
+        base = R.split_evaluation(mid)[0]
+        rename[mid] = f"{base} [{by_source[src]}]" if src in by_source else mid
+    for frame in (res.runs, res.routes):
+        if len(frame):
+            frame["method"] = frame["method"].map(rename)
+    columns = [CLEAN] + sorted(set(column_of.values()), key=list(column_of.values()).index)
+    return res, columns
+
+
+def _cell_value(res: R.Results, suite: str, mid: str, metric: str, confidence: float,
+                n_resamples: int) -> dict:
+    """{"mean", "lo", "hi", "n_seeds"}: mean over seeds, seed-aware interval (route records) or
+    a t-interval over seeds (none)."""
+    from ablate import stats as ST
+    g = res.runs[(res.runs["suite"] == suite) & (res.runs["method"] == mid)]
+    if g.empty:
+        return {"mean": np.nan, "lo": np.nan, "hi": np.nan, "n_seeds": 0}
+    mean = float(pd.to_numeric(g[metric]).mean())
+    if mid in R.methods_with_routes(res, suite):
+        _, lo, hi = ST.method_ci(res.routes, suite, mid, metric, confidence=confidence,
+                                 n_resamples=n_resamples)
+    else:
+        lo, hi = ST.seed_interval(g[metric], confidence)
+    return {"mean": mean, "lo": lo, "hi": hi, "n_seeds": int(g["seed"].nunique())}
+
+
+def robustness_frame(res: R.Results, columns: list, suite: str, metric: str = "DS", rows=None,
+                     confidence=0.95, n_resamples=2000) -> pd.DataFrame:
+    """Rows = methods (their clean ids, in table order), columns = `<column>` mean,
+    `<column>_lo`, `<column>_hi`, `<column>_n` (seeds) per corruption column (clean first)."""
+    bases = list(rows) if rows else [m for m in res.methods(suite) if not R.split_evaluation(m)[1]]
+    out = []
+    for base in bases:
+        row = {"method": base}
+        for col in columns:
+            mid = base if col == CLEAN else f"{base} [{col}]"
+            v = _cell_value(res, suite, mid, metric, confidence, n_resamples)
+            row.update({col: v["mean"], f"{col}_lo": v["lo"], f"{col}_hi": v["hi"], f"{col}_n": v["n_seeds"]})
+        out.append(row)
+    return pd.DataFrame(out).set_index("method")
+
+
+def _robust_cell(frame, m, col, digits, md: bool) -> str:
+    v = frame.at[m, col]
+    if _isnan(float(v)):
+        return "–" if md else "--"
+    text = R.fmt(float(v), digits)
+    lo, hi = float(frame.at[m, f"{col}_lo"]), float(frame.at[m, f"{col}_hi"])
+    if not (_isnan(lo) or _isnan(hi)):
+        iv = f"[{R.fmt(lo, digits)}, {R.fmt(hi, digits)}]"
+        text += f" {iv}" if md else f" {{\\scriptsize {iv}}}"
+    if col != CLEAN and not _isnan(float(frame.at[m, CLEAN])):
+        text += f" ({float(v) - float(frame.at[m, CLEAN]):+.{digits}f})"
+    if frame.at[m, f"{col}_n"] == 1:
+        text += ONE_SEED_MD if md else ONE_SEED_TEX
+    return text
+
+
+def render_robustness(frame: pd.DataFrame, columns: list, suite: str, *, fmt="markdown", metric="DS",
+                      digits=1, labels=None, header_comment=None) -> str:
+    """Markdown or LaTeX of the robustness table (cells: mean [interval] (difference from clean))."""
+    flagged = any(frame.at[m, f"{c}_n"] == 1 for m in frame.index for c in columns)
+    note = f"{metric} on {suite}, mean over seeds [95% seed-aware interval] (difference from clean)"
+    md = fmt == "markdown"
+    body = [[R.method_label(m, labels)] + [_robust_cell(frame, m, c, digits, md) for c in columns]
+            for m in frame.index]
+    render = _robust_markdown if md else _robust_latex
+    return render(columns, body, note, flagged, header_comment)
+
+
+def _robust_markdown(columns, body, note, flagged, header_comment) -> str:
+    lines = [f"<!-- {line} -->" for line in (header_comment or "").splitlines()]
+    lines += [f"**Robustness: {note}**", "", "| Method | " + " | ".join(columns) + " |",
+              "|:--|" + "|".join("--:" for _ in columns) + "|"]
+    lines += ["| " + " | ".join([row[0].replace("|", "\\|")] + row[1:]) + " |" for row in body]
+    if flagged:
+        lines += ["", f"{ONE_SEED_MD} {ONE_SEED_NOTE}"]
+    return "\n".join(lines) + "\n"
+
+
+def _robust_latex(columns, body, note, flagged, header_comment) -> str:
+    head = " & ".join(["\\textbf{Method}"] + [f"\\textbf{{{tex_escape(c)}}}" for c in columns])
+    lines = [f"% {line}" for line in (header_comment or "").splitlines()]
+    lines += ["\\begin{table*}[htbp]", f"\\caption{{Robustness: {tex_escape(note)}}}", "\\begin{center}",
+              f"\\begin{{tabular}}{{c|{'c' * len(columns)}}}", head + " \\\\ \\hline"]
+    lines += [" & ".join([tex_escape(row[0])] + row[1:]) + " \\\\" for row in body]
+    lines += ["\\hline", "\\end{tabular}"]
+    if flagged:
+        lines.append(f"\\par\\smallskip{{\\footnotesize {ONE_SEED_TEX} {ONE_SEED_NOTE}}}")
+    lines += ["\\label{tab:robustness}", "\\end{center}", "\\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+def robustness_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
+                     confidence=0.95, n_resamples=2000, header_comment=None, allow_mixed=False,
+                     warnings=None) -> str:
+    """Load the clean and corrupted evaluations of `sources` and render the robustness table."""
+    res, columns = robustness_results(sources, allow_mixed)
+    if warnings is not None:
+        warnings += res.warnings
+    if len(columns) == 1:
+        raise ValueError(f"no corrupted evaluations in {', '.join(map(str, sources))} (run `ablate evaluate "
+                         "--run RUN --corrupt SPEC`, docs/robustness.md)")
+    if res.runs.empty or suite not in set(res.runs["suite"]):
+        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    frame = robustness_frame(res, columns, suite, rows=rows, confidence=confidence, n_resamples=n_resamples)
+    return render_robustness(frame, columns, suite, fmt=fmt, digits=digits, labels=labels,
+                             header_comment=header_comment)
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv files, CARLA .json files")
     parser.add_argument("--suite", default="longest6", help="suite to tabulate (default: longest6)")
@@ -231,6 +401,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", default=None, metavar="REFERENCE",
                         help="also print seed-aware paired comparisons of every row against REFERENCE "
                              "(needs per-route records) to stderr")
+    parser.add_argument("--robustness", action="store_true",
+                        help="DS per corruption per method: each run's clean evaluation and its corrupted "
+                             "evaluations in <run>/eval/ (docs/robustness.md)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
 
@@ -243,6 +416,11 @@ def _methods(text: str | None) -> list[str] | None:
 
 def _table_text(args, sources, warnings) -> str:
     header = None if args.no_header else header_line(args._argv)
+    if getattr(args, "robustness", False):
+        return robustness_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+                                labels=parse_labels(args.label), digits=args.digits,
+                                confidence=args.confidence, n_resamples=args.n_resamples,
+                                header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     return make_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                       labels=parse_labels(args.label), stat=args.stat, columns=args.columns,
                       digits=args.digits, caption=args.caption, tex_label=args.tex_label,

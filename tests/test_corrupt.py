@@ -247,3 +247,82 @@ def test_run_route_drives_the_corrupted_agent():
     dist = np.hypot(*np.moveaxis(CAL.bev_cell_centres(), -1, 0))
     assert not any(s["lidar"][:, dist > 10].any() for s in inner.seen[::2])
 
+
+
+# --------------------------------------------------------------------------- tables and plots
+def _study(root):
+    """late / transfuser at 2 seeds, each with a clean evaluation and corrupted ones in eval/."""
+    from _runs import write_evaluation, write_run
+    for fusion, q in (("late", 0.6), ("transfuser", 0.8)):
+        for seed in (0, 1):
+            run = write_run(root, fusion, seed, q)
+            write_evaluation(run, "camdrop", {"eval.corrupt": ["camera_drop:p=0.5"]}, quality=q - 0.4)
+            write_evaluation(run, "yaw", {"eval.corrupt": ["extrinsic:yaw_deg=3"]}, quality=q - 0.1)
+    return root
+
+
+def test_corrupted_evaluations_are_named_apart_and_never_mixed_with_the_clean_one(tmp_path):
+    from ablate import results as R
+    from ablate import tables as T
+    root = _study(tmp_path)
+    clean = R.load_runs([root])                                 # the standard rows: no eval/ inside
+    assert set(clean.runs["method"]) == {"late", "transfuser"}
+    res, columns = T.robustness_results([root])
+    assert columns == ["clean", "camera_drop:p=0.5:mode=zero", "extrinsic:yaw_deg=3:dx=0:dy=0"]
+    assert set(res.runs["method"]) == {f"{m}{c}" for m in ("late", "transfuser")
+                                       for c in ("", " [camera_drop:p=0.5:mode=zero]",
+                                                 " [extrinsic:yaw_deg=3:dx=0:dy=0]")}
+    for mid in ("late", "transfuser"):                          # the clean column is the run's own
+        a = clean.runs[clean.runs["method"] == mid].sort_values("seed")["DS"].to_numpy()
+        b = res.runs[res.runs["method"] == mid].sort_values("seed")["DS"].to_numpy()
+        assert np.array_equal(a, b)
+    frame = T.robustness_frame(res, columns, "longest6", n_resamples=200)
+    assert list(frame.index) == ["late", "transfuser"]
+    assert (frame[columns[1]] < frame["clean"]).all()          # much worse quality written for it
+    assert (frame[[f"{c}_n" for c in columns]] == 2).all().all()
+    assert (frame[[f"{c}_lo" for c in columns]].to_numpy() <= frame[columns].to_numpy() + 1e-9).all()
+
+
+def test_robustness_table_and_its_refusals(tmp_path):
+    from _runs import write_evaluation, write_run
+    from ablate import tables as T
+    root = _study(tmp_path)
+    md = T.robustness_table([root], "longest6", n_resamples=200)
+    head = next(line for line in md.splitlines() if line.startswith("| Method"))
+    assert head == "| Method | clean | camera_drop:p=0.5:mode=zero | extrinsic:yaw_deg=3:dx=0:dy=0 |"
+    late = next(line for line in md.splitlines() if line.startswith("| Late Fusion"))
+    assert late.count("[") == 3 and late.count("(-") == 2
+    assert "\\begin{tabular}{c|ccc}" in T.robustness_table([root], "longest6", fmt="latex", n_resamples=200)
+    other = write_run(tmp_path / "other", "late", 5, 0.6)
+    write_evaluation(other, "both", {"eval.corrupt": ["lidar_drop:p=0.5"], "eval.route_seed": 7})
+    warnings = []
+    text = T.robustness_table([root, tmp_path / "other"], "longest6", n_resamples=200, warnings=warnings)
+    assert "lidar_drop" not in text and "more than its corruption" in warnings[0]
+    with pytest.raises(ValueError, match="no corrupted evaluations"):
+        T.robustness_table([tmp_path / "other" / other.name], "longest6")
+
+
+def test_table_and_plot_commands_draw_the_robustness(tmp_path, capsys):
+    import argparse
+    from ablate import plots, tables
+    root = _study(tmp_path)
+
+    def parse(module, argv):
+        p = argparse.ArgumentParser()
+        module.add_arguments(p)
+        args = p.parse_args(argv)
+        args._argv = argv
+        return args
+    out = tmp_path / "robustness.md"
+    assert tables.main(parse(tables, [str(root), "--robustness", "--format", "markdown", "--n-resamples",
+                                      "200", "-o", str(out)])) == 0
+    assert "camera_drop:p=0.5:mode=zero" in out.read_text()
+    assert plots.main(parse(plots, [str(root), "--kind", "robustness", "--n-resamples", "100",
+                                    "--out-dir", str(tmp_path / "plots")])) == 0
+    assert (tmp_path / "plots" / "robustness_longest6.png").is_file()
+    clean_only = tmp_path / "clean"
+    from _runs import write_run
+    write_run(clean_only, "late", 0, 0.6)
+    assert plots.main(parse(plots, [str(clean_only), "--kind", "all", "--n-resamples", "100",
+                                    "--out-dir", str(tmp_path / "p2")])) == 0
+    assert "skipping the robustness plot" in capsys.readouterr().err
