@@ -378,8 +378,9 @@ def _inputs_rows(fig, gs, frame: Frame, calib, opts: Options, cols: int):
     half = max(1, cols // 2)
     cams = frame.explanation.gradcam
     draw_camera(fig.add_subplot(gs[0, :half]), frame, calib,
-                f"camera t={frame.t:.1f} s (yellow route, cyan predicted, green expert)")
-    draw_bev(fig.add_subplot(gs[1, :half]), frame, calib, "LiDAR BEV (star: target point)")
+                f"camera, t={frame.t:.1f} s\nyellow route, cyan predicted, green expert")
+    draw_bev(fig.add_subplot(gs[1, :half]), frame, calib,
+             "LiDAR BEV (grey ground, red above ground)\nyellow star: target point")
     what = "L1 norm of the waypoints" if opts.target == "l1" else "first waypoint's lateral offset"
     for row, key, draw in ((0, "camera", draw_camera), (1, "lidar", draw_bev)):
         ax = fig.add_subplot(gs[row, half:])
@@ -389,7 +390,7 @@ def _inputs_rows(fig, gs, frame: Frame, calib, opts: Options, cols: int):
             draw_blocks(ax, cam, calib.image_hw if key == "camera" else calib.bev_hw, cmap="jet", alpha=0.45,
                         percent=False)
             empty = "" if cam.max() > 0 else ", no positive cell"
-            _clean(ax, f"Grad-CAM of the {what}: {key} branch's last map "
+            _clean(ax, f"Grad-CAM of the {what}\n{key} branch's last map "
                        f"({cam.shape[0]}x{cam.shape[1]}{empty})")
         else:
             _clean(ax, f"no {key} branch")
