@@ -267,8 +267,9 @@ class ShardDataset:
     `lidar` float32 [2,Hb,Wb] (counts / 5), `target_point` [2], `speed` [], `waypoints` [T,2],
     plus `route` (int). With `augment` a YawAugment is applied with a per-(seed, epoch, index)
     random stream, so an epoch is the same whatever the loader's worker count.
-    `__getitems__` reads a whole batch at once (what the trainer's DataLoader calls, with
-    `collate_fn=pass_batch`): the same tensors, stacked, at a fraction of the cost.
+    `ds[list_of_indices]` (`batch`) reads a whole batch at once, what the trainer's DataLoader
+    asks for (a BatchSampler with `batch_size=None`): the same tensors as collating the frames
+    one by one, at a fraction of the cost.
     """
 
     def __init__(self, root, routes=None, augment: YawAugment | None = None, seed: int = 0,
@@ -319,8 +320,10 @@ class ShardDataset:
         a = self._arrays(si)
         return {k: np.array(a[k][j]) for k in ARRAYS}
 
-    def __getitem__(self, i: int) -> dict:
+    def __getitem__(self, i) -> dict:
         import torch
+        if isinstance(i, (list, tuple, np.ndarray)):
+            return self.batch(i)
         s = self.raw(int(i))
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, self.epoch, int(i)])
@@ -352,7 +355,7 @@ class ShardDataset:
                 out[k][at] = a[k][rows]
         return out
 
-    def __getitems__(self, indices) -> dict:
+    def batch(self, indices) -> dict:
         """A whole batch, bit-identical to stacking `self[i]` (what the DataLoader's default
         collation did), augmented in one warp per sensor (`YawAugment.batch`)."""
         import torch
@@ -364,11 +367,6 @@ class ShardDataset:
             b[k] = b[k].float()
         b["route"] = b["route"].long()
         return b
-
-
-def pass_batch(batch: dict) -> dict:
-    """The DataLoader `collate_fn` of `ShardDataset.__getitems__`, whose batches come stacked."""
-    return batch
 
 
 def split_routes(manifest: dict, val_fraction: float, salt: int = 0) -> tuple[list[int], list[int]]:

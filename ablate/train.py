@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import random
 import sys
 import time
@@ -24,14 +23,15 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import (CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
                                save_checkpoint)
-from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, pass_batch,
-                            split_routes)
+from ablate.dataset import DataError, ShardDataset, YawAugment, load_manifest, split_routes
 from ablate.files import atomic_write, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.schedules import lr_factor
 
 CURVES = "curves.csv"
-PREFETCH = 1        # batches read ahead in a thread while the model steps (0 = none)
+# batches read ahead in a thread while the model steps (0 = none). Off: on the shared 2 cores
+# the thread competes with the step (spatial, quick, 1 thread, side by side: 73 vs 78 samples/s)
+PREFETCH = 0
 
 
 class TrainingDiverged(RuntimeError):
@@ -249,13 +249,15 @@ class Trainer:
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)
         self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
 
-    def _loader(self, ds, **kw):
-        """Whole batches from `ShardDataset.__getitems__` (read and augmented at once), no
-        per-frame collation."""
-        from torch.utils.data import DataLoader
-        return DataLoader(ds, batch_size=int(self.cfg.train.batch_size), collate_fn=pass_batch,
+    def _loader(self, ds, order=None, drop_last: bool = False):
+        """Whole batches of `order` (default: the dataset's order) from `ShardDataset.batch`,
+        read and augmented at once, no per-frame collation."""
+        from torch.utils.data import BatchSampler, DataLoader
+        batches = BatchSampler(range(len(ds)) if order is None else order, int(self.cfg.train.batch_size),
+                               drop_last)
+        return DataLoader(ds, sampler=batches, batch_size=None,
                           num_workers=int(self.cfg.train.loader_workers), persistent_workers=False,
-                          pin_memory=self.device.type == "cuda", **kw)
+                          pin_memory=self.device.type == "cuda")
 
     def resume(self) -> None:
         """Continue from the run's checkpoint, if it has one of this training hash."""
@@ -278,7 +280,7 @@ class Trainer:
                   file=sys.stderr, flush=True)
 
     def fit(self, stop_after_epoch: int | None = None) -> Path:
-        val_loader = self._loader(self.val_ds, shuffle=False) if self.val_ds is not None else None
+        val_loader = self._loader(self.val_ds) if self.val_ds is not None else None
         end = self.epochs if stop_after_epoch is None else min(self.epochs, stop_after_epoch)
         for epoch in range(self.start_epoch, end):
             self._set_threads()
@@ -301,7 +303,7 @@ class Trainer:
         self.train_ds.set_epoch(epoch)
         g = torch.Generator().manual_seed(int(self.cfg.seed) * 100003 + epoch)
         order = torch.randperm(len(self.train_ds), generator=g).tolist()
-        loader = self._loader(self.train_ds, sampler=order, drop_last=self.drop_last)
+        loader = self._loader(self.train_ds, order, self.drop_last)
         return Prefetch(loader, self.prefetch) if self.prefetch else loader
 
     def train_epoch(self, epoch: int, limit: int | None = None):

@@ -74,7 +74,7 @@ def test_a_dataset_batch_is_the_stacked_frames(tmp_path, cal):
     ds = dataset.ShardDataset(root, augment=dataset.YawAugment(tiny, 5.0, 0.9), seed=7)
     ds.set_epoch(3)
     idx = list(np.random.default_rng(1).permutation(len(ds))[:20])          # across the shards
-    ref, got = default_collate([ds[i] for i in idx]), ds.__getitems__(idx)
+    ref, got = default_collate([ds[i] for i in idx]), ds[idx]
     assert set(ref) == set(got)
     for k in ref:
         assert ref[k].dtype == got[k].dtype and torch.equal(ref[k], got[k]), k

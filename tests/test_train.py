@@ -205,7 +205,7 @@ def test_the_batch_loader_trains_like_per_frame_collation(tmp_path, monkeypatch)
     cfg = tiny_cfg(tmp_path, epochs=1)
     ds = synth(cfg, tmp_path, routes=3, frames=12)
     a = checkpoint.load_checkpoint(train.train(cfg, ds, tmp_path / "batched", progress=False))["model"]
-    monkeypatch.setattr(dataset.ShardDataset, "__getitems__",
+    monkeypatch.setattr(dataset.ShardDataset, "batch",
                         lambda self, idx: default_collate([self[i] for i in idx]))
     b = checkpoint.load_checkpoint(train.train(cfg, ds, tmp_path / "per_frame", progress=False))["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
