@@ -15,17 +15,15 @@ import typing
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from ablate.files import read_json
 from pathlib import Path
+
+from ablate.errors import ConfigError
+from ablate.files import read_json
 
 PRESETS = ("tiny", "quick", "paper")
 #: Seconds between the waypoints a model predicts and the expert's labels (TransFuser's 0.5 s).
 #: The label format, not a setting: the controller and the dataset must agree on it.
 WAYPOINT_DT = 0.5
-
-
-class ConfigError(ValueError):
-    """A config key or value that cannot be used; the message names the key."""
 
 
 #: The stages of a run, in order. A field's `stage` is the first whose output it changes (so it
@@ -37,14 +35,15 @@ _SECTION = object()        # "the stage of the field's section" (its STAGE class
 
 
 def opt(default, help: str, *, stage=_SECTION, named: bool = False, choices=None, ge=None, gt=None,
-        le=None, length: int | None = None, codec: dict | None = None):
+        le=None, length: int | None = None, codec: dict | None = None, check=None):
     """A dataclass field with a help line and what validation and run identity need:
     `stage` (see STAGES), `named` (spelled out in the readable run name), `choices` (a tuple, or
     a zero-argument callable for vocabularies owned elsewhere), bounds `ge`/`gt`/`le` (applied to
-    each item of a list), a list `length`, and a `codec` {value in code: serialised form} for a
-    field whose config.json spelling differs from its Python value. Lists are copied per instance."""
+    each item of a list), a list `length`, a `codec` {value in code: serialised form} for a
+    field whose config.json spelling differs from its Python value, and a `check(item)` that
+    raises ConfigError for vocabularies too open for `choices`. Lists are copied per instance."""
     meta = {"help": help, "stage": stage, "named": named, "choices": choices, "ge": ge, "gt": gt, "le": le,
-            "length": length, "codec": codec}
+            "length": length, "codec": codec, "check": check}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -85,6 +84,11 @@ def _stems():
 def _schedules():
     from ablate.schedules import SCHEDULES
     return tuple(SCHEDULES)
+
+
+def _check_corruption(spec) -> None:
+    from ablate.corrupt import parse_spec
+    parse_spec(spec)            # raises CorruptionError (a ConfigError) naming the kinds
 
 
 def _eval_suites():
@@ -251,6 +255,8 @@ class EvalConfig:
     route_seed: int = opt(0, "0 = the standard suite; N > 0 = fresh routes, weathers and traffic on the same "
                              "maps (a generalisation check, kept apart from the standard suite)", ge=0,
                           le=SEED_MAX)
+    corrupt: list = opt([], "closed-loop sensor corruptions, spec strings applied in order "
+                            "(docs/robustness.md)", check=_check_corruption)
 
 
 @dataclass
@@ -334,6 +340,11 @@ def _check_value(key: str, value, meta: dict) -> None:
         choices = tuple(choices())
     for v in items:
         _check_bounds(key, v, meta)
+        if meta.get("check") is not None:
+            try:
+                meta["check"](v)
+            except ConfigError as e:
+                raise ConfigError(f"config key '{key}': {e}") from e
         if choices is not None and v not in choices:
             noun = (key.rpartition(".")[2].removesuffix("s") if isinstance(value, list)
                     else key.rpartition(".")[2])

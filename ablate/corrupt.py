@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ablate.config import ConfigError
+from ablate.errors import ConfigError
 from ablate.sim.sensors import BEV_CLIP
 
 

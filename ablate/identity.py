@@ -163,8 +163,14 @@ def evaluation_name(cfg, base) -> str | None:
     diff = _differing(cfg, lambda m: m["stage"] == "evaluate", base)
     if not diff:
         return None
-    readable = "-".join(f"{k.rpartition('.')[2]}={v}" for k, v in diff.items() if not isinstance(v, list))
+    readable = "-".join(f"{k.rpartition('.')[2]}={_readable(v)}" for k, v in diff.items())
     return f"{readable[:60]}-{short_hash(diff, 6)}"
+
+
+def _readable(value) -> str:
+    """A setting as it reads in a directory name: lists joined by '+', path separators out."""
+    text = "+".join(map(str, value)) if isinstance(value, list) else str(value)
+    return text.replace("/", "_").replace(" ", "")
 
 
 def evaluation_dir(run: Path, cfg) -> Path:
