@@ -8,9 +8,10 @@ to `routes/<suite>.jsonl` (one RouteRecord per line, in route order) and `metric
 (`suites` mapping: DS, RC, IS, the eight per-km rates, km_driven, n_routes; see
 ablate.sim.scoring.aggregate). A route whose agent or env raises is recorded with status
 "Failed - Agent error: ..." and completion 0, and the others continue. Deterministic for a
-seed and a batch: every route's env gets `seed = eval.seed + repeat`, and the model runs in
-inference mode on one thread (a batched forward rounds differently from a batch of 1, so the
-two paths agree to float rounding, not bit for bit).
+seed: every route's env gets `seed = eval.seed + repeat`, and the model runs in inference mode
+on one thread. A batched forward rounds differently from a batch of 1 (to about 1e-7), so
+records are reproduced bit for bit with the same batch and worker count (each worker drives a
+fixed share of the jobs), and with `batch=1` whatever the worker count.
 """
 
 from __future__ import annotations
@@ -127,15 +128,15 @@ def _worker_route(job):
     return run_route(_W["cfg"], route, _W["agent"], _W["sensors"], repeat=repeat).to_dict()
 
 
-def _batched_worker(cfg_dict, agent_spec, batch: int, jobs, results) -> None:
-    """A worker process running its own lockstep batch on jobs from the `jobs` queue (None ends
-    it); each record goes back on `results` as ("record", dict), a fatal error as ("fatal", text)."""
+def _batched_worker(cfg_dict, agent_spec, batch: int, jobs: list, results) -> None:
+    """A worker process running its own lockstep batch on its share of the jobs; each record goes
+    back on `results` as ("record", dict), a fatal error as ("fatal", text)."""
     try:
         import torch
         torch.set_num_threads(1)
         from ablate.batched import drive_batched
         cfg = C.from_dict(C.RunConfig, cfg_dict)
-        drive_batched(cfg, make_agents(agent_spec, cfg, batch), iter(jobs.get, None),
+        drive_batched(cfg, make_agents(agent_spec, cfg, batch), jobs,
                       lambda rec: results.put(("record", rec.to_dict())))
     except BaseException:   # noqa: BLE001 - reported to the parent, which stops the evaluation
         results.put(("fatal", traceback.format_exc()))
@@ -175,6 +176,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     metrics = aggregate(ordered)
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
+    metrics["batch"] = batch_slots(agent_spec, batch, len(jobs), _workers(cfg, workers, len(jobs)))
     merge_metrics(out_dir, {"suites": {suite: metrics},
                             "evaluations": {suite: {"key": key, **evaluation_settings(cfg)}}}, existing)
     log.remove()
@@ -237,7 +239,7 @@ def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers,
         bar.update(1)
         bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
 
-    workers = max(1, min(int(cfg.eval.workers if workers is None else workers), max(len(todo), 1)))
+    workers = _workers(cfg, workers, len(todo))
     slots = batch_slots(agent_spec, batch, len(todo), workers)
     try:
         if todo and workers == 1:
@@ -248,6 +250,10 @@ def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers,
             _drive_batched_workers(cfg, agent_spec, todo, note, workers, slots)
     finally:
         bar.close()
+
+
+def _workers(cfg, workers, n_jobs: int) -> int:
+    return max(1, min(int(cfg.eval.workers if workers is None else workers), max(n_jobs, 1)))
 
 
 def batch_slots(agent_spec, batch: int | None, n_jobs: int, workers: int) -> int:
@@ -287,17 +293,16 @@ def _drive_pool(cfg, agent_spec, todo: list, note, workers: int) -> None:
 
 
 def _drive_batched_workers(cfg, agent_spec, todo: list, note, workers: int, slots: int) -> None:
-    """`workers` processes, each a lockstep batch of `slots` routes fed from one job queue."""
+    """`workers` processes, each a lockstep batch of `slots` routes on every workers-th job.
+    A fixed share (not a shared queue) keeps which routes share a forward, and so the float
+    rounding of every record, the same from one evaluation to the next."""
     import queue
     from ablate.sim.scoring import RouteRecord
     ctx = mp.get_context("spawn")
-    jobs, results = ctx.Queue(), ctx.Queue()
-    for job in todo:
-        jobs.put(job)
-    for _ in range(workers):
-        jobs.put(None)                      # one end marker per worker
-    procs = [ctx.Process(target=_batched_worker, args=(C.to_dict(cfg), str(agent_spec), slots, jobs, results),
-                         daemon=True) for _ in range(workers)]
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_batched_worker, daemon=True,
+                         args=(C.to_dict(cfg), str(agent_spec), slots, todo[w::workers], results))
+             for w in range(workers)]
     for p in procs:
         p.start()
     try:
