@@ -159,7 +159,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     sweep_temp_files(out_dir / "routes")
     metrics_file = out_dir / "metrics.json"
     existing = read_json(metrics_file, "run metrics") if metrics_file.exists() else {}
-    specs = list(get_suite(suite, cfg.world)) if routes is None else list(routes)
+    specs = list(get_suite(suite, cfg.world, cfg.eval.route_seed)) if routes is None else list(routes)
     jobs = [(r, k) for r in specs for k in range(int(cfg.eval.repeats))]
     key = eval_key(cfg, agent_spec, suite)
     log = PartialLog(out_dir / "routes" / f".{suite}.partial.jsonl", key)

@@ -167,3 +167,25 @@ def test_the_same_seed_gives_the_same_weights_also_under_a_competing_load(tmp_pa
     assert busy["threads"] == quiet["threads"] == 2
     for k, v in quiet["model"].items():
         assert torch.equal(v, busy["model"][k]), f"weights differ at {k}"
+
+
+@pytest.mark.slow
+def test_fresh_routes_are_a_separate_labelled_evaluation(finished):
+    from ablate import results as R
+    from ablate.sim.suites import get_suite
+    _, _, run = finished
+    before = snapshot(run)
+    r = ablate("evaluate", "--run", str(run), "--suite", "longest6", "--route-seed", "7", "--workers", "1",
+               "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    (out,) = [d for d in (run / "eval").iterdir() if d.name.startswith("route_seed=7-")]
+    assert {k: v for k, v in snapshot(run).items() if k.parts[0] != "eval"} == before
+    cfg = C.load(out / "config.json")
+    fresh, standard = get_suite("longest6", cfg.world, 7), get_suite("longest6", cfg.world)
+    assert [s.map_name for s in fresh] == [s.map_name for s in standard]
+    assert not {s.route_seed for s in fresh} & {s.route_seed for s in standard}
+    recs = [json.loads(x) for x in (out / "routes" / "longest6.jsonl").read_text().splitlines()]
+    assert [(x["weather"], x["daylight"]) for x in recs] == [(s.weather, s.daylight) for s in fresh]
+    res = R.load_sources([run.parent, out], suite="longest6")          # the run and, named, its fresh routes
+    assert len(set(res.runs["method"])) == 2
+    assert any("route_seed=7" in R.method_label(m) for m in set(res.runs["method"]))

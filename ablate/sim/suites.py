@@ -42,8 +42,29 @@ class RouteSpec:
         return f"{self.suite}_{self.index:03d}"
 
 
-def get_suite(name: str, world_cfg) -> list[RouteSpec]:
-    """The routes of suite `name` for a WorldConfig (counts/lengths scale with the preset)."""
+def get_suite(name: str, world_cfg, route_seed: int = 0) -> list[RouteSpec]:
+    """The routes of suite `name` for a WorldConfig (counts/lengths scale with the preset).
+    `route_seed` N > 0 gives the evaluation suites fresh routes, traffic, weathers and
+    daylights on the same maps and of the same lengths (a generalisation check)."""
+    if route_seed and name == "train":
+        raise KeyError("the training routes have no route seed; route_seed is for the evaluation suites")
+    specs = _standard_suite(name, world_cfg)
+    return [fresh_route(s, world_cfg.suite_version, route_seed) for s in specs] if route_seed else specs
+
+
+def fresh_route(spec: RouteSpec, version: str, route_seed: int) -> RouteSpec:
+    """Route `spec.index` of its suite under route seed N: new route and traffic seeds (in the
+    suite's own seed range, so never a training seed) and a seeded weather and daylight."""
+    base = _BASE[spec.suite]
+    pick = stable_seed(version, spec.suite, "fresh", route_seed, spec.index)
+    return RouteSpec(suite=spec.suite, index=spec.index, map_name=spec.map_name, map_seed=spec.map_seed,
+                     route_seed=base + stable_seed(version, spec.suite, "route", spec.index, route_seed) % 9000,
+                     traffic_seed=base + stable_seed(version, spec.suite, "traffic", spec.index, route_seed) % 9000,
+                     weather=WEATHERS[pick % len(WEATHERS)],
+                     daylight=DAYLIGHTS[(pick // len(WEATHERS)) % len(DAYLIGHTS)], length_m=spec.length_m)
+
+
+def _standard_suite(name: str, world_cfg) -> list[RouteSpec]:
     if name not in SUITES:
         raise KeyError(f"unknown suite '{name}' (known: {', '.join(SUITES)})")
     version = world_cfg.suite_version
