@@ -11,18 +11,16 @@
   a pedestrian in dark clothes crosses mid-block from the far kerb, outside the headlight cone,
   and a dark object lies in a lane of a multi-lane road, both the colour of the unlit road.
 
-`SCENARIO_SETS[version].plan(env)` is the only place the version chooses what happens.
+`scenarios.SCENARIO_SETS[version].plan(env)` is the only place the version chooses what happens.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ablate.sim.actors import Pedestrian, StaticObstacle, TrafficVehicle
-from ablate.sim.scenarios import Scenario, _plan
-from ablate.sim.world import LANE_W, OPP, TOWN_SPEED, get_world, phased_world
+from ablate.sim.scenarios_v1 import Scenario
+from ablate.sim.world import LANE_W, OPP, TOWN_SPEED
 
 DARK_DAYLIGHTS = ("dusk", "night")
 DARK_WEATHERS = ("fog", "hard_rain")
@@ -276,35 +274,3 @@ def _plan_unlit_obstacle(env, used: list) -> list:
     env.actors.add_static(ob)
     used.append(s_route)
     return [UnlitObstacle(env, s_route, ob)]
-
-
-# ------------------------------------------------------------------ the sets
-@dataclass(frozen=True)
-class ScenarioSet:
-    """What a suite version puts on its routes: the junction phasing and the event families
-    (planned in this order, each keeping clear of the route positions the earlier ones took),
-    then the v1 adversarial events where there is room."""
-    phasing: str
-    families: tuple = ()
-    dark_families: tuple = ()     # only on routes at dusk, night, fog or hard rain
-
-    def plan(self, env) -> list:
-        if self.phasing != "protected":
-            base = get_world(env.spec_route.map_name, env.spec_route.map_seed)
-            env.world = env.actors.world = phased_world(base, self.phasing)
-        used: list = []
-        events = []
-        for family in self.families:
-            events += family(env, used)
-        events += _plan(env, used)
-        if dark_route(env.spec_route):
-            for family in self.dark_families:
-                events += family(env, used)
-        return events
-
-
-SCENARIO_SETS = {
-    "v1": ScenarioSet("protected"),
-    "v2": ScenarioSet("permissive", (_plan_late_lights, _plan_permissive_lefts),
-                      (_plan_unlit_peds, _plan_unlit_obstacle)),
-}
