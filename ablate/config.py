@@ -257,6 +257,9 @@ class EvalConfig:
                           le=SEED_MAX)
     corrupt: list = opt([], "closed-loop sensor corruptions, spec strings applied in order "
                             "(docs/robustness.md)", check=_check_corruption)
+    blind: str = opt("none", "the expert's sensor limit: none | camera (it acts on the LiDAR's returns only) | "
+                             "lidar (on what the camera shows only); docs/benchmark.md",
+                     choices=("none", "camera", "lidar"))
 
 
 @dataclass

@@ -184,8 +184,11 @@ def evaluation_dir(run: Path, cfg) -> Path:
 
 def evaluation_key(cfg, agent: str, suite: str) -> str:
     """The stage key of one suite's evaluation: the agent (checkpoint sha256 or "expert"), the
-    suite and every evaluation setting."""
-    return short_hash({"agent": agent, "suite": suite, **evaluation_settings(cfg)}, 12)
+    suite and every evaluation setting. Settings at their field's default are left out of the
+    hash, so adding a setting (with a default that changes nothing) keeps existing keys."""
+    defaults = _flat(C.to_dict(C.RunConfig()))
+    settings = {k: v for k, v in evaluation_settings(cfg).items() if v != defaults.get(k)}
+    return short_hash({"agent": agent, "suite": suite, **settings}, 12)
 
 
 def is_finished(cfg, rd: Path | None = None) -> bool:
