@@ -522,7 +522,7 @@ class _TrafficRules:
         stop = st == RED or (st == YELLOW and end_gap > v.speed ** 2 / (2 * 3.5) + 1.0)
         if not stop and end_gap < 15.0 and st == GREEN:
             occ = self.junction_occupants.get(ln.junction, set())
-            if any(a != ln.arm for a in occ):
+            if any(a != ln.arm for a in occ) and self._must_yield(ln, occ, lanes, n):
                 stop = True
             elif n + 2 < len(lanes):
                 # don't block the box: the lane after the connector needs room
@@ -530,6 +530,14 @@ class _TrafficRules:
                 if first is not None and first[0] < 9.0 and getattr(first[1], "speed", 0.0) < 2.0:
                     stop = True
         return stop
+
+    def _must_yield(self, ln, occ, lanes: list, n: int) -> bool:
+        """At a green, whether the box held by the approaches `occ` makes v wait at the end of
+        ln: an approach on another phase always does; one sharing the green (permissive, the
+        opposite arm) only if v turns left across it (straight and right go through together)."""
+        J = self.world.junctions[ln.junction]
+        turn = self.world.lanes[lanes[n + 1]].turn if n + 1 < len(lanes) else "S"
+        return any(a != ln.arm and (not J.shares_green(ln.arm, a) or turn == "L") for a in occ)
 
     def _ego_in_path(self, v: TrafficVehicle, lanes: list, s: float, best):
         """The ego, wherever it is (on a diverging connector, straddling lanes, off its lane)."""
