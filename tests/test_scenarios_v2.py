@@ -35,7 +35,7 @@ def _kinds(env):
     ("longest6", 7, "permissive_left"),
     ("longest6", 5, "unlit_ped"),           # fog
     ("longest6", 4, "unlit_obstacle"),      # hard rain
-    ("town05long", 5, "unlit_obstacle"),    # fog at night
+    ("town05long", 5, "unlit_ped"),         # fog at night
 ])
 def test_each_family_on_its_seeded_v2_route(suite, index, kind):
     assert _kinds(_env("v2", suite, index))[kind] >= 1

@@ -9,10 +9,11 @@ actions give the same rollout.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 
 from ablate.sim.scene import DAYLIGHTS, WEATHERS
-from ablate.sim.world import MAPS, stable_seed
+from ablate.sim.world import MAPS, get_world, plan_route, stable_seed
 
 SUITES = ("longest6", "town05long", "train")
 VERSIONS = ("v1", "v2")      # v2: the scenarios of scenarios.SCENARIO_SETS["v2"] on new seeds
@@ -20,6 +21,10 @@ LONGEST6_MAPS = ("town01", "town02", "town03", "town04", "town05", "town06")
 # seed ranges (v1): evaluation suites and training never share a route or traffic seed
 _BASE = {"longest6": 10_000, "town05long": 20_000, "train": 50_000}
 MAP_SEED = 1    # every suite drives the same six maps (as CARLA's towns); routes differ
+# v2 town05long: a route meets at least this many signalised stop lines per km (Longest6's
+# town routes meet 3-5); the mixed map's highway loop alone meets none
+V2_TOWN05_STOPS_PER_KM = 3.0
+V2_ROUTE_ATTEMPTS = 64
 
 
 @dataclass(frozen=True)
@@ -83,8 +88,9 @@ def _standard_suite(name: str, world_cfg) -> list[RouteSpec]:
     elif name == "town05long":
         n = int(world_cfg.town05_routes)
         for i in range(n):
-            out.append(_spec(name, i, "town05", base, WEATHERS[i % 6], DAYLIGHTS[(i // 6 + i) % 6],
-                             world_cfg.route_length_m * world_cfg.town05_length_factor, version))
+            spec = _spec(name, i, "town05", base, WEATHERS[i % 6], DAYLIGHTS[(i // 6 + i) % 6],
+                         world_cfg.route_length_m * world_cfg.town05_length_factor, version)
+            out.append(_through_town(spec, base) if version == "v2" else spec)
     else:
         n = int(world_cfg.train_routes)
         for i in range(n):
@@ -99,6 +105,21 @@ def _spec(suite, i, map_name, base, weather, daylight, length, version) -> Route
                      route_seed=base + stable_seed(version, suite, "route", i) % 9000,
                      traffic_seed=base + stable_seed(version, suite, "traffic", i) % 9000,
                      weather=weather, daylight=daylight, length_m=float(length))
+
+
+def _through_town(spec: RouteSpec, base: int) -> RouteSpec:
+    """v2 town05long: the first route seed of index i (its own, then seeded alternatives in the
+    suite's range) whose route meets V2_TOWN05_STOPS_PER_KM signalised stop lines per km, so
+    the suite's light cues are as dense as Longest6's; traffic seed, weather and daylight stay."""
+    world = get_world(spec.map_name, spec.map_seed)
+    seed = spec.route_seed
+    for attempt in range(V2_ROUTE_ATTEMPTS):
+        if attempt:
+            seed = base + stable_seed(spec.suite, "route", spec.index, "town", attempt) % 9000
+        r = plan_route(world, seed, spec.length_m)
+        if len(r.stops) >= V2_TOWN05_STOPS_PER_KM * r.length / 1000.0:
+            return dataclasses.replace(spec, route_seed=seed)
+    return spec
 
 
 def get_route(name: str, index: int, world_cfg) -> RouteSpec:
