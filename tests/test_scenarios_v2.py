@@ -36,6 +36,8 @@ def _kinds(env):
     ("longest6", 5, "unlit_ped"),           # fog
     ("longest6", 4, "unlit_obstacle"),      # hard rain
     ("town05long", 5, "unlit_ped"),         # fog at night
+    ("longest6", 15, "blind_spot"),
+    ("town05long", 1, "blind_spot"),
 ])
 def test_each_family_on_its_seeded_v2_route(suite, index, kind):
     assert _kinds(_env("v2", suite, index))[kind] >= 1

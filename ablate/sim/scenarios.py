@@ -8,8 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ablate.sim.scenarios_v1 import EVENT_SPACING_M, SCENARIO_KINDS, Scenario, _plan
-from ablate.sim.scenarios_v2 import (_plan_late_lights, _plan_permissive_lefts, _plan_unlit_obstacle,
-                                     _plan_unlit_peds, dark_route)
+from ablate.sim.scenarios_v2 import (_plan_blind_spots, _plan_late_lights, _plan_permissive_lefts,
+                                     _plan_unlit_obstacle, _plan_unlit_peds, dark_route)
 from ablate.sim.world import get_world, phased_world
 
 __all__ = ["EVENT_SPACING_M", "SCENARIO_KINDS", "SCENARIO_SETS", "Scenario", "ScenarioSet",
@@ -42,7 +42,7 @@ class ScenarioSet:
 
 SCENARIO_SETS = {
     "v1": ScenarioSet("protected"),
-    "v2": ScenarioSet("permissive", (_plan_late_lights, _plan_permissive_lefts),
+    "v2": ScenarioSet("permissive", (_plan_late_lights, _plan_permissive_lefts, _plan_blind_spots),
                       (_plan_unlit_peds, _plan_unlit_obstacle)),
 }
 

@@ -7,6 +7,9 @@
 * ``permissive_left`` (global context): v2 junctions give opposite approaches green together,
   so every left turn at a signalised junction is unprotected; at some of them an oncoming car
   is timed to meet the ego in the box and a pedestrian crosses the street it turns into;
+* ``blind_spot`` (LiDAR-only cue, any light): where the route changes lanes, a car comes up in
+  the target lane and drives beside the ego, outside the front camera's field of view, until
+  the ego would move over;
 * ``unlit_ped`` / ``unlit_obstacle`` (LiDAR-only cues, at dusk, night, fog and hard rain):
   a pedestrian in dark clothes crosses mid-block from the far kerb, outside the headlight cone,
   and a dark object lies in a lane of a multi-lane road, both the colour of the unlit road.
@@ -28,6 +31,12 @@ LATE_LIGHT_P = 0.85          # share of a route's signalised stop lines that get
 LATE_TRIGGER_M = 80.0        # the light is re-timed when the ego is this far from the line
 LATE_RED_S = (3.6, 5.0)      # the yellow starts this long (at the ego's speed) before the line
 PERMISSIVE_P = 0.7           # share of unprotected left turns with an oncoming car and a pedestrian
+BLIND_SPOT_P = 0.9           # share of the route's lane changes with a car coming up in the blind spot
+BLIND_SPOT_MAX = 3
+BLIND_SPOT_TRIGGER_M = 60.0  # looked for from this far before the route's lane switch
+BLIND_SPOT_MOVE_M = 17.0     # the route starts to move over about this far before the switch
+BLIND_SPOT_BEHIND_M = 4.0    # the car appears this far behind the ego
+BLIND_SPOT_BESIDE_M = 1.0    # and then drives this far ahead of it (centre to centre): beside it
 UNLIT_SPACING_M = 110.0      # one unlit pedestrian per this many metres of town road (dark routes)
 UNLIT_OBSTACLE_P = 0.8       # chance of one unlit obstacle on a dark route with a multi-lane road
 UNLIT_COLOUR = (69, 69, 74)  # dark clothes / a dark object: the albedo of asphalt (no contrast to the road)
@@ -186,6 +195,72 @@ def _plan_permissive_lefts(env, used: list) -> list:
         if found is not None and st[0] > 60.0 and rng.random() < PERMISSIVE_P:
             out.append(PermissiveLeft(env, st, *found))
             used.append(st[0])
+    return out
+
+
+# ------------------------------------------------------------------ LiDAR-only: the blind spot
+class BlindSpot(Scenario):
+    """Where the route changes lanes on a multi-lane road, a car in the lane the ego changes
+    into comes up from behind and drives beside it (outside the front camera's field of view,
+    in the LiDAR's) until the ego would start to move over; then it drives on at its own speed."""
+    kind = "blind_spot"
+
+    def __init__(self, env, s_switch: float, lane_from: int, lane_to: int):
+        super().__init__(env, s_switch - BLIND_SPOT_TRIGGER_M)
+        self.s_switch, self.lane_from, self.lane_to = float(s_switch), int(lane_from), int(lane_to)
+        self.car, self.t0 = None, 0.0
+
+    def update(self, actors, ego, t):
+        if self.env.progress < self.s_trigger:
+            return
+        if self.car is None:
+            self._spawn(actors, ego, t)
+            return
+        car = self.car
+        move = self.env.progress >= self.s_switch - BLIND_SPOT_MOVE_M
+        if move or car not in actors.vehicles or t - self.t0 > 25.0:
+            car.factor = float(actors.rng.uniform(1.0, 1.15))       # on at its own pace
+            self.done = True
+            return
+        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+        rel = float((car.position - ego.position) @ fwd)
+        v_des = max(0.0, float(ego.speed) + float(np.clip(1.2 * (BLIND_SPOT_BESIDE_M - rel), -4.0, 4.0)))
+        car.factor = v_des / max(self.env.world.lanes[car.lane_id].speed, 1.0)
+
+    def _spawn(self, actors, ego, t) -> None:
+        if self.env.progress > self.s_switch - BLIND_SPOT_MOVE_M - 4.0:
+            self.fired = self.done = True           # too late for a car to come up unseen
+            return
+        if ego.speed < 2.0:
+            return
+        w = self.env.world
+        b = w.lanes[self.lane_to]
+        s = float(b.lane.local_coordinates(ego.position)[0]) - BLIND_SPOT_BEHIND_M
+        if s < 0.0 or not actors._free(b.idx, s, 10.0):
+            return
+        car = TrafficVehicle(w, b.idx, s, float(ego.speed) + 3.0, actors.rng, actors.new_id())
+        car.lc_timer = -1e9                          # it keeps its lane
+        car.ensure_plan()
+        actors.vehicles.append(car)
+        self.car, self.t0 = car, t
+        self.fired = self.executed = True
+
+
+def _plan_blind_spots(env, used: list) -> list:
+    """One per lane change of the route within a road (at most BLIND_SPOT_MAX a route)."""
+    r, w = env.route, env.world
+    rng = env.rng
+    out = []
+    for k in range(1, len(r.s)):
+        a, b = w.lanes[int(r.lane[k - 1])], w.lanes[int(r.lane[k])]
+        s_sw = float(r.s[k])
+        if a.idx == b.idx or a.kind != "road" or b.kind != "road" or a.road != b.road:
+            continue
+        if s_sw < 70.0 or any(abs(s_sw - u) < 30.0 for u in used) or len(out) >= BLIND_SPOT_MAX:
+            continue
+        if rng.random() < BLIND_SPOT_P:
+            out.append(BlindSpot(env, s_sw, a.idx, b.idx))
+            used.append(s_sw)
     return out
 
 
