@@ -1,9 +1,12 @@
 """Maps, raster, lanes, lights, routes and suites of the surrogate benchmark (fast)."""
 
+import types
+
 import numpy as np
 import pytest
 
 from ablate import config as C
+from ablate.sim.actors import ActorManager
 from ablate.sim import scene as SC
 from ablate.sim import world as W
 from ablate.sim.suites import SUITES, get_route, get_suite
@@ -110,7 +113,7 @@ def test_light_phases_cycle_and_are_conflict_free(town):
     ts = np.arange(0.0, J.cycle * n, 0.1)
     states = [J.state(0, t) for t in ts]
     changes = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
-    for a, b in zip(changes, changes[1:]):
+    for a, b in zip(changes, changes[1:], strict=False):
         assert (a, b) in {(SC.GREEN, SC.YELLOW), (SC.YELLOW, SC.RED), (SC.RED, SC.GREEN)}
 
 
@@ -154,3 +157,30 @@ def test_unknown_suite_route_and_version():
     bad = C.preset("tiny", {"world": {"suite_version": "v0"}})
     with pytest.raises(KeyError, match="version"):
         get_suite("longest6", bad.world)
+
+
+def test_traffic_at_a_shared_green_yields_as_a_driver():
+    """At a permissive green the opposite approach goes straight through with us, a left turn
+    waits for it; an approach of another phase always holds us back (v1: every other approach)."""
+    base = W.get_world("town03", 1)
+    for w, shared in ((W.phased_world(base, "permissive"), True), (base, False)):
+        cases = 0
+        for J in w.junctions:
+            if not J.signalised:
+                continue
+            for arm, dn in enumerate(J.arms):
+                opp = [b for b, d in enumerate(J.arms) if d == W.OPP[dn]]
+                cross = [b for b in range(len(J.arms)) if b != arm and b not in opp]
+                for ln in (x for x in w.lanes if x.kind == "road" and x.junction == J.idx and x.arm == arm):
+                    by_turn = {w.lanes[c].turn: c for c in ln.succ}
+                    if not opp or "S" not in by_turn or "L" not in by_turn:
+                        continue
+                    mgr = types.SimpleNamespace(world=w)
+                    yields = {t: ActorManager._must_yield(mgr, ln, {opp[0]}, [ln.idx, by_turn[t]], 0)
+                              for t in ("S", "L")}
+                    assert yields == ({"S": False, "L": True} if shared else {"S": True, "L": True})
+                    for b in cross:
+                        assert ActorManager._must_yield(mgr, ln, {b}, [ln.idx, by_turn["S"]], 0)
+                    assert not ActorManager._must_yield(mgr, ln, {arm}, [ln.idx, by_turn["L"]], 0)
+                    cases += 1
+        assert cases > 0
