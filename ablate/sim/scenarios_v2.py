@@ -56,6 +56,7 @@ class LateLight(Scenario):
         super().__init__(env, stop[0] - LATE_TRIGGER_M)
         self.stop, self.lead_s = stop, float(lead_s)
         self.approach = set()
+        self.t_yellow = -1.0
 
     def update(self, actors, ego, t):
         d = self.stop[0] - self.env.progress - HALF_EGO
@@ -64,7 +65,19 @@ class LateLight(Scenario):
         elif not self.fired:
             self._retime(actors, ego, t, d)
         else:
+            if t < self.t_yellow:
+                self._follow(ego, t, d)
             self._keep_clear(actors, ego, min_ahead=35.0)
+
+    def _follow(self, ego, t, d: float) -> None:
+        """Until the yellow starts, keep its start `lead_s` (at the ego's current speed) before
+        the ego reaches the line, so that braking or speeding up on the approach does not move
+        its arrival out of the red (never more than 10 s ahead: a stopped ego lets it run)."""
+        v = max(float(ego.speed), 3.0)
+        t_y = t + (d - v * self.lead_s) / v
+        if t < t_y <= t + 10.0:
+            self.env.world.junctions[self.stop[1]].yellow_at(self.stop[2], t_y)
+            self.t_yellow = t_y
 
     def _retime(self, actors, ego, t, d: float) -> None:
         if self.env.progress < self.s_trigger:
@@ -80,6 +93,7 @@ class LateLight(Scenario):
         if not 0.0 <= t_yellow <= 10.0 or other:
             return                                # not yet / the box is not clear
         J.yellow_at(arm, t + t_yellow)
+        self.t_yellow = t + t_yellow
         self.approach = self._approach_lanes()
         self._keep_clear(actors, ego, min_ahead=0.0)
         self.fired = self.executed = True
