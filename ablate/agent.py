@@ -215,14 +215,15 @@ class ExpertAgent:
     def needs_sensors_next(self) -> bool:
         return False
 
-    def __init__(self):
+    def __init__(self, blind: str = "none"):
         self.expert = None
+        self.blind = None if blind == "none" else blind    # the sensor-limited expert (eval.blind)
 
     def reset(self, env=None) -> None:
         from ablate.sim.expert import Expert
         if env is None:
             raise ValueError("ExpertAgent.reset(env) needs the env (the expert reads its state)")
-        self.expert = Expert(env)
+        self.expert = Expert(env, blind=self.blind)
 
     def act(self, obs):
         return self.expert.act()

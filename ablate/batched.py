@@ -43,7 +43,7 @@ class LockstepDriver:
     route ends (in the order they end). `max_steps` as in run_route."""
 
     def __init__(self, cfg, agents: list, note, max_steps: int | None = None):
-        if not agents or not all(isinstance(a, ModelAgent) for a in agents):
+        if not agents or not all(isinstance(getattr(a, "agent", a), ModelAgent) for a in agents):
             raise TypeError("LockstepDriver needs one ModelAgent per slot")
         self.cfg, self.note, self.max_steps = cfg, note, max_steps
         self.model, self.device = agents[0].model, agents[0].device
@@ -93,9 +93,9 @@ class LockstepDriver:
         self.note(rec)
 
     def _fail(self, slot: Slot, exc: BaseException) -> None:
-        from ablate.evaluate import _error_record
+        from ablate.sim.scoring import agent_error_record
         traceback.print_exc(file=sys.stderr)
-        self._finish(slot, _error_record(slot.route, exc, time.time() - slot.t0))
+        self._finish(slot, agent_error_record(slot.route, exc, time.time() - slot.t0))
 
     # ------------------------------------------------------------------ one control step
     def _step_all(self) -> None:
@@ -120,7 +120,8 @@ class LockstepDriver:
         if not due:
             return {}
         try:
-            wps = predict_batch(self.model, [s.obs for s in due], self.device)     # [B,T,2]
+            seen = [getattr(s.agent, "observe", lambda o: o)(s.obs) for s in due]   # corrupted, if so
+            wps = predict_batch(self.model, seen, self.device)                     # [B,T,2]
             by_slot = {id(s): w for s, w in zip(due, wps, strict=True)}
         except Exception:   # noqa: BLE001 - resolved per route in act()
             return {}

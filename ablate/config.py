@@ -257,7 +257,11 @@ class EvalConfig:
                           le=SEED_MAX)
     corrupt: list = opt([], "closed-loop sensor corruptions, spec strings applied in order "
                             "(docs/robustness.md)", check=_check_corruption)
-    blind: str = opt("none", "the expert's sensor limit: none | camera (it acts on the LiDAR's returns only) | "
+    batch: int = opt(8, "routes driven in lockstep with one batched network call per step; 1 = one route at "
+                        "a time (a batched forward rounds differently, so this names the evaluation)",
+                     ge=1, le=256)
+    blind: str = opt("none", "the expert's sensor limit: none | camera (it acts on the LiDAR's returns "
+                             "only) | "
                              "lidar (on what the camera shows only); docs/benchmark.md",
                      choices=("none", "camera", "lidar"))
 

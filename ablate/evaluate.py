@@ -1,17 +1,19 @@
 """`ablate evaluate`: closed-loop evaluation of a checkpoint (or of the expert) over suites.
 
-Each worker process (`torch.set_num_threads(1)`) builds its own copy of the model and drives
-its share of the (route, repeat) jobs: by default `BATCH` routes at once in lockstep, one
-batched network call per control step (ablate.batched), or with `batch=1` one route at a time
-with batch-1 calls (`run_route`). Every route has its own env and sensors. Results are written
-to `routes/<suite>.jsonl` (one RouteRecord per line, in route order) and `metrics.json`
+The (route, repeat) jobs are cut into fixed groups of `eval.batch` consecutive jobs, each
+driven in lockstep with one batched network call per control step (ablate.batched); with
+`eval.batch = 1` one route at a time with batch-1 calls (`run_route`). Each worker process
+(`torch.set_num_threads(1)`) builds its own copy of the model and drives every workers-th
+group. Every route has its own env and sensors. Results are written to
+`routes/<suite>.jsonl` (one RouteRecord per line, in route order) and `metrics.json`
 (`suites` mapping: DS, RC, IS, the eight per-km rates, km_driven, n_routes; see
 ablate.sim.scoring.aggregate). A route whose agent or env raises is recorded with status
 "Failed - Agent error: ..." and completion 0, and the others continue. Deterministic for a
 seed: every route's env gets `seed = eval.seed + repeat`, and the model runs in inference mode
-on one thread. A batched forward rounds differently from a batch of 1 (to about 1e-7), so
-records are reproduced bit for bit with the same batch and worker count (each worker drives a
-fixed share of the jobs), and with `batch=1` whatever the worker count.
+on one thread. A batched forward rounds differently from a batch of 1 (to about 1e-7), and a
+closed loop can carry that on, so `eval.batch` is an evaluation setting (part of the
+evaluation key); the groups do not depend on the worker count or on a resume, so records are
+reproduced bit for bit for a batch size, whatever the workers.
 """
 
 from __future__ import annotations
@@ -30,9 +32,6 @@ from ablate.files import (atomic_write, ensure_dir, read_json, sweep_temp_files,
 from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
 
 EXPERT = "expert"
-#: Routes driven in lockstep per process by default (one batched forward per control step);
-#: `ablate bench eval` measured it against one route at a time (docs/statistics.md).
-BATCH = 8
 
 
 # ---------------------------------------------------------------------------------------------
@@ -41,31 +40,27 @@ BATCH = 8
 def make_agent(agent_spec, cfg):
     """agent_spec: "expert" or a checkpoint path. Returns (agent, needs_sensors)."""
     from ablate.agent import ExpertAgent, ModelAgent
+    from ablate.corrupt import CorruptedAgent
     if str(agent_spec) == EXPERT:
-        return ExpertAgent(), False
+        return ExpertAgent(blind=cfg.eval.blind), False
     model, ckpt_cfg = model_from_checkpoint(agent_spec)
     # the controller settings come from the evaluation config, the model from the checkpoint
-    return ModelAgent(model, _with_agent(ckpt_cfg, cfg)), True
+    agent = ModelAgent(model, _with_agent(ckpt_cfg, cfg))
+    return CorruptedAgent(agent, cfg.eval.corrupt, cfg.eval.seed), True
 
 
 def make_agents(agent_spec, cfg, n: int) -> list:
     """n ModelAgents on one copy of the checkpoint's model (the slots of a lockstep batch)."""
     from ablate.agent import ModelAgent
+    from ablate.corrupt import CorruptedAgent
     model, ckpt_cfg = model_from_checkpoint(agent_spec)
-    return [ModelAgent(model, _with_agent(ckpt_cfg, cfg)) for _ in range(n)]
+    return [CorruptedAgent(ModelAgent(model, _with_agent(ckpt_cfg, cfg)), cfg.eval.corrupt, cfg.eval.seed)
+            for _ in range(n)]
 
 
 def _with_agent(ckpt_cfg, cfg):
     import dataclasses
     return dataclasses.replace(ckpt_cfg, agent=cfg.agent, world=cfg.world, eval=cfg.eval)
-
-
-def _error_record(route, exc: BaseException, duration: float):
-    from ablate.sim.scoring import RouteRecord
-    msg = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:300]
-    return RouteRecord(suite=route.suite, route_id=route.index, map_name=route.map_name,
-                       weather=route.weather, daylight=route.daylight, length_m=float(route.length_m),
-                       completion=0.0, events=[], status=f"Failed - Agent error: {msg}", duration_s=duration)
 
 
 def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | None = None, repeat: int = 0):
@@ -82,7 +77,8 @@ def run_route(cfg, route, agent, needs_sensors: bool = True, max_steps: int | No
         rec = _drive(env, agent, obs, needs_sensors, max_steps)
     except Exception as e:   # noqa: BLE001 - a crashing route is recorded, the rest continue
         traceback.print_exc(file=sys.stderr)
-        rec = _error_record(route, e, time.time() - t0)
+        from ablate.sim.scoring import agent_error_record
+        rec = agent_error_record(route, e, time.time() - t0)
     finally:
         if env is not None:
             try:
@@ -128,16 +124,17 @@ def _worker_route(job):
     return run_route(_W["cfg"], route, _W["agent"], _W["sensors"], repeat=repeat).to_dict()
 
 
-def _batched_worker(cfg_dict, agent_spec, batch: int, jobs: list, results) -> None:
-    """A worker process running its own lockstep batch on its share of the jobs; each record goes
-    back on `results` as ("record", dict), a fatal error as ("fatal", text)."""
+def _batched_worker(cfg_dict, agent_spec, batch: int, groups: list, results) -> None:
+    """A worker process driving its groups, each as one lockstep batch; each record goes back on
+    `results` as ("record", dict), a fatal error as ("fatal", text)."""
     try:
         import torch
         torch.set_num_threads(1)
         from ablate.batched import drive_batched
         cfg = C.from_dict(C.RunConfig, cfg_dict)
-        drive_batched(cfg, make_agents(agent_spec, cfg, batch), jobs,
-                      lambda rec: results.put(("record", rec.to_dict())))
+        agents = make_agents(agent_spec, cfg, batch)
+        for group in groups:
+            drive_batched(cfg, agents, group, lambda rec: results.put(("record", rec.to_dict())))
     except BaseException:   # noqa: BLE001 - reported to the parent, which stops the evaluation
         results.put(("fatal", traceback.format_exc()))
 
@@ -151,7 +148,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     times; writes out_dir/routes/<suite>.jsonl (route order, then repeat) and merges the suite's
     metrics and its evaluation settings into out_dir/metrics.json. Returns the suite's metrics.
     An interrupted evaluation of the same agent and settings resumes its finished routes.
-    `batch`: routes driven in lockstep per process (None = BATCH, 1 = one route at a time)."""
+    `batch` overrides `eval.batch` (tests and benchmarks)."""
     from ablate.sim.scoring import aggregate
     from ablate.sim.suites import get_suite
 
@@ -164,9 +161,14 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     key = eval_key(cfg, agent_spec, suite)
     log = PartialLog(out_dir / "routes" / f".{suite}.partial.jsonl", key)
     t0 = time.time()
+    slots = batch_slots(agent_spec, cfg.eval.batch if batch is None else batch, len(jobs))
+    # routes are driven in fixed groups of `slots` (the routes that share a forward, and so the
+    # float rounding of every record, do not depend on the worker count or on a resume); a group
+    # an interruption left unfinished is driven again whole
+    groups = [jobs[i:i + slots] for i in range(0, len(jobs), slots)]
+    todo = [g for g in groups if not all(_job_id(*j) in log.records for j in g)]
     try:
-        _run_jobs(cfg, agent_spec, suite, [j for j in jobs if _job_id(*j) not in log.records], log, workers,
-                  progress, total=len(jobs), batch=batch)
+        _run_jobs(cfg, agent_spec, suite, todo, log, workers, progress, total=len(jobs), slots=slots)
     finally:
         log.close()
     ordered = [log.records[_job_id(*j)] for j in jobs if _job_id(*j) in log.records]
@@ -176,7 +178,7 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     metrics = aggregate(ordered)
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
-    metrics["batch"] = batch_slots(agent_spec, batch, len(jobs), _workers(cfg, workers, len(jobs)))
+    metrics["batch"] = slots
     merge_metrics(out_dir, {"suites": {suite: metrics},
                             "evaluations": {suite: {"key": key, **evaluation_settings(cfg)}}}, existing)
     log.remove()
@@ -225,12 +227,14 @@ def _header_key(line: str):
         return None
 
 
-def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers, progress: bool, total: int,
-              batch: int | None = None):
-    """Drive the (route, repeat) jobs in this process or on worker processes, noting each record."""
+def _run_jobs(cfg, agent_spec, suite: str, groups: list, log: PartialLog, workers, progress: bool, total: int,
+              slots: int = 1):
+    """Drive the groups of (route, repeat) jobs in this process or on worker processes, noting each
+    record."""
     from tqdm import tqdm
     from ablate.sim.scoring import aggregate, score_route
-    bar = tqdm(total=total, initial=total - len(todo), desc=f"evaluate {suite}", unit="route",
+    n_todo = sum(len(g) for g in groups)
+    bar = tqdm(total=total, initial=total - n_todo, desc=f"evaluate {suite}", unit="route",
                disable=not progress, dynamic_ncols=True)
 
     def note(rec):
@@ -239,45 +243,45 @@ def _run_jobs(cfg, agent_spec, suite: str, todo: list, log: PartialLog, workers,
         bar.update(1)
         bar.set_postfix(DS=f"{m['DS']:.1f}", RC=f"{m['RC']:.1f}", last=f"{score_route(rec)['DS']:.0f}")
 
-    workers = _workers(cfg, workers, len(todo))
-    slots = batch_slots(agent_spec, batch, len(todo), workers)
+    workers = _workers(cfg, workers, len(groups))
     try:
-        if todo and workers == 1:
-            _drive_here(cfg, agent_spec, todo, note, slots)
-        elif todo and slots == 1:
-            _drive_pool(cfg, agent_spec, todo, note, workers)
-        elif todo:
-            _drive_batched_workers(cfg, agent_spec, todo, note, workers, slots)
+        if groups and workers == 1:
+            _drive_here(cfg, agent_spec, groups, note, slots)
+        elif groups and slots == 1:
+            _drive_pool(cfg, agent_spec, [j for g in groups for j in g], note, workers)
+        elif groups:
+            _drive_batched_workers(cfg, agent_spec, groups, note, workers, slots)
     finally:
         bar.close()
 
 
-def _workers(cfg, workers, n_jobs: int) -> int:
-    return max(1, min(int(cfg.eval.workers if workers is None else workers), max(n_jobs, 1)))
+def _workers(cfg, workers, n_units: int) -> int:
+    return max(1, min(int(cfg.eval.workers if workers is None else workers), max(n_units, 1)))
 
 
-def batch_slots(agent_spec, batch: int | None, n_jobs: int, workers: int) -> int:
-    """Routes per process in lockstep: `batch` (default BATCH), never more than a process's share
-    of the jobs (so every worker gets some), and 1 for the expert (it runs no network)."""
+def batch_slots(agent_spec, batch: int, n_jobs: int) -> int:
+    """Routes driven in lockstep: `batch` (eval.batch), at most the jobs there are, and 1 for the
+    expert (it runs no network)."""
     if str(agent_spec) == EXPERT:
         return 1
-    want = BATCH if batch is None else int(batch)
-    if want < 1:
+    if int(batch) < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
-    return max(1, min(want, -(-n_jobs // max(workers, 1))))
+    return max(1, min(int(batch), n_jobs))
 
 
-def _drive_here(cfg, agent_spec, todo: list, note, slots: int = 1) -> None:
+def _drive_here(cfg, agent_spec, groups: list, note, slots: int = 1) -> None:
     import torch
     n_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         if slots > 1:
             from ablate.batched import drive_batched
-            drive_batched(cfg, make_agents(agent_spec, cfg, slots), todo, note)
+            agents = make_agents(agent_spec, cfg, slots)
+            for group in groups:
+                drive_batched(cfg, agents, group, note)
             return
         agent, sensors = make_agent(agent_spec, cfg)
-        for route, repeat in todo:
+        for route, repeat in (j for g in groups for j in g):
             note(run_route(cfg, route, agent, sensors, repeat=repeat))
     finally:
         torch.set_num_threads(n_threads)
@@ -292,22 +296,20 @@ def _drive_pool(cfg, agent_spec, todo: list, note, workers: int) -> None:
             note(RouteRecord.from_dict(d))
 
 
-def _drive_batched_workers(cfg, agent_spec, todo: list, note, workers: int, slots: int) -> None:
-    """`workers` processes, each a lockstep batch of `slots` routes on every workers-th job.
-    A fixed share (not a shared queue) keeps which routes share a forward, and so the float
-    rounding of every record, the same from one evaluation to the next."""
+def _drive_batched_workers(cfg, agent_spec, groups: list, note, workers: int, slots: int) -> None:
+    """`workers` processes, each driving every workers-th group as one lockstep batch."""
     import queue
     from ablate.sim.scoring import RouteRecord
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     procs = [ctx.Process(target=_batched_worker, daemon=True,
-                         args=(C.to_dict(cfg), str(agent_spec), slots, todo[w::workers], results))
+                         args=(C.to_dict(cfg), str(agent_spec), slots, groups[w::workers], results))
              for w in range(workers)]
     for p in procs:
         p.start()
     try:
-        done = 0
-        while done < len(todo):
+        done, n_jobs = 0, sum(len(g) for g in groups)
+        while done < n_jobs:
             try:
                 kind, payload = results.get(timeout=1.0)
             except queue.Empty:
@@ -393,10 +395,15 @@ def add_arguments(p) -> None:
                    "for the expert)")
     p.add_argument("--workers", type=int, default=None, help="parallel route workers (default: eval.workers)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
-                   help=f"routes driven in lockstep per worker, one batched network call per step "
-                        f"(default {BATCH}; 1 = one route at a time with batch-1 calls)")
+                   help="eval.batch: routes driven in lockstep, one batched network call per step "
+                        "(1 = one route at a time with batch-1 calls)")
     p.add_argument("--seed", type=int, default=None, help="eval.seed: seed of the evaluation traffic")
     p.add_argument("--repeats", type=int, default=None, help="eval.repeats: drive each route this many times")
+    p.add_argument("--corrupt", action="append", default=None, metavar="SPEC",
+                   help="eval.corrupt: a closed-loop sensor corruption (repeatable; docs/robustness.md)")
+    p.add_argument("--blind", choices=["none", "camera", "lidar"], default=None,
+                   help="eval.blind, with --agent expert: the expert acts on the LiDAR only (camera) or on "
+                        "the camera only (lidar); docs/benchmark.md")
     p.add_argument("--route-seed", type=int, default=None,
                    help="eval.route_seed: N > 0 drives fresh routes, weathers and traffic on the same maps")
     p.add_argument("--export", choices=["carla"], default=None,
@@ -405,7 +412,8 @@ def add_arguments(p) -> None:
 
 
 def _eval_overrides(args) -> dict:
-    ev = {k: v for k, v in (("seed", args.seed), ("repeats", args.repeats), ("route_seed", args.route_seed))
+    ev = {k: v for k, v in (("seed", args.seed), ("repeats", args.repeats), ("route_seed", args.route_seed),
+                            ("batch", args.batch), ("corrupt", args.corrupt), ("blind", args.blind))
           if v is not None}
     return C.merge(C.parse_set(args.overrides), {"eval": ev} if ev else {})
 
@@ -448,8 +456,7 @@ def main(args) -> int:
     results = {}
     for s in suites:
         t0 = time.time()
-        results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress,
-                              batch=args.batch)
+        results[s] = evaluate(cfg, spec, s, out, workers=args.workers, progress=not args.no_progress)
         if out == base and spec != EXPERT:
             mark_stage(base, f"evaluate:{s}", eval_key(cfg, spec, s), time.time() - t0)   # markers agree
         if args.export == "carla":

@@ -145,14 +145,14 @@ def evaluation_settings(cfg) -> dict:
 
 def run_config(run: Path):
     """The config a run was created with (its config.json), or None for a new run. Runs made
-    before `eval.seed` existed drove their evaluation traffic with the training seed: their
-    config reads so."""
+    before `eval.seed` existed drove their evaluation traffic with the training seed, one route
+    at a time: their config reads so."""
     p = Path(run) / "config.json"
     if not p.exists():
         return None
     raw = read_json(p, "run config", error=C.ConfigError)
-    if "seed" not in raw.get("eval", {}):
-        raw = C.merge(raw, {"eval": {"seed": raw.get("seed", 0)}})
+    if "seed" not in raw.get("eval", {}):       # ... and one route at a time
+        raw = C.merge(raw, {"eval": {"seed": raw.get("seed", 0), "batch": 1}})
     return C.from_dict(C.RunConfig, raw)
 
 

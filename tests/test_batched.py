@@ -184,8 +184,8 @@ def test_evaluate_batched_and_batch_one_write_the_same_routes_file(tmp_path, mon
     records = _one_route_at_a_time(cfg, [(r, 0) for r in routes], agent)
     today = "".join(line + "\n" for line in _lines(records))
     assert files[1] == files[3] == today
-    assert ev.batch_slots(ckpt, None, 36, 2) == ev.BATCH and ev.batch_slots(ckpt, 8, 3, 2) == 2
-    assert ev.batch_slots("expert", 8, 36, 1) == 1
+    assert ev.batch_slots(ckpt, 8, 36) == 8 and ev.batch_slots(ckpt, 8, 3) == 3
+    assert ev.batch_slots("expert", 8, 36) == 1
 
 
 def test_workers_each_run_a_lockstep_batch(tmp_path):

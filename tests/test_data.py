@@ -160,7 +160,8 @@ def test_collect_repairs_exactly_the_damaged_routes(tmp_path, collected, damage,
     assert data.collect(cfg, progress=False, verify=verify) == root
     assert f"re-collecting 1 damaged route(s) of {root}: [{rid}]" in capsys.readouterr().err
     assert [p.stat().st_mtime_ns for p in kept] == mtimes, "an intact route was collected again"
-    assert [s["sha256"] for s in dataset.load_manifest(root)["shards"]] == [s["sha256"] for s in man["shards"]]
+    redone = dataset.load_manifest(root)["shards"]
+    assert [s["sha256"] for s in redone] == [s["sha256"] for s in man["shards"]]
     dataset.ShardDataset(root)          # verifies every shard
     assert data.collect(cfg, progress=False, verify=True) == root      # intact now: nothing to do
     assert "re-collecting" not in capsys.readouterr().err

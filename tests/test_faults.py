@@ -23,8 +23,9 @@ def ablate(*args):
                           timeout=600)
 
 
-def snapshot(run):
-    return {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+def snapshot(run, with_evaluations=True):
+    files = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    return files if with_evaluations else {k: v for k, v in files.items() if k.parts[0] != "eval"}
 
 
 @pytest.fixture(scope="module")
@@ -174,12 +175,12 @@ def test_fresh_routes_are_a_separate_labelled_evaluation(finished):
     from ablate import results as R
     from ablate.sim.suites import get_suite
     _, _, run = finished
-    before = snapshot(run)
+    before = snapshot(run, with_evaluations=False)
     r = ablate("evaluate", "--run", str(run), "--suite", "longest6", "--route-seed", "7", "--workers", "1",
                "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
     (out,) = [d for d in (run / "eval").iterdir() if d.name.startswith("route_seed=7-")]
-    assert {k: v for k, v in snapshot(run).items() if k.parts[0] != "eval"} == before
+    assert snapshot(run, with_evaluations=False) == before
     cfg = C.load(out / "config.json")
     fresh, standard = get_suite("longest6", cfg.world, 7), get_suite("longest6", cfg.world)
     assert [s.map_name for s in fresh] == [s.map_name for s in standard]
@@ -189,3 +190,39 @@ def test_fresh_routes_are_a_separate_labelled_evaluation(finished):
     res = R.load_sources([run.parent, out], suite="longest6")          # the run and, named, its fresh routes
     assert len(set(res.runs["method"])) == 2
     assert any("route_seed=7" in R.method_label(m) for m in set(res.runs["method"]))
+
+
+@pytest.mark.slow
+def test_a_corrupted_evaluation_is_its_own_evaluation(finished):
+    _, _, run = finished
+    before = snapshot(run, with_evaluations=False)
+    r = ablate("evaluate", "--run", str(run), "--suite", "longest6", "--corrupt",
+               "camera_drop:p=1:mode=zero", "--workers", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr[-2000:]
+    (out,) = [d for d in (run / "eval").iterdir() if d.name.startswith("corrupt=camera_drop")]
+    assert json.loads((out / "config.json").read_text())["eval"]["corrupt"] == ["camera_drop:p=1:mode=zero"]
+    assert snapshot(run, with_evaluations=False) == before
+    bad = ablate("evaluate", "--run", str(run), "--corrupt", "camera_dropp:p=1", "--no-progress")
+    assert bad.returncode == 2 and "unknown corruption 'camera_dropp'" in bad.stderr
+
+
+def test_the_evaluation_wraps_the_agent_it_is_told_to():
+    from ablate import evaluate as ev
+    from ablate.agent import ExpertAgent
+    agent, sensors = ev.make_agent("expert", C.preset("tiny", {"eval": {"blind": "camera"}}))
+    assert isinstance(agent, ExpertAgent) and agent.blind == "camera" and not sensors
+    assert ev.make_agent("expert", C.preset("tiny"))[0].blind is None
+
+
+def test_a_blind_expert_writes_its_own_evaluation(tmp_path):
+    common = ["evaluate", "--agent", "expert", "--preset", "tiny", "--suite", "longest6", "--no-progress",
+              "--set", "world.longest6_routes=1", "--set", "world.route_length_m=40",
+              "--set", f"results_dir={tmp_path}"]
+    assert ablate(*common).returncode == 0
+    r = ablate(*common, "--blind", "camera")
+    assert r.returncode == 0, r.stderr[-2000:]
+    full = tmp_path / "expert-tiny"
+    (blind,) = (full / "eval").iterdir()
+    assert blind.name.startswith("blind=camera-") and (full / "routes" / "longest6.jsonl").exists()
+    settings = json.loads((blind / "metrics.json").read_text())["evaluations"]["longest6"]
+    assert settings["eval.blind"] == "camera"

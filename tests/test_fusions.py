@@ -55,7 +55,8 @@ def make_batch(seed=0, n=B, cal=CAL):
 
 def make_model(fusion, pos_enc="default", sensor_enc="default", seed=0, **model):
     torch.manual_seed(seed)
-    mcfg = dataclasses.replace(CFG.model, pos_enc=pos_enc, sensor_enc=config.parse_on_off("model.sensor_enc", sensor_enc),
+    sensor_enc = config.parse_on_off("model.sensor_enc", sensor_enc)
+    mcfg = dataclasses.replace(CFG.model, pos_enc=pos_enc, sensor_enc=sensor_enc,
                                **model)
     return build_model(mcfg, CAL, fusion)
 

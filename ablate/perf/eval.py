@@ -35,7 +35,8 @@ def add_arguments(p) -> None:
     p.add_argument("--checkpoint", default=None, help="a checkpoint.pt to drive (default: initial weights)")
     p.add_argument("--routes", type=int, default=4, help="the first N longest6 routes (default: 4)")
     p.add_argument("--rounds", type=int, default=3, help="rounds, each driving both paths (default: 3)")
-    p.add_argument("--batch", type=int, default=None, help="routes in lockstep (default: evaluate.BATCH)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="routes in lockstep (default: the config's eval.batch)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -66,7 +67,9 @@ def drive(path: str, cfg, ckpt, jobs, batch: int) -> list:
     """The records of `jobs` driven on one of PATHS (both as `ablate evaluate` drives them)."""
     from ablate import evaluate as ev
     records = []
-    ev._drive_here(cfg, str(ckpt), jobs, records.append, 1 if path == "batch1" else batch)
+    slots = 1 if path == "batch1" else batch
+    groups = [jobs[i:i + slots] for i in range(0, len(jobs), slots)]     # as ablate.evaluate cuts them
+    ev._drive_here(cfg, str(ckpt), groups, records.append, slots)
     return records
 
 
@@ -179,9 +182,8 @@ def summarise(rounds: list, n_routes: int) -> dict:
 
 def main(args) -> int:
     from ablate import config as C
-    from ablate import evaluate as ev
     cfg = C.from_args(args, **({"fusion": args.fusion} if args.fusion else {}))
-    batch = ev.BATCH if args.batch is None else max(1, int(args.batch))
+    batch = cfg.eval.batch if args.batch is None else max(1, int(args.batch))
     say = (lambda m: None) if args.json else print
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(args.checkpoint) if args.checkpoint else initial_checkpoint(cfg, tmp)

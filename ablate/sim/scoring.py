@@ -367,3 +367,13 @@ def aggregate(records) -> dict:
     out["OR_events"] = sum(r.count("OR") for r in records) / denom
     out["km_driven"] = km
     return out
+
+
+def agent_error_record(route, exc: BaseException, duration_s: float) -> RouteRecord:
+    """The record of route `route` (a RouteSpec) whose agent or env raised: completion 0 and a
+    status naming the error, so the route counts and the other routes go on."""
+    msg = f"{type(exc).__name__}: {exc}".replace("\n", " ")[:300]
+    return RouteRecord(suite=route.suite, route_id=route.index, map_name=route.map_name,
+                       weather=route.weather, daylight=route.daylight, length_m=float(route.length_m),
+                       completion=0.0, events=[], status=f"Failed - Agent error: {msg}",
+                       duration_s=duration_s)

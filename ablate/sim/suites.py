@@ -63,8 +63,10 @@ def fresh_route(spec: RouteSpec, version: str, route_seed: int) -> RouteSpec:
     base = _BASE[spec.suite]
     pick = stable_seed(version, spec.suite, "fresh", route_seed, spec.index)
     return RouteSpec(suite=spec.suite, index=spec.index, map_name=spec.map_name, map_seed=spec.map_seed,
-                     route_seed=base + stable_seed(version, spec.suite, "route", spec.index, route_seed) % 9000,
-                     traffic_seed=base + stable_seed(version, spec.suite, "traffic", spec.index, route_seed) % 9000,
+                     route_seed=(base + stable_seed(version, spec.suite, "route", spec.index, route_seed)
+                                 % 9000),
+                     traffic_seed=(base + stable_seed(version, spec.suite, "traffic", spec.index, route_seed)
+                                   % 9000),
                      weather=WEATHERS[pick % len(WEATHERS)],
                      daylight=DAYLIGHTS[(pick // len(WEATHERS)) % len(DAYLIGHTS)], length_m=spec.length_m)
 
