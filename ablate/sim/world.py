@@ -300,7 +300,7 @@ class World:
                 roads.setdefault(ln.road, []).append(ln)
         for group in roads.values():
             group.sort(key=lambda ln: ln.pos)
-            for a, b in zip(group, group[1:]):
+            for a, b in zip(group, group[1:], strict=False):
                 a.right, b.left = b.idx, a.idx
         self.roads = {k: [ln.idx for ln in v] for k, v in roads.items()}
         # dense samples (1 m) of every lane for the spatial index
@@ -644,7 +644,7 @@ class _LoopBuilder:
         marks, kinds = self._segments(self._cuts(side, L), L)
         pending_exit = None
         service = []
-        for (sa, sb), (kind, extra) in zip(zip(marks[:-1], marks[1:]), kinds):
+        for (sa, sb), (kind, extra) in zip(zip(marks[:-1], marks[1:], strict=False), kinds, strict=False):
             cur = self._straight(pa + sa * u, pa + sb * u, r, kind)
             self._continue_with(cur[:n_lanes])
             if kind == "accel":
@@ -659,7 +659,7 @@ class _LoopBuilder:
                 else:
                     pending_exit = cur[n_lanes]
                     service.append(("off", cur[n_lanes]))
-        for (ka, la), (kb, lb) in zip(service[::2], service[1::2]):
+        for (ka, la), (kb, lb) in zip(service[::2], service[1::2], strict=False):
             if ka == "off" and kb == "on":
                 self._service_loop(la, lb, u, r)
 
