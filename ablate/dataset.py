@@ -263,8 +263,8 @@ class ShardDataset:
     OS page cache as data grows). Every shard used is checked against its manifest sha256 when
     the dataset is opened (`verify=True`); a mismatch raises DataError naming the file.
 
-    Items are dicts of torch tensors with the batch keys of DESIGN.md: `camera` uint8 [3,H,W],
-    `lidar` float32 [2,Hb,Wb] (counts / 5), `target_point` [2], `speed` [], `waypoints` [T,2],
+    Items are dicts of torch tensors with the model's batch keys (docs/architecture.md): `camera`
+    uint8 [3,H,W], `lidar` float32 [2,Hb,Wb] (counts / 5), `target_point` [2], `speed` [], `waypoints` [T,2],
     plus `route` (int). With `augment` a YawAugment is applied with a per-(seed, epoch, index)
     random stream, so an epoch is the same whatever the loader's worker count.
     `ds[list_of_indices]` (`batch`) reads a whole batch at once, what the trainer's DataLoader

@@ -227,8 +227,13 @@ def sensor_icons(fusion: str | None) -> list[str]:
     """Sensors the agent read, by the leaderboard's icon names; none for the privileged expert."""
     if not fusion:
         return []
-    names = {"camera_only": ("camera", "speed"), "lidar_only": ("lidar", "speed")}
-    return [SENSOR_ICONS[n] for n in names.get(fusion, ("camera", "lidar", "speed"))]
+    from fusions.registry import fusion_defaults, list_fusions
+    if fusion not in list_fusions():
+        return [SENSOR_ICONS[n] for n in ("camera", "lidar", "speed")]
+    d = fusion_defaults(fusion)        # the inputs the fusion declares, never its name
+    given = (("camera", d["camera_input"] != "none"), ("lidar", d["lidar_input"] == "lidar"))
+    used = [s for s, on in given if on]
+    return [SENSOR_ICONS[n] for n in (*used, "speed")]
 
 
 # --------------------------------------------------------------------------- routes XML
