@@ -11,6 +11,7 @@ checkpoint. Checkpoints hold tensors and plain containers only and load with
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import random
@@ -67,6 +68,22 @@ def autocast_ctx(cfg, device, bf16: bool | None = None):
     if cpu_has_bf16():
         return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+@contextlib.contextmanager
+def one_thread_if(condition: bool):
+    """torch 2.13's CPU backward corrupts the heap ("double free or corruption") on an odd batch
+    with more than one intra-op thread (reproduced with every fusion at tiny, batch 7-63, with
+    and without channels_last); such a batch (the last of an epoch) steps on one thread. The
+    rule depends only on batch sizes, so a seed still gives the same model."""
+    import torch
+    before = torch.get_num_threads()
+    if condition and before > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def default_threads() -> int:
@@ -335,7 +352,8 @@ class Trainer:
     def step(self, b: dict, lr: float, epoch: int, bi: int) -> float:
         """One optimiser step on batch `b`; a non-finite loss stops training with a message."""
         import torch
-        loss = self.stepper(b, lr)
+        with one_thread_if(len(b["speed"]) % 2 == 1 and self.device.type == "cpu"):
+            loss = self.stepper(b, lr)
         if not torch.isfinite(loss):
             last = self.history[-1]["epoch"] if self.history else 0
             where = (f"the last good checkpoint (epoch {last}) is kept at {self.ckpt}" if self.ckpt.exists()

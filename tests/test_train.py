@@ -209,3 +209,21 @@ def test_the_batch_loader_trains_like_per_frame_collation(tmp_path, monkeypatch)
                         lambda self, idx: default_collate([self[i] for i in idx]))
     b = checkpoint.load_checkpoint(train.train(cfg, ds, tmp_path / "per_frame", progress=False))["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_an_odd_batch_trains_on_two_threads(tmp_path):
+    """torch's CPU backward corrupts the heap on an odd batch with two threads; the trainer steps
+    such a batch on one thread (run in a subprocess: the failure is a crash, not an exception)."""
+    script = f"""
+import torch
+from ablate import config as C, dataset, train
+torch.set_num_threads(2)
+cfg = C.preset("tiny", {{"fusion": "late", "train": {{"epochs": 1, "batch_size": 11, "threads": 2}},
+                        "data": {{"augment": False}}}})
+ds = dataset.synthetic_dataset(cfg, {str(tmp_path / 'ds')!r}, routes=2, frames=11)
+ck = train.train(cfg, ds, {str(tmp_path / 'run')!r}, progress=False)
+print(torch.load(ck, weights_only=True)["threads"])
+"""
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().endswith("2")          # the run keeps its two threads
