@@ -11,6 +11,8 @@ from ablate.sim.actors import StaticObstacle, TrafficVehicle
 from ablate.sim.scene import GREEN, POLE, RED
 from ablate.sim.scoring import AgentBlockedTest
 
+from _scenes import clear, place_on_route
+
 V2 = C.preset("tiny", {"world": {"suite_version": "v2"}})
 V1 = C.preset("tiny")
 FULL_THROTTLE = np.array([1.0, 0.0], np.float32)
@@ -25,27 +27,9 @@ def _v2_known(monkeypatch):
 def make(cfg, index=0):
     env = E.DrivingEnv(suites.get_route("longest6", index, cfg.world), cfg, sensors=False)
     env.reset()
-    env.actors.vehicles.clear()
-    env.actors.peds.clear()
-    env.actors.statics.clear()
-    env.actors.static_buckets.clear()
-    env.actors.scenario_hooks.clear()
-    env.actors.target_vehicles = lambda xy: 0
-    env.actors.spawn_peds = lambda *a, **k: None
+    clear(env)
     env.time_budget = 1e9
     return env
-
-
-def place_on_route(env, s, speed=0.0):
-    r = env.route
-    k = int(np.searchsorted(r.s, s))
-    env.ego.position = r.xy[k].copy()
-    env.ego.heading = float(r.heading[k])
-    env.ego.speed = speed
-    env.idx = k
-    env.progress = float(r.s[k])
-    env.restart_trackers()
-    env.actors._rebuild(env.ego)
 
 
 def ahead(env, d):

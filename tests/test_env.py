@@ -12,35 +12,13 @@ from ablate.sim.frames import world_to_ego
 from ablate.sim.scene import RED, Scene
 from ablate.sim.suites import get_route, get_suite
 
+from _scenes import clear, place_on_route
+
 CFG = C.preset("tiny")
 
 
 def make(index=0, suite="longest6", **kw):
     return E.DrivingEnv(get_route(suite, index, CFG.world), CFG, sensors=kw.pop("sensors", False), **kw)
-
-
-def clear(env):
-    """Remove every actor, so a test controls the whole scene."""
-    env.actors.vehicles.clear()
-    env.actors.peds.clear()
-    env.actors.statics.clear()
-    env.actors.static_buckets.clear()
-    env.actors.scenario_hooks.clear()
-    env.actors.target_vehicles = lambda xy: 0
-    env.actors.spawn_peds = lambda *a, **k: None
-    env.actors._rebuild(env.ego)
-
-
-def place_on_route(env, s, speed=0.0):
-    r = env.route
-    k = int(np.searchsorted(r.s, s))
-    env.ego.position = r.xy[k].copy()
-    env.ego.heading = float(r.heading[k])
-    env.ego.speed = speed
-    env.idx = k
-    env.progress = float(r.s[k])
-    env.restart_trackers()
-    env.actors._rebuild(env.ego)
 
 
 def test_check_env_vector_only():
