@@ -246,6 +246,14 @@ class Camera:
     # ============================================================== a frame =================
     def render(self, scene: Scene, rng: np.random.Generator) -> np.ndarray:
         """uint8 [3,H,W] RGB image of the front camera."""
+        weather, bg, layers, lighting = self._ground(scene)
+        self._draw_boxes(scene.boxes, layers, lighting)
+        self._draw_lights(scene, layers, bg["amb"], weather)
+        return self._compose(layers, bg, weather, rng)
+
+    def _ground(self, scene: Scene):
+        """(weather, background, the layers with the ground drawn, the boxes' lighting): what a
+        frame and the visibility test both start from."""
         weather, day = conditions_of(scene)
         bg = self._background(weather, day)
         layers = Layers(albedo=np.zeros((self._P, 3), np.float32), light=bg["light"].copy(),
@@ -254,23 +262,14 @@ class Camera:
         self._draw_ground(scene, layers, weather)
         lighting = Lighting(amb=bg["amb"], sun=self._sun_in_ego(scene, day, bg["sun_elev"]),
                             sun_w=bg["sun_w"], day=day, weather=weather)
-        self._draw_boxes(scene.boxes, layers, lighting)
-        self._draw_lights(scene, layers, bg["amb"], weather)
-        return self._compose(layers, bg, weather, rng)
+        return weather, bg, layers, lighting
 
     # ------------------------------------------------------------------ what the frame shows
     def seen(self, scene: Scene) -> "Seen":
         """Which boxes and light heads the frame shows: a box (a lit lamp) counts as seen when
         at least SEEN_BOX_PX (SEEN_LAMP_PX) of the pixels it wins differ from the same frame
         without it by more than SEEN_K_SIGMA noise sigmas (noise-free frames, no rain)."""
-        weather, day = conditions_of(scene)
-        bg = self._background(weather, day)
-        ground = Layers(albedo=np.zeros((self._P, 3), np.float32), light=bg["light"].copy(),
-                        emit=bg["emit"].copy(), glow=np.zeros(self._P, bool), fog=bg["fog"].copy(),
-                        zbuf=bg["zbuf"].copy())
-        self._draw_ground(scene, ground, weather)
-        lighting = Lighting(amb=bg["amb"], sun=self._sun_in_ego(scene, day, bg["sun_elev"]),
-                            sun_w=bg["sun_w"], day=day, weather=weather)
+        weather, bg, ground, lighting = self._ground(scene)
         boxes_only = _copy_layers(ground)
         drawn = self._draw_boxes(scene.boxes, boxes_only, lighting)
         full = _copy_layers(boxes_only)
