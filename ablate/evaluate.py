@@ -39,18 +39,16 @@ EXPERT = "expert"
 # ---------------------------------------------------------------------------------------------
 def make_agent(agent_spec, cfg):
     """agent_spec: "expert" or a checkpoint path. Returns (agent, needs_sensors)."""
-    from ablate.agent import ExpertAgent, ModelAgent
-    from ablate.corrupt import CorruptedAgent
+    from ablate.agent import ExpertAgent
     if str(agent_spec) == EXPERT:
         return ExpertAgent(blind=cfg.eval.blind), False
-    model, ckpt_cfg = model_from_checkpoint(agent_spec)
-    # the controller settings come from the evaluation config, the model from the checkpoint
-    agent = ModelAgent(model, _with_agent(ckpt_cfg, cfg))
-    return CorruptedAgent(agent, cfg.eval.corrupt, cfg.eval.seed), True
+    return make_agents(agent_spec, cfg, 1)[0], True
 
 
 def make_agents(agent_spec, cfg, n: int) -> list:
-    """n ModelAgents on one copy of the checkpoint's model (the slots of a lockstep batch)."""
+    """n ModelAgents on one copy of the checkpoint's model (the slots of a lockstep batch), each
+    seeing the evaluation's corruptions. The controller settings come from the evaluation
+    config, the model from the checkpoint."""
     from ablate.agent import ModelAgent
     from ablate.corrupt import CorruptedAgent
     model, ckpt_cfg = model_from_checkpoint(agent_spec)
@@ -411,16 +409,18 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def _eval_overrides(args) -> dict:
+def _eval_flags(args) -> dict:
+    """The eval.* fields the evaluation flags set."""
     ev = {k: v for k, v in (("seed", args.seed), ("repeats", args.repeats), ("route_seed", args.route_seed),
                             ("batch", args.batch), ("corrupt", args.corrupt), ("blind", args.blind))
           if v is not None}
-    return C.merge(C.parse_set(args.overrides), {"eval": ev} if ev else {})
+    return {"eval": ev} if ev else {}
 
 
 def _target(args):
     """(config, agent spec, the directory of the model being evaluated) from the flags."""
-    over = _eval_overrides(args)
+    flags = _eval_flags(args)
+    over = C.merge(C.parse_set(args.overrides), flags)
     if args.run:
         run = Path(args.run)
         base = run_config(run)
@@ -431,14 +431,11 @@ def _target(args):
         state = load_checkpoint(args.checkpoint)
         return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \
             Path(args.checkpoint).parent
-    cfg = C.from_args(args, **{k: v for k, v in over.items()})
+    cfg = C.from_args(args, **flags)
     return cfg, EXPERT, Path(cfg.results_dir) / f"expert-{cfg.preset}"
 
 
 def main(args) -> int:
-    if args.batch is not None and args.batch < 1:
-        print(f"ablate evaluate: error: --batch must be >= 1, got {args.batch}", file=sys.stderr)
-        return 2
     try:
         cfg, spec, base = _target(args)
         if spec != EXPERT:

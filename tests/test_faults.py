@@ -10,17 +10,9 @@ import sys
 import pytest
 import torch
 
+from _cli import SMALL, ablate
 from ablate import config as C
 from ablate import dataset, files, identity, train
-
-SMALL = ["--preset", "tiny", "--set", "world.train_routes=2", "--set", "world.longest6_routes=2",
-         "--set", "world.route_length_m=60", "--set", "train.threads=1", "--epochs", "1",
-         "--suite", "longest6", "--workers", "1", "--no-progress"]
-
-
-def ablate(*args):
-    return subprocess.run([sys.executable, "-m", "ablate", *args], capture_output=True, text=True,
-                          timeout=600)
 
 
 def snapshot(run, with_evaluations=True):

@@ -2,22 +2,12 @@
 skipping by config, run names, and clear errors for bad flags."""
 
 import json
-import subprocess
-import sys
 
 import pytest
 
+from _cli import SMALL, ablate
 from ablate import config as C
 from ablate import identity
-
-SMALL = ["--preset", "tiny", "--set", "world.train_routes=2", "--set", "world.longest6_routes=2",
-         "--set", "world.route_length_m=60", "--set", "train.threads=1", "--epochs", "1",
-         "--suite", "longest6", "--workers", "1", "--no-progress"]
-
-
-def ablate(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "ablate", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=600)
 
 
 @pytest.fixture(scope="module")
