@@ -163,7 +163,9 @@ class WorldConfig:
     train_routes: int = opt(48, "training routes (seeds disjoint from the evaluation suites)", **ONE)
     density: float = opt(1.0, "traffic / pedestrian density multiplier (1.0 = Longest6-like)", ge=0.0)
     sim_hz: int = opt(10, "simulation and control frequency, Hz", ge=1, le=100)
-    suite_version: str = opt("v1", "version tag of the route suites (checked by ablate.sim.suites)")
+    suite_version: str = opt("v2", "benchmark version: v2 = leaderboard scoring, contact physics and the "
+                             "scenarios that need each sensor; v1 = the first benchmark (docs/benchmark.md)",
+                             named=True, choices=("v1", "v2"))
 
 
 @dataclass

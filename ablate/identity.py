@@ -7,8 +7,9 @@ metadata (`ablate.config.opt`: `stage`, `named`), not from lists kept here.
 - dataset key: the fields whose stage is `collect` (plus the data format version);
 - training hash: fusion, seed, model, sensors, the trainer fields that change results, the
   dataset key and the augmentation;
-- run name: `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>-s<seed>`, with `-<hash>` appended when
-  any other result-relevant field differs from the preset.
+- run name: `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>[-<suite version>]-s<seed>` (the
+  version is left out for v1, the benchmark the first runs were named under), with `-<hash>`
+  appended when any other result-relevant field differs from the preset.
 """
 
 from __future__ import annotations
@@ -24,6 +25,9 @@ from ablate import config as C
 from ablate.files import FileError, read_json, write_json_atomic
 
 DATA_VERSION = 1
+#: The benchmark version of the runs made before the version was a setting: their names,
+#: evaluation keys and configs read as v1.
+LEGACY_SUITE_VERSION = "v1"
 #: The committed reference study: written only when asked for by name (sweep --reference or
 #: --results-dir results); user runs go to the config's results_dir (runs/ by default).
 REFERENCE_RESULTS = "results"
@@ -120,10 +124,11 @@ def differing_fields(cfg) -> dict:
 
 
 def run_name(cfg) -> str:
-    """Readable run name, e.g. `spatial-pe_sinusoidal-se_off-quick-s0` (+ `-<hash>` if other
+    """Readable run name, e.g. `spatial-pe_sinusoidal-se_off-quick-v2-s0` (+ `-<hash>` if other
     result-relevant fields differ from the preset)."""
     r = resolve_encodings(cfg)
-    name = f"{r.fusion}-pe_{r.model.pos_enc}-se_{C.ON_OFF[r.model.sensor_enc]}-{r.preset}-s{r.seed}"
+    version = "" if r.world.suite_version == LEGACY_SUITE_VERSION else f"-{r.world.suite_version}"
+    name = f"{r.fusion}-pe_{r.model.pos_enc}-se_{C.ON_OFF[r.model.sensor_enc]}-{r.preset}{version}-s{r.seed}"
     diff = differing_fields(r)
     return name + ("-" + short_hash(diff, 6) if diff else "")
 
@@ -146,13 +151,15 @@ def evaluation_settings(cfg) -> dict:
 def run_config(run: Path):
     """The config a run was created with (its config.json), or None for a new run. Runs made
     before `eval.seed` existed drove their evaluation traffic with the training seed, one route
-    at a time: their config reads so."""
+    at a time, and runs made before `world.suite_version` existed drove v1: their config reads so."""
     p = Path(run) / "config.json"
     if not p.exists():
         return None
     raw = read_json(p, "run config", error=C.ConfigError)
     if "seed" not in raw.get("eval", {}):       # ... and one route at a time
         raw = C.merge(raw, {"eval": {"seed": raw.get("seed", 0), "batch": 1}})
+    if "suite_version" not in raw.get("world", {}):
+        raw = C.merge(raw, {"world": {"suite_version": LEGACY_SUITE_VERSION}})
     return C.from_dict(C.RunConfig, raw)
 
 
@@ -185,8 +192,9 @@ def evaluation_dir(run: Path, cfg) -> Path:
 def evaluation_key(cfg, agent: str, suite: str) -> str:
     """The stage key of one suite's evaluation: the agent (checkpoint sha256 or "expert"), the
     suite and every evaluation setting. Settings at their field's default are left out of the
-    hash, so adding a setting (with a default that changes nothing) keeps existing keys."""
-    defaults = _flat(C.to_dict(C.RunConfig()))
+    hash, so adding a setting (with a default that changes nothing) keeps existing keys; the
+    suite version counts as set unless it is v1, the default the first keys were made under."""
+    defaults = {**_flat(C.to_dict(C.RunConfig())), "world.suite_version": LEGACY_SUITE_VERSION}
     settings = {k: v for k, v in evaluation_settings(cfg).items() if v != defaults.get(k)}
     return short_hash({"agent": agent, "suite": suite, **settings}, 12)
 

@@ -52,6 +52,7 @@ from scipy import stats
 
 from ablate import config as C
 from ablate.files import read_json, sha256_file
+from ablate.identity import LEGACY_SUITE_VERSION
 from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, aggregate, off_route_m, score_route
 from fusions import registry
 
@@ -543,11 +544,28 @@ def mixed_runs(runs: list[RunDir], mids: list[str]) -> list[str]:
     return out
 
 
+def suite_version(run: RunDir) -> str:
+    """The benchmark version a run was driven on (v1 for runs made before it was a setting)."""
+    return str((run.config.get("world") or {}).get("suite_version", LEGACY_SUITE_VERSION))
+
+
+def refuse_mixed_versions(runs: list[RunDir]) -> None:
+    """Scores of two benchmark versions are not comparable (other routes, rules and scenarios):
+    one table never holds both, with or without --allow-mixed."""
+    by_version: dict = {}
+    for run in runs:
+        by_version.setdefault(suite_version(run), run)
+    if len(by_version) > 1:
+        listed = "; ".join(f"{r.dir} (benchmark {v})" for v, r in sorted(by_version.items()))
+        raise ResultsError(f"runs of different benchmark versions: {listed}; tabulate each version apart")
+
+
 def load_runs(paths, allow_mixed: bool = False) -> Results:
     """Read run directories (or roots holding them) into the runs and routes frames. Refuses
-    two directories of one run, and runs of one method made from different code or data
-    unless `allow_mixed` (then they are listed in `Results.warnings`)."""
+    two directories of one run, runs of two benchmark versions, and runs of one method made
+    from different code or data unless `allow_mixed` (then they are listed in `Results.warnings`)."""
     dirs = [read_run_dir(d) for d in find_run_dirs(paths)]
+    refuse_mixed_versions(dirs)
     varying = _varying_fields([r.flat for r in dirs])
     mids = [run_method(r, varying) for r in dirs]
     refuse_duplicate_runs(dirs, mids)

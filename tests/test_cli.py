@@ -57,3 +57,12 @@ def test_bench_train_tiny_json(capsys):
     assert all(r["model"] > 0 and r["trainer"] > 0 and r["precision"] == "fp32" for r in rows)
     assert all(abs(r["ratio"] - r["trainer"] / r["model"]) < 1e-9 for r in rows)
     assert out["dataset"] == "synthetic" and len(out["load_average"]) == 3
+
+
+def test_bench_env_versions_side_by_side_json(capsys):
+    assert main(["bench", "env", "--preset", "tiny", "--routes", "0", "--steps", "5", "--stock-steps", "2",
+                 "--versions", "v1,v2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [r["suite_version"] for r in out["versions"]] == ["v1", "v2"]
+    assert all(r["steps"] == 5 and r["rtf"] > 0 for r in out["versions"])
+    assert out["ours_expert"]["suite_version"] == "v1" and len(out["load_average"]) == 3

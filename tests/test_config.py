@@ -92,7 +92,7 @@ def test_stage_tags_give_the_lists_of_fields_that_change_nothing():
         "results_dir", "data.workers", "data.data_dir", "train.device", "train.threads",
         "train.loader_workers", "eval.suites", "eval.workers"}
     assert set(config.keys_where(lambda m: m["named"])) == {
-        "fusion", "preset", "seed", "model.pos_enc", "model.sensor_enc"}
+        "fusion", "preset", "seed", "model.pos_enc", "model.sensor_enc", "world.suite_version"}
 
 
 def test_a_missing_or_truncated_config_file_is_named(tmp_path):

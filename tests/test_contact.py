@@ -14,7 +14,7 @@ from ablate.sim.scoring import AgentBlockedTest
 from _scenes import clear, place_on_route
 
 V2 = C.preset("tiny", {"world": {"suite_version": "v2"}})
-V1 = C.preset("tiny")
+V1 = C.preset("tiny", {"world": {"suite_version": "v1"}})
 FULL_THROTTLE = np.array([1.0, 0.0], np.float32)
 
 

@@ -14,7 +14,7 @@ from ablate.sim.suites import get_route, get_suite
 
 from _scenes import clear, place_on_route
 
-CFG = C.preset("tiny")
+CFG = C.preset("tiny", {"world": {"suite_version": "v1"}})      # the v1 rules and events
 
 
 def make(index=0, suite="longest6", **kw):

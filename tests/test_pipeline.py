@@ -25,7 +25,7 @@ def test_run_end_to_end_writes_the_run_directory(smoke):
     runs = list((tmp / "results").iterdir())
     assert len(runs) == 1
     run = runs[0]
-    assert run.name.startswith("spatial-pe_sinusoidal-se_off-tiny-s0-")     # + hash: routes, epochs differ
+    assert run.name.startswith("spatial-pe_sinusoidal-se_off-tiny-v2-s0-")     # + hash: routes, epochs differ
     for f in ("config.json", "checkpoint.pt", "checkpoint.json", "curves.csv", "routes/longest6.jsonl",
               "metrics.json", "stages.json"):
         assert (run / f).exists(), f
@@ -66,15 +66,29 @@ def test_another_fusion_reuses_the_dataset(smoke):
 
 def test_run_name_is_readable_and_hashes_only_result_fields():
     cfg = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}})
-    assert identity.run_name(cfg) == "spatial-pe_sinusoidal-se_off-quick-s0"
+    assert identity.run_name(cfg) == "spatial-pe_sinusoidal-se_off-quick-v2-s0"
     assert identity.run_name(C.preset("quick", {"fusion": "transfuser", "seed": 2})) == \
-        "transfuser-pe_learned-se_off-quick-s2"
+        "transfuser-pe_learned-se_off-quick-v2-s2"
+    v1 = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"},
+                            "world": {"suite_version": "v1"}})
+    assert identity.run_name(v1) == "spatial-pe_sinusoidal-se_off-quick-s0"     # the committed v1 names
     same = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"},
                               "data": {"workers": 8}, "eval": {"workers": 3}, "train": {"device": "cpu"}})
     assert identity.run_name(same) == identity.run_name(cfg)
     other = C.preset("quick", {"fusion": "spatial", "model": {"sensor_enc": "off"}, "train": {"epochs": 3}})
-    assert identity.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-s0-")
+    assert identity.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-v2-s0-")
     assert identity.run_name(other) != identity.run_name(cfg)
+
+
+def test_the_suite_version_keys_an_evaluation_and_v1_keys_stay_as_made():
+    v1 = C.preset("quick", {"world": {"suite_version": "v1"}})
+    v2 = C.preset("quick")
+    key = identity.evaluation_key
+    assert key(v1, "expert", "longest6") != key(v2, "expert", "longest6")
+    legacy = {k: v for k, v in identity.evaluation_settings(v1).items()
+              if k != "world.suite_version" and v != identity._flat(C.to_dict(C.RunConfig())).get(k)}
+    assert identity.evaluation_key(v1, "expert", "longest6") == \
+        identity.short_hash({"agent": "expert", "suite": "longest6", **legacy}, 12)
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -285,7 +285,7 @@ def test_the_committed_reference_runs_load_without_complaint():
 def test_an_evaluation_with_other_settings_stays_out_of_the_standard_rows(tmp_path):
     make_results(tmp_path / "res")
     run = tmp_path / "res" / "late-pe_default-se_default-s0"
-    ev = write_evaluation(run, "route_seed=7-1a2b3c", {"suite_version": "v1", "route_seed": 7})
+    ev = write_evaluation(run, "route_seed=7-1a2b3c", {"suite_version": "v2", "route_seed": 7})
     standard = R.load_runs(tmp_path / "res")
     assert set(standard.runs["source"]) == {str(p) for p in sorted((tmp_path / "res").iterdir())}
     both = R.load_sources([tmp_path / "res", ev])
@@ -375,7 +375,7 @@ def test_export_reads_routes_files_with_the_same_checks(tmp_path):
 
 def test_an_evaluation_is_labelled_from_the_settings_ablate_evaluate_records(tmp_path):
     run = write_run(tmp_path, "late", 0, 0.6)
-    settings = {"key": "abc", "world.suite_version": "v1", "eval.route_seed": 7, "eval.seed": 0,
+    settings = {"key": "abc", "world.suite_version": "v2", "eval.route_seed": 7, "eval.seed": 0,
                 "eval.suites": ["longest6", "town05long"]}
     ev = write_evaluation(run, "route_seed=7-1a2b3c", {})
     m = json.loads((ev / "metrics.json").read_text())
@@ -386,3 +386,14 @@ def test_an_evaluation_is_labelled_from_the_settings_ablate_evaluate_records(tmp
     m["evaluations"]["longest6"]["eval.route_seed"] = R.read_run_dir(run).flat.get("eval.route_seed")
     (ev / "metrics.json").write_text(json.dumps(m))
     assert set(R.load_runs(ev).runs["method"]) == {"late [route_seed=7-1a2b3c]"}   # nothing differs
+
+
+def test_runs_of_two_benchmark_versions_never_share_a_table(tmp_path):
+    v2 = write_run(tmp_path / "a", "late", 0, 0.6)
+    v1 = write_run(tmp_path / "b", "late", 1, 0.6)
+    cfg = json.loads((v1 / "config.json").read_text())
+    cfg["world"]["suite_version"] = "v1"
+    (v1 / "config.json").write_text(json.dumps(cfg))
+    for allow in (False, True):
+        with pytest.raises(R.ResultsError, match="different benchmark versions.*benchmark v1.*benchmark v2"):
+            R.load_runs([v2, v1], allow_mixed=allow)

@@ -389,3 +389,12 @@ def test_render_demo_writes_a_side_by_side_png(tmp_path):
     assert img.size == (1024 + 256 + 256 + 8, 256 + 22)
     assert main(["render", "--demo", "--weather", "snow", "--out", str(out)]) == 2
     assert main(["render", "--demo", "--out", str(tmp_path / "demo.jpg")]) == 2
+
+
+def test_the_texture_pyramids_of_a_suites_maps_stay_cached_when_rendered_in_turn():
+    """Batched evaluation renders the six longest6 maps in turn; each pyramid is built once."""
+    from ablate.sim import camera
+    from ablate.sim.world import MAPS, get_world
+    rasters = [get_world(name, 0).raster for name in list(MAPS)[:6]]
+    first = [camera._mips(r) for r in rasters]
+    assert all(camera._mips(r) is m for r, m in zip(rasters, first))

@@ -1,5 +1,6 @@
 """Maps, raster, lanes, lights, routes and suites of the surrogate benchmark (fast)."""
 
+import dataclasses
 import types
 
 import numpy as np
@@ -154,9 +155,11 @@ def test_unknown_suite_route_and_version():
         get_suite("nope", cfg.world)
     with pytest.raises(IndexError):
         get_route("longest6", 999, cfg.world)
-    bad = C.preset("tiny", {"world": {"suite_version": "v0"}})
+    with pytest.raises(C.ConfigError, match="world.suite_version.*v1.*v2"):
+        C.preset("tiny", {"world": {"suite_version": "v0"}})
+    bad = dataclasses.replace(cfg.world, suite_version="v0")          # past the config's check
     with pytest.raises(KeyError, match="version"):
-        get_suite("longest6", bad.world)
+        get_suite("longest6", bad)
 
 
 def test_traffic_at_a_shared_green_yields_as_a_driver():

@@ -82,6 +82,9 @@ def _hash01(ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------ ground texture pyramid
 _MIP_CACHE: dict = {}
+#: More than the maps of one suite (longest6 drives six): batched evaluation renders routes of
+#: every map in turn, and a smaller cache rebuilt a pyramid (~0.1 s) on nearly every frame.
+MIP_CACHE_SIZE = 8
 _PALETTE4 = np.concatenate([(PALETTE * 255.0 + 0.5).astype(np.uint8),
                             (_IS_ROADLIKE * 255).astype(np.uint8)[:, None]], 1)      # [256,4]
 
@@ -119,7 +122,7 @@ def _mips(raster) -> dict:
     offsets = np.concatenate([[0], np.cumsum(shapes[:, 0] * shapes[:, 1])[:-1]]).astype(np.int64)
     table = np.concatenate([lv.reshape(-1, 4) for lv in levels] + [_PALETTE4[OFFROAD][None]])
     mip = {"table": table, "shapes": shapes, "offsets": offsets, "res": float(raster.res)}
-    if len(_MIP_CACHE) >= 3:
+    if len(_MIP_CACHE) >= MIP_CACHE_SIZE:
         _MIP_CACHE.pop(next(iter(_MIP_CACHE)))
     _MIP_CACHE[key] = (raster.sem, mip)
     return mip
