@@ -14,8 +14,9 @@ ego's progress, ego frame), ``speed`` float32 [] (m/s); with sensors also ``came
 [3,H,W] and ``lidar`` float32 [2,Hb,Wb] from sensors.SensorRig.
 
 info: ``ego_pose`` (world x, y, heading), ``t``, ``progress_m``, ``new_events`` and, at the end,
-``record`` (a scoring.RouteRecord). Reward: metres of route progress in this step (for
-convenience; the benchmark's scores are the record's DS / RC / IS).
+``record`` (a scoring.RouteRecord, with the outcome of every scenario instance). Reward: metres
+of route progress in this step (for convenience; the benchmark's scores are the record's DS /
+RC / IS).
 
 Registered ids (use ``gymnasium.make("ablate.sim.env:ablate/Longest6-v1", route=3)`` or
 import this module first): ``ablate/Longest6-v1``, ``ablate/Town05Long-v1``, ``ablate/Train-v1``
@@ -37,7 +38,7 @@ from ablate.sim.frames import world_to_ego, world_yaw_to_ego
 from ablate.sim.scenarios import attach_scenarios
 from ablate.sim.scene import POLE, RED, STATIC, Boxes, LightHeads, Scene
 from ablate.sim.scoring import (AgentBlockedTest, EventLog, InRouteTest, LeaderboardEventLog,
-                                OutsideRouteLanesTest, ProgressBlockTest, RouteRecord)
+                                OutsideRouteLanesTest, ProgressBlockTest, RouteRecord, scenario_outcomes)
 from ablate.sim.suites import RouteSpec, get_route
 from ablate.sim.world import get_world, plan_route
 
@@ -253,6 +254,8 @@ class DrivingEnv(gym.Env):
         self.progress = float(self.route.s[self.idx])
         reward = self.progress - prev
         self.block.update(self.t, self.progress, self.ego_speed)
+        for sc in self.scenarios:
+            sc.track(self.t, self.progress)
         if self.progress >= self.route.length - 3.0:
             self.progress = self.route.length
             return self._end("Completed", True, reward=reward)
@@ -451,7 +454,9 @@ class DrivingEnv(gym.Env):
                           daylight=rs.daylight, length_m=float(self.route.length),
                           completion=float(min(1.0, self.progress / self.route.length)),
                           events=list(self.log.events), status=status, duration_s=float(self.t),
-                          off_route_m=float(self.off_route_m))
+                          off_route_m=float(self.off_route_m),
+                          scenarios=scenario_outcomes([sc.window() for sc in self.scenarios], self.log.events,
+                                                      float(self.t), status == "Completed"))
         info = self._info()
         info["record"] = rec
         if invalid is not None:

@@ -20,26 +20,65 @@ import numpy as np
 
 from ablate.sim.actors import Pedestrian, TrafficVehicle
 from ablate.sim.scene import GREEN
+from ablate.sim.scoring import ROUTE_ENDING, ScenarioWindow
 from ablate.sim.world import DIRS, LANE_W, TOWN_SPEED
 
 EVENT_SPACING_M = 150.0
 SCENARIO_KINDS = ("cut_in", "hard_brake", "red_runner", "occluded_ped")
+PASS_M = 10.0     # a window closes once the ego is this far past the hazard (or where it was when done)
+HOLD_S = 8.0      # and no sooner than this long after the event is done (a braked car is still there)
 
 
 class Scenario:
     """One planned adversarial event (one of SCENARIO_KINDS): `update` runs every step until
     `done`; `executed` says whether the manoeuvre happened. Its infractions, if any, are
-    scored as scoring.Event records like any other."""
+    scored as scoring.Event records like any other.
+
+    Its window (`track`, every step) opens where `opens` says (default: the ego at the trigger
+    point) and closes once it is done, the ego is PASS_M past `site()` and HOLD_S have passed;
+    an infraction of a kind in `fails_on` inside the window fails the instance
+    (scoring.scenario_outcomes).
+    `ability` is its group in scoring.ABILITIES."""
     kind = ""
+    ability = ""
+    fails_on: tuple = ROUTE_ENDING
 
     def __init__(self, env, s_trigger: float):
         self.env, self.s_trigger = env, float(s_trigger)
         self.fired = False
         self.done = False
         self.executed = False     # the adversarial manoeuvre actually happened
+        self.t_start = self.t_end = None
+        self._t_done = self._s_done = None
 
     def update(self, actors, ego, t):  # pragma: no cover - overridden
         raise NotImplementedError
+
+    def opens(self, progress: float) -> bool:
+        return progress >= self.s_trigger
+
+    def site(self) -> float | None:
+        """Route position of the hazard; None: where the ego was when the event was done."""
+        return None
+
+    def track(self, t: float, progress: float) -> None:
+        """Open or close the window at the end of a step (env time t, route progress)."""
+        if self.t_start is None:
+            if self.opens(progress):
+                self.t_start = t
+            return
+        if self.t_end is not None or not self.done:
+            return
+        if self._t_done is None:
+            self._t_done, self._s_done = t, progress
+        site = self.site()
+        if progress >= (self._s_done if site is None else site) + PASS_M and t >= self._t_done + HOLD_S:
+            self.t_end = t
+
+    def window(self) -> ScenarioWindow:
+        """The instance as scoring.scenario_outcomes judges it at the end of the route."""
+        return ScenarioWindow(self.kind, self.ability, self.s_trigger, self.t_start, self.t_end,
+                              self.fails_on, self.executed)
 
     def in_trigger_window(self, window_m: float = 80.0) -> bool:
         """True while the ego is within `window_m` past the trigger point; past it the
@@ -60,6 +99,11 @@ def _route_lane_at(env, s: float):
 
 class CutIn(Scenario):
     kind = "cut_in"
+    ability = "emergency_brake"
+    fails_on = ("Veh",) + ROUTE_ENDING
+
+    def opens(self, progress):
+        return self.fired          # from when the car starts to overtake
 
     def update(self, actors, ego, t):
         if not self.fired:
@@ -150,6 +194,11 @@ class CutIn(Scenario):
 
 class HardBrake(Scenario):
     kind = "hard_brake"
+    ability = "emergency_brake"
+    fails_on = ("Veh",) + ROUTE_ENDING
+
+    def opens(self, progress):
+        return self.fired          # from when its lead car is chosen, 3 s before it brakes
 
     def update(self, actors, ego, t):
         env = self.env
@@ -189,10 +238,15 @@ class HardBrake(Scenario):
 
 class RedRunner(Scenario):
     kind = "red_runner"
+    ability = "give_way"
+    fails_on = ("Veh",) + ROUTE_ENDING
 
     def __init__(self, env, s_trigger, stop):
         super().__init__(env, s_trigger)
         self.stop = stop
+
+    def site(self):
+        return self.stop[0]
 
     def update(self, actors, ego, t):
         env = self.env
@@ -248,6 +302,8 @@ class RedRunner(Scenario):
 
 class OccludedPed(Scenario):
     kind = "occluded_ped"
+    ability = "pedestrians"
+    fails_on = ("Ped",) + ROUTE_ENDING
 
     def __init__(self, env, s_trigger, lane, s_lane, route_s):
         super().__init__(env, s_trigger)
@@ -263,6 +319,9 @@ class OccludedPed(Scenario):
         self.ped.forced = True
         actors.peds.append(self.ped)
         self.car = car
+
+    def site(self):
+        return self.route_s
 
     def update(self, actors, ego, t):
         if self.fired:

@@ -23,6 +23,7 @@ import numpy as np
 
 from ablate.sim.actors import Pedestrian, StaticObstacle, TrafficVehicle
 from ablate.sim.scenarios_v1 import Scenario
+from ablate.sim.scoring import ROUTE_ENDING
 from ablate.sim.world import LANE_W, OPP, TOWN_SPEED
 
 DARK_DAYLIGHTS = ("dusk", "night")
@@ -39,6 +40,7 @@ BLIND_SPOT_BEHIND_M = 4.0    # the car appears this far behind the ego
 BLIND_SPOT_BESIDE_M = 1.0    # and then drives this far ahead of it (centre to centre): beside it
 UNLIT_SPACING_M = 110.0      # one unlit pedestrian per this many metres of town road (dark routes)
 UNLIT_OBSTACLE_P = 0.8       # chance of one unlit obstacle on a dark route with a multi-lane road
+UNLIT_OBSTACLE_OPEN_M = 60.0  # its window opens this far before the object
 UNLIT_COLOUR = (69, 69, 74)  # dark clothes / a dark object: the albedo of asphalt (no contrast to the road)
 HALF_EGO = 2.3
 
@@ -51,12 +53,17 @@ def dark_route(spec) -> bool:
 class LateLight(Scenario):
     """The ego's light turns yellow `lead_s` seconds (at its speed) before the stop line."""
     kind = "late_light"
+    ability = "traffic_signs"
+    fails_on = ("Red",) + ROUTE_ENDING
 
     def __init__(self, env, stop, lead_s: float):
         super().__init__(env, stop[0] - LATE_TRIGGER_M)
         self.stop, self.lead_s = stop, float(lead_s)
         self.approach = set()
         self.t_yellow = -1.0
+
+    def site(self):
+        return self.stop[0]
 
     def update(self, actors, ego, t):
         d = self.stop[0] - self.env.progress - HALF_EGO
@@ -134,11 +141,16 @@ class PermissiveLeft(Scenario):
     """An oncoming car timed to reach the box with the ego, and a pedestrian crossing the
     street the ego turns into, at an unprotected left turn."""
     kind = "permissive_left"
+    ability = "give_way"
+    fails_on = ("Veh", "Ped") + ROUTE_ENDING
 
     def __init__(self, env, stop, oncoming_lane: int, crosswalk):
         super().__init__(env, stop[0] - 55.0)
         self.stop, self.oncoming_lane, self.crosswalk = stop, oncoming_lane, crosswalk
         self.ped = None
+
+    def site(self):
+        return self.stop[0]
 
     def update(self, actors, ego, t):
         d = self.stop[0] - self.env.progress - HALF_EGO
@@ -218,11 +230,16 @@ class BlindSpot(Scenario):
     into comes up from behind and drives beside it (outside the front camera's field of view,
     in the LiDAR's) until the ego would start to move over; then it drives on at its own speed."""
     kind = "blind_spot"
+    ability = "merging"
+    fails_on = ("Veh",) + ROUTE_ENDING
 
     def __init__(self, env, s_switch: float, lane_from: int, lane_to: int):
         super().__init__(env, s_switch - BLIND_SPOT_TRIGGER_M)
         self.s_switch, self.lane_from, self.lane_to = float(s_switch), int(lane_from), int(lane_to)
         self.car, self.t0 = None, 0.0
+
+    def site(self):
+        return self.s_switch
 
     def update(self, actors, ego, t):
         if self.env.progress < self.s_trigger:
@@ -283,10 +300,15 @@ class UnlitPed(Scenario):
     """A pedestrian in dark clothes waits on the far kerb and crosses mid-block when the ego is
     where a driver who sees it start can stop comfortably."""
     kind = "unlit_ped"
+    ability = "dark_obstacles"
+    fails_on = ("Ped",) + ROUTE_ENDING
 
     def __init__(self, env, route_s: float, ped: Pedestrian, walk_to_lane_m: float):
         super().__init__(env, route_s - 90.0)
         self.route_s, self.ped, self.walk_m = route_s, ped, walk_to_lane_m
+
+    def site(self):
+        return self.route_s
 
     def update(self, actors, ego, t):
         if self.env.progress < self.s_trigger:
@@ -330,11 +352,19 @@ def _plan_unlit_peds(env, used: list) -> list:
 class UnlitObstacle(Scenario):
     """A dark object lying in a lane (placed at reset; nothing to trigger)."""
     kind = "unlit_obstacle"
+    ability = "dark_obstacles"
+    fails_on = ("Stat",) + ROUTE_ENDING
 
     def __init__(self, env, route_s: float, obstacle: StaticObstacle):
         super().__init__(env, route_s)
         self.obstacle = obstacle
         self.fired = self.done = self.executed = True
+
+    def opens(self, progress):
+        return progress >= self.s_trigger - UNLIT_OBSTACLE_OPEN_M
+
+    def site(self):
+        return self.s_trigger
 
     def update(self, actors, ego, t):
         pass

@@ -35,6 +35,16 @@ PENALTIES = {"Ped": 0.50, "Veh": 0.60, "Stat": 0.65, "Red": 0.70}
 ROUTE_ENDING = ("Dev", "TO", "Block")
 MIN_KM = 0.001
 
+#: The scenario families grouped as abilities (Bench2Drive's reading), in table order; each
+#: scenario class names its own (docs/benchmark.md, "Abilities").
+ABILITIES = ("traffic_signs", "give_way", "emergency_brake", "merging", "pedestrians", "dark_obstacles")
+ABILITY_NAMES = {"traffic_signs": "Traffic signs", "give_way": "Give way",
+                 "emergency_brake": "Emergency brake", "merging": "Merging", "pedestrians": "Pedestrians",
+                 "dark_obstacles": "Night/fog obstacles"}
+#: Outcomes of a scenario instance that are no attempt and count in no rate.
+NOT_ATTEMPTED = ("not_reached", "not_executed", "unfinished")
+SUCCESS = "success"
+
 #: Column names of the infraction rates, in the order of the paper's Table I.
 RATE_KEYS = KINDS
 
@@ -274,6 +284,88 @@ class OutsideRouteLanesTest:
 
 
 @dataclass
+class ScenarioOutcome:
+    """One scenario instance of a route: its kind and ability, its trigger's route position
+    ``s`` (m), its window ``t_start``..``t_end`` (simulated s; None: never opened) and its
+    ``outcome``: "success", the kind of the infraction that failed it, or one of NOT_ATTEMPTED
+    (the ego never got there, the manoeuvre never happened, the route ended in an open window
+    for another reason)."""
+
+    kind: str
+    ability: str
+    s: float
+    t_start: float | None
+    t_end: float | None
+    outcome: str
+
+    def __post_init__(self):
+        if self.outcome not in (SUCCESS, *KINDS, *NOT_ATTEMPTED):
+            raise ValueError(f"unknown scenario outcome {self.outcome!r} (known: {SUCCESS}, an event kind, "
+                             f"{', '.join(NOT_ATTEMPTED)})")
+
+    @property
+    def attempted(self) -> bool:
+        return self.outcome not in NOT_ATTEMPTED
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ScenarioOutcome":
+        def time(k):
+            return None if d.get(k) is None else float(d[k])
+        return cls(kind=str(d["kind"]), ability=str(d.get("ability", "")), s=float(d.get("s", 0.0)),
+                   t_start=time("t_start"), t_end=time("t_end"), outcome=str(d["outcome"]))
+
+
+@dataclass(frozen=True)
+class ScenarioWindow:
+    """What a scenario instance knows at the end of a route: its window (None: not opened /
+    not closed), the event kinds that fail it, and whether its manoeuvre happened."""
+
+    kind: str
+    ability: str
+    s: float
+    t_start: float | None
+    t_end: float | None
+    fails_on: tuple
+    executed: bool
+
+
+def _first_in(w: ScenarioWindow, events, end: float, kinds):
+    hits = [e for e in events if e.kind in kinds and e.kind in w.fails_on and w.t_start <= e.t <= end]
+    return min(hits, key=lambda e: e.t) if hits else None
+
+
+def scenario_outcomes(windows, events, route_end_t: float, completed: bool) -> list[ScenarioOutcome]:
+    """The outcome of every instance of a route. A collision or red light inside a window fails
+    the instance if its kind counts against it. The route-ending event (Dev, TO, Block) fails
+    the windows still open at the end, unless an instance that failed earlier never closed its
+    window (the ego never got past it): the route ended of that failure, and the other open
+    windows are "unfinished". An open window at the end of a route that did not complete, with
+    nothing against it, is "unfinished" too."""
+    windows = list(windows)
+    attempted = [w for w in windows if w.t_start is not None and w.executed]
+    end_of = {id(w): route_end_t if w.t_end is None else w.t_end for w in attempted}
+    own = {id(w): _first_in(w, events, end_of[id(w)], COLLISION_KINDS + ("Red",)) for w in attempted}
+    ending = [e for e in events if e.kind in ROUTE_ENDING]
+    t_ending = min((e.t for e in ending), default=float("inf"))
+    stuck = any(own[id(w)] is not None and w.t_end is None and own[id(w)].t < t_ending for w in attempted)
+    out = []
+    for w in windows:
+        if w.t_start is None or not w.executed:
+            result = "not_reached" if w.t_start is None else "not_executed"
+        elif own[id(w)] is not None:
+            result = own[id(w)].kind
+        elif (ended := _first_in(w, ending, end_of[id(w)], ROUTE_ENDING)) is not None:
+            result = "unfinished" if stuck else ended.kind
+        else:
+            result = "unfinished" if w.t_end is None and not completed else SUCCESS
+        out.append(ScenarioOutcome(w.kind, w.ability, w.s, w.t_start, w.t_end, result))
+    return out
+
+
+@dataclass
 class RouteRecord:
     """The outcome of one route. ``completion`` in 0..1; ``off_route_m`` metres driven outside
     the route lanes; ``status`` e.g. "Completed", "Failed - Dev", "Failed - TO",
@@ -291,6 +383,7 @@ class RouteRecord:
     duration_s: float = 0.0
     off_route_m: float = 0.0
     repeat: int = 0              # evaluation repeat: the route driven with traffic seed eval.seed + repeat
+    scenarios: list[ScenarioOutcome] | None = None    # None: not recorded (records made before)
 
     @property
     def km_driven(self) -> float:
@@ -302,17 +395,26 @@ class RouteRecord:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["events"] = [e.to_dict() for e in self.events]
+        if self.scenarios is None:
+            del d["scenarios"]
+        else:
+            d["scenarios"] = [sc.to_dict() for sc in self.scenarios]
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "RouteRecord":
         d = dict(d)
         events = [e if isinstance(e, Event) else Event.from_dict(e) for e in d.pop("events", [])]
+        scenarios = d.get("scenarios")
+        if scenarios is not None:
+            scenarios = [sc if isinstance(sc, ScenarioOutcome) else ScenarioOutcome.from_dict(sc)
+                         for sc in scenarios]
         return cls(suite=d["suite"], route_id=d["route_id"], map_name=d.get("map_name", ""),
                    weather=d.get("weather", ""), daylight=d.get("daylight", ""),
                    length_m=float(d["length_m"]), completion=float(d["completion"]), events=events,
                    status=d.get("status", "Completed"), duration_s=float(d.get("duration_s", 0.0)),
-                   off_route_m=float(d.get("off_route_m", 0.0)), repeat=int(d.get("repeat", 0)))
+                   off_route_m=float(d.get("off_route_m", 0.0)), repeat=int(d.get("repeat", 0)),
+                   scenarios=scenarios)
 
 
 def off_route_m(rec: RouteRecord) -> float:
