@@ -177,7 +177,8 @@ def evaluate(cfg, agent_spec, suite: str, out_dir, workers: int | None = None, p
     metrics["wall_s"] = round(time.time() - t0, 1)
     metrics["n_errors"] = sum("Agent error" in r.status for r in ordered)
     metrics["batch"] = slots
-    merge_metrics(out_dir, {"suites": {suite: metrics},
+    who = {"agent": EXPERT} if str(agent_spec) == EXPERT else {}      # results read it as the expert
+    merge_metrics(out_dir, {"suites": {suite: metrics}, **who,
                             "evaluations": {suite: {"key": key, **evaluation_settings(cfg)}}}, existing)
     log.remove()
     return metrics

@@ -7,7 +7,9 @@ Two frames, used by `ablate.tables` and `ablate.plots`:
 * **routes frame** — one row per (run, suite, route): ``run, method, seed, suite, route_id,
   map_name, weather, daylight, length_m, completion, status, duration_s, DS, RC, IS``, the
   eight infraction *counts* (``OR`` = number of off-route episodes), ``off_route_m``,
-  ``km_driven``.
+  ``km_driven``, and per ability (``ablate.sim.scoring.ABILITIES``) ``n_<ability>`` (scenario
+  instances attempted) and ``ok_<ability>`` (of them passed); NaN for records made before
+  scenario outcomes were recorded.
 
 ``method`` identifies a configuration independent of its seed: the fusion name, plus
 ``,pos_enc=...`` / ``,sensor_enc=...`` when an encoding differs from the fusion's default, plus
@@ -53,7 +55,8 @@ from scipy import stats
 from ablate import config as C
 from ablate.files import read_json, sha256_file
 from ablate.identity import LEGACY_SUITE_VERSION
-from ablate.sim.scoring import KINDS, MIN_KM, RouteRecord, aggregate, off_route_m, score_route
+from ablate.sim.scoring import (ABILITIES, KINDS, MIN_KM, SUCCESS, RouteRecord, aggregate, off_route_m,
+                                score_route)
 from fusions import registry
 
 SCORES = ("DS", "RC", "IS")
@@ -118,6 +121,8 @@ def method_label(mid: str, labels: dict | None = None) -> str:
     if evaluation:
         return f"{method_label(standard, labels)} {evaluation}"
     base, *parts = mid.split(",")
+    if base == EXPERT and not parts:
+        return labels.get(base, "Expert")
     paper = _paper_label(base)
     if paper is None and not parts:
         return mid
@@ -281,7 +286,7 @@ def _route_record(path: Path, n: int, line: str, suite: str) -> RouteRecord:
     try:
         return RouteRecord.from_dict(d)
     except KeyError as e:
-        raise ResultsError(f"{where}: an event without key {e}") from e
+        raise ResultsError(f"{where}: an event or scenario without key {e}") from e
     except (TypeError, ValueError) as e:
         raise ResultsError(f"{where}: {e}") from e
 
@@ -305,7 +310,20 @@ def route_row(rec: RouteRecord) -> dict:
     row.update({k: rec.count(k) for k in KINDS})
     row["off_route_m"] = off_route_m(rec)
     row["km_driven"] = rec.km_driven
+    row.update(ability_counts(rec))
     return row
+
+
+def ability_counts(rec: RouteRecord) -> dict:
+    """{"n_<ability>": attempted instances, "ok_<ability>": passed ones} of a record (NaN when
+    it records no scenario outcomes)."""
+    out = {}
+    for a in ABILITIES:
+        got = None if rec.scenarios is None else \
+            [sc for sc in rec.scenarios if sc.ability == a and sc.attempted]
+        out[f"n_{a}"] = np.nan if got is None else len(got)
+        out[f"ok_{a}"] = np.nan if got is None else sum(sc.outcome == SUCCESS for sc in got)
+    return out
 
 
 @dataclass
@@ -328,7 +346,7 @@ RUN_COLUMNS = ["run", "method", "fusion", "pos_enc", "sensor_enc", "seed", "suit
                *METRICS, "km_driven", "n_routes"]
 ROUTE_COLUMNS = ["run", "method", "seed", "suite", "route_id", "map_name", "weather", "daylight",
                  "length_m", "completion", "status", "duration_s", *SCORES, *KINDS, "off_route_m",
-                 "km_driven"]
+                 "km_driven", *(f"{p}_{a}" for a in ABILITIES for p in ("n", "ok"))]
 
 
 def _frame(rows, columns) -> pd.DataFrame:
@@ -455,10 +473,27 @@ def _suite_metrics(run: RunDir, suite: str, recs: list) -> dict:
     return m
 
 
+#: The method id of the privileged expert's evaluations (`ablate evaluate --agent expert`).
+EXPERT = "expert"
+
+
+def is_expert(run: RunDir) -> bool:
+    """An evaluation of the expert: its metrics.json says so (`agent`), or, written before it
+    did, names no fusion in a directory `expert-*` (evaluate's default) or an evaluation of one."""
+    m = run.metrics
+    if m.get("agent") is not None:
+        return m["agent"] == EXPERT
+    base = run.dir.parent.parent if is_evaluation_dir(run.dir) else run.dir
+    return not m.get("fusion") and base.name.startswith(EXPERT)
+
+
 def _run_identity(run: RunDir) -> tuple[str, object, object, int]:
-    """(fusion, pos_enc, sensor_enc, seed) of a run, checked."""
+    """(fusion, pos_enc, sensor_enc, seed) of a run, checked; ("expert", None, None, seed) for
+    an evaluation of the expert."""
     m, flat = run.metrics, run.flat
     where = f"run metrics {run.dir / 'metrics.json'}"
+    if is_expert(run):
+        return EXPERT, None, None, _checked_count(where, "seed", m.get("seed", run.config.get("seed", 0)))
     fusion = m.get("fusion") or run.config.get("fusion")
     if not isinstance(fusion, str) or not fusion:
         raise ResultsError(f"{where}: no fusion (neither metrics.json nor config.json names one)")
@@ -473,7 +508,7 @@ def _run_identity(run: RunDir) -> tuple[str, object, object, int]:
 
 def run_method(run: RunDir, varying) -> str:
     fusion, pe, se, _ = _run_identity(run)
-    mid = method_id(fusion, pe, se, {k: run.flat.get(k) for k in varying})
+    mid = EXPERT if fusion == EXPERT else method_id(fusion, pe, se, {k: run.flat.get(k) for k in varying})
     return f"{mid} [{run.evaluation}]" if run.evaluation else mid
 
 
@@ -566,7 +601,7 @@ def load_runs(paths, allow_mixed: bool = False) -> Results:
     from different code or data unless `allow_mixed` (then they are listed in `Results.warnings`)."""
     dirs = [read_run_dir(d) for d in find_run_dirs(paths)]
     refuse_mixed_versions(dirs)
-    varying = _varying_fields([r.flat for r in dirs])
+    varying = _varying_fields([r.flat for r in dirs if not is_expert(r)])   # its config trains nothing
     mids = [run_method(r, varying) for r in dirs]
     refuse_duplicate_runs(dirs, mids)
     mixed = mixed_runs(dirs, mids)

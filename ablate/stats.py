@@ -19,7 +19,8 @@ route interaction, the training seed, the seed x route residual and the evaluati
 * ``detectable_difference`` / ``power_at`` / ``designs_reaching`` — power of the paired test for a
   design of seeds x routes x repeats.
 * ``method_ci`` / ``seed_interval`` — one method's interval (seeds, routes, repeats) and a
-  t-interval over seed-level values.
+  t-interval over seed-level values; metric ``ability:<name>`` is the success rate (%) of the
+  scenario instances of an ability, a ratio of sums like the per-km rates (passed / attempted).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from ablate.sim.scoring import MIN_KM
 
 SCORE_METRICS = ("DS", "RC", "IS")
 ONE_SEED = "seed variance not estimated"
+ABILITY = "ability:"          # metric "ability:<name>": % of attempted scenario instances passed
 
 
 # --------------------------------------------------------------------------- cell arrays
@@ -49,6 +51,7 @@ class Cells:
     den: np.ndarray | None
     seeds: tuple
     route_ids: tuple
+    counts: bool = False      # den counts instances: a resample without any has no value (NaN)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -69,13 +72,16 @@ class Cells:
     def restrict(self, route_ids) -> Cells:
         pos = [self.route_ids.index(r) for r in route_ids]
         den = None if self.den is None else self.den[:, pos]
-        return Cells(self.num[:, pos], den, self.seeds, tuple(route_ids))
+        return Cells(self.num[:, pos], den, self.seeds, tuple(route_ids), self.counts)
 
 
 def _metric_columns(metric: str) -> tuple[str, str | None, float]:
     """(numerator column, denominator column or None, scale) of a suite metric."""
     if metric in SCORE_METRICS:
         return metric, None, 1.0
+    if metric.startswith(ABILITY):
+        name = metric[len(ABILITY):]
+        return f"ok_{name}", f"n_{name}", 100.0
     if metric == "OR":
         return "off_route_m", "km_driven", 0.1      # 100 x (m / 1000) / km: % of the driven distance
     return metric, "km_driven", 1.0
@@ -108,7 +114,7 @@ def cells(routes: pd.DataFrame, suite: str, method: str, metric: str = "DS") -> 
     if den_col:
         den = _pivot(g, den_col, seeds, repeats)[list(route_ids)]
         d = den.to_numpy(float).reshape(shape).transpose(0, 2, 1)
-    return Cells(n, d, tuple(seeds), route_ids)
+    return Cells(n, d, tuple(seeds), route_ids, metric.startswith(ABILITY))
 
 
 def paired_cells(routes, suite, method, reference, metric="DS") -> tuple[Cells, Cells]:
@@ -248,12 +254,17 @@ def bootstrap_value(c: Cells, n_resamples=2000, seed=0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     routes_idx = rng.integers(0, c.shape[1], (n_resamples, c.shape[1]))
     seeds_idx = rng.integers(0, c.shape[0], (n_resamples, c.shape[0]))
-    return _stat(*_resample(c, seeds_idx, routes_idx, rng), np.prod(c.shape))
+    num, den = _resample(c, seeds_idx, routes_idx, rng)
+    dist = _stat(num, den, np.prod(c.shape))
+    return np.where(den > 0, dist, np.nan) if c.counts else dist
 
 
 def _percentile(dist, confidence) -> tuple[float, float]:
+    """Percentile interval; NaN draws (resamples without instances) are left out."""
     tail = 50.0 * (1.0 - confidence)
-    lo, hi = np.percentile(dist, [tail, 100.0 - tail])
+    if np.isnan(dist).all():
+        return np.nan, np.nan
+    lo, hi = np.nanpercentile(dist, [tail, 100.0 - tail])
     return float(lo), float(hi)
 
 

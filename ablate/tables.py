@@ -14,6 +14,10 @@ is each run's own evaluation, every other column the run's `<run>/eval/<settings
 evaluations whose settings differ from the run's only by `eval.corrupt` (ablate/corrupt.py,
 docs/robustness.md); each cell is the mean over seeds with the seed-aware interval of
 `ablate.stats.method_ci` (seeds, routes, repeats) and its difference from the clean column.
+
+`--abilities`: per method, the success rate of the scenario instances of each ability (the
+families grouped as in docs/benchmark.md, "Abilities"), pooled over seeds (passed / attempted),
+with the same seed-aware interval and the number of attempted instances (`abilities_table`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import pandas as pd
 from ablate import results as R
 from ablate.files import ensure_dir, write_text_atomic
 from ablate.report import add_source_arguments, default_sources, header_line, parse_labels, run_command, warn
+from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
 from fusions.registry import list_fusions
 
 CAPTIONS = {"longest6": "Longest6 Benchmark Results", "town05long": "Town05 Long Benchmark Results"}
@@ -328,15 +333,15 @@ def render_robustness(frame: pd.DataFrame, columns: list, suite: str, *, fmt="ma
     flagged = any(frame.at[m, f"{c}_n"] == 1 for m in frame.index for c in columns)
     note = f"{metric} on {suite}, mean over seeds [95% seed-aware interval] (difference from clean)"
     md = fmt == "markdown"
-    body = [[R.method_label(m, labels)] + [_robust_cell(frame, m, c, digits, md) for c in columns]
-            for m in frame.index]
+    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
+            + [_robust_cell(frame, m, c, digits, md) for c in columns] for m in frame.index]
     render = _robust_markdown if md else _robust_latex
     return render(columns, body, note, flagged, header_comment)
 
 
-def _robust_markdown(columns, body, note, flagged, header_comment) -> str:
+def _robust_markdown(columns, body, note, flagged, header_comment, title="Robustness") -> str:
     lines = [f"<!-- {line} -->" for line in (header_comment or "").splitlines()]
-    lines += [f"**Robustness: {note}**", "", "| Method | " + " | ".join(columns) + " |",
+    lines += [f"**{title}: {note}**", "", "| Method | " + " | ".join(columns) + " |",
               "|:--|" + "|".join("--:" for _ in columns) + "|"]
     lines += ["| " + " | ".join([row[0].replace("|", "\\|")] + row[1:]) + " |" for row in body]
     if flagged:
@@ -344,16 +349,18 @@ def _robust_markdown(columns, body, note, flagged, header_comment) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _robust_latex(columns, body, note, flagged, header_comment) -> str:
+def _robust_latex(columns, body, note, flagged, header_comment, title="Robustness",
+                  tex_label="tab:robustness") -> str:
+    """`body` rows of LaTeX cells (the labels escaped by the caller)."""
     head = " & ".join(["\\textbf{Method}"] + [f"\\textbf{{{tex_escape(c)}}}" for c in columns])
     lines = [f"% {line}" for line in (header_comment or "").splitlines()]
-    lines += ["\\begin{table*}[htbp]", f"\\caption{{Robustness: {tex_escape(note)}}}", "\\begin{center}",
+    lines += ["\\begin{table*}[htbp]", f"\\caption{{{title}: {tex_escape(note)}}}", "\\begin{center}",
               f"\\begin{{tabular}}{{c|{'c' * len(columns)}}}", head + " \\\\ \\hline"]
-    lines += [" & ".join([tex_escape(row[0])] + row[1:]) + " \\\\" for row in body]
+    lines += [" & ".join(row) + " \\\\" for row in body]
     lines += ["\\hline", "\\end{tabular}"]
     if flagged:
         lines.append(f"\\par\\smallskip{{\\footnotesize {ONE_SEED_TEX} {ONE_SEED_NOTE}}}")
-    lines += ["\\label{tab:robustness}", "\\end{center}", "\\end{table*}"]
+    lines += [f"\\label{{{tex_label}}}", "\\end{center}", "\\end{table*}"]
     return "\n".join(lines) + "\n"
 
 
@@ -372,6 +379,93 @@ def robustness_table(sources, suite="longest6", *, fmt="markdown", rows=None, la
     frame = robustness_frame(res, columns, suite, rows=rows, confidence=confidence, n_resamples=n_resamples)
     return render_robustness(frame, columns, suite, fmt=fmt, digits=digits, labels=labels,
                              header_comment=header_comment)
+
+
+# --------------------------------------------------------------------------- abilities
+def ability_value(res: R.Results, suite: str, mid: str, ability: str, confidence=0.95,
+                  n_resamples=2000) -> dict:
+    """{"mean", "lo", "hi", "n", "n_seeds"}: % of the attempted instances of `ability` passed,
+    pooled over seeds, with the seed-aware interval of `ablate.stats.method_ci` (seeds, routes,
+    repeats); NaN without an attempted instance (or without recorded scenario outcomes)."""
+    from ablate import stats as ST
+    r = res.routes
+    g = r[(r["suite"] == suite) & (r["method"] == mid)] if len(r) else r
+    n_col = f"n_{ability}"
+    n = float(pd.to_numeric(g[n_col]).sum()) if len(g) and n_col in g else 0.0
+    out = {"mean": np.nan, "lo": np.nan, "hi": np.nan, "n": int(n), "n_seeds": int(g["seed"].nunique())}
+    if n > 0:
+        mean, lo, hi = ST.method_ci(r, suite, mid, ST.ABILITY + ability, confidence=confidence,
+                                    n_resamples=n_resamples)
+        out.update(mean=mean, lo=lo, hi=hi)
+    return out
+
+
+def has_abilities(res: R.Results, suite: str, mid: str) -> bool:
+    """Whether a method's route records on the suite carry scenario outcomes."""
+    r = res.routes
+    g = r[(r["suite"] == suite) & (r["method"] == mid)] if len(r) else r
+    return bool(len(g)) and bool(g[[f"n_{a}" for a in ABILITIES]].notna().any().any())
+
+
+def ability_frame(res: R.Results, suite: str, rows=None, confidence=0.95, n_resamples=2000) -> pd.DataFrame:
+    """Rows = methods whose records carry scenario outcomes (table order), columns per ability
+    `<a>` (success %), `<a>_lo`, `<a>_hi`, `<a>_n` (attempted instances) and `n_seeds`."""
+    methods = [m for m in (rows or res.methods(suite)) if has_abilities(res, suite, m)]
+    if not methods:
+        raise ValueError(f"no route records with scenario outcomes on {suite!r} (records written before "
+                         "they were recorded have none: evaluate again)")
+    out = []
+    for m in methods:
+        row = {"method": m}
+        for a in ABILITIES:
+            v = ability_value(res, suite, m, a, confidence, n_resamples)
+            row.update({a: v["mean"], f"{a}_lo": v["lo"], f"{a}_hi": v["hi"], f"{a}_n": v["n"]})
+            row["n_seeds"] = v["n_seeds"]
+        out.append(row)
+    return pd.DataFrame(out).set_index("method")
+
+
+def _ability_cell(frame, m, a, digits, md: bool) -> str:
+    n = int(frame.at[m, f"{a}_n"])
+    if not n:
+        return "–" if md else "--"
+    text = R.fmt(float(frame.at[m, a]), digits)
+    lo, hi = float(frame.at[m, f"{a}_lo"]), float(frame.at[m, f"{a}_hi"])
+    iv = "" if _isnan(lo) or _isnan(hi) else f"[{R.fmt(lo, digits)}, {R.fmt(hi, digits)}]"
+    if md:
+        return f"{text} {iv} (n={n})".replace("  ", " ")
+    return f"{text} {{\\scriptsize {iv} ($n$={n})}}"
+
+
+def render_abilities(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1, labels=None,
+                     header_comment=None) -> str:
+    """Markdown or LaTeX of the ability table (cells: success % [interval] (instances))."""
+    md = fmt == "markdown"
+    flagged = {m for m in one_seed_rows(frame) if R.split_evaluation(m)[0] != R.EXPERT}   # trains no seed
+    mark = ONE_SEED_MD if md else ONE_SEED_TEX
+    body = [[(R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels)))
+             + (mark if m in flagged else "")]
+            + [_ability_cell(frame, m, a, digits, md) for a in ABILITIES] for m in frame.index]
+    names = [ABILITY_NAMES[a] for a in ABILITIES]
+    note = (f"scenario success rate (%) per ability on {suite}, pooled over seeds [95% seed-aware interval] "
+            "(attempted instances)")
+    if md:
+        return _robust_markdown(names, body, note, bool(flagged), header_comment, "Abilities")
+    return _robust_latex(names, body, note, bool(flagged), header_comment, "Abilities", "tab:abilities")
+
+
+def abilities_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
+                    confidence=0.95, n_resamples=2000, header_comment=None, allow_mixed=False,
+                    warnings=None) -> str:
+    """Load sources and render the success rate per ability per method (`ablate table --abilities`)."""
+    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
+    if warnings is not None:
+        warnings += res.warnings
+    if res.runs.empty or suite not in set(res.runs["suite"]):
+        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    frame = ability_frame(res, suite, rows, confidence, n_resamples)
+    return render_abilities(frame, suite, fmt=fmt, digits=digits, labels=labels,
+                            header_comment=header_comment)
 
 
 def add_arguments(parser) -> None:
@@ -404,6 +498,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--robustness", action="store_true",
                         help="DS per corruption per method: each run's clean evaluation and its corrupted "
                              "evaluations in <run>/eval/ (docs/robustness.md)")
+    parser.add_argument("--abilities", action="store_true",
+                        help="success rate per ability (scenario families) per method, with seed-aware "
+                             "intervals and the number of instances (docs/benchmark.md, Abilities)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
 
@@ -416,6 +513,11 @@ def _methods(text: str | None) -> list[str] | None:
 
 def _table_text(args, sources, warnings) -> str:
     header = None if args.no_header else header_line(args._argv)
+    if getattr(args, "abilities", False):
+        return abilities_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+                               labels=parse_labels(args.label), digits=1 if args.digits == 2 else args.digits,
+                               confidence=args.confidence, n_resamples=args.n_resamples,
+                               header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "robustness", False):
         return robustness_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                                 labels=parse_labels(args.label), digits=args.digits,
