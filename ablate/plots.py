@@ -12,6 +12,11 @@
   95% interval (ablate.stats.method_ci); read from each run's clean evaluation and its
   corrupted evaluations in ``<run>/eval/`` (``ablate table --robustness``, docs/robustness.md).
 
+* ``abilities`` — the ability profile: one panel per ability (scenario families grouped as in
+  docs/benchmark.md), the success rate of each method side by side, error bars = the seed-aware
+  95% interval (``ablate table --abilities``); expert evaluations among the sources (the
+  sensor-limited ones included) are drawn as hatched reference bars after the methods.
+
 Every figure is written as PNG and PDF, by default next to the results read (see `out_dir`).
 """
 
@@ -271,12 +276,57 @@ def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_
     return save(fig, out_base, header)
 
 
+def _is_reference(mid: str) -> bool:
+    """An expert evaluation (full or sensor-limited): a reference row, not a method."""
+    return R.split_evaluation(mid)[0] == R.EXPERT
+
+
+def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=None, n_resamples=1000,
+                   header=None) -> list[Path]:
+    """One panel per ability: success rate (%) per method, seed-aware 95% intervals, n below."""
+    from ablate import tables as T
+    from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
+    frame = T.ability_frame(res, suite, methods, n_resamples=n_resamples)
+    rows = list(frame.index)
+    colors = _colors(len(rows))
+    fig, axes = plt.subplots(1, len(ABILITIES), figsize=(2.1 * len(ABILITIES) + 1, 3.6), sharey=True)
+    x = np.arange(len(rows))
+    for ax, a in zip(axes, ABILITIES, strict=True):
+        vals = frame[a].to_numpy(float)
+        err = np.nan_to_num(np.stack([vals - frame[f"{a}_lo"].to_numpy(float),
+                                      frame[f"{a}_hi"].to_numpy(float) - vals]).clip(min=0))
+        bars = ax.bar(x, np.nan_to_num(vals), 0.8, yerr=err, capsize=2, color=colors,
+                      error_kw={"elinewidth": 0.8})
+        for b, m, n in zip(bars, rows, frame[f"{a}_n"], strict=True):
+            if _is_reference(m):
+                b.set_hatch("//")
+                b.set_edgecolor("black")
+            ax.text(b.get_x() + b.get_width() / 2, 1.5, f"n={int(n)}" if n else "–", ha="center", fontsize=6,
+                    rotation=90, va="bottom")
+        ax.set_title(ABILITY_NAMES[a], fontsize=9)
+        ax.set_xticks([])
+        ax.set_ylim(0, 105)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_axisbelow(True)
+    axes[0].set_ylabel("scenario success rate (%)")
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, hatch="//" if _is_reference(m) else None,
+                             ec="black" if _is_reference(m) else c)
+               for m, c in zip(rows, colors, strict=True)]
+    fig.legend(handles, [R.method_label(m, labels) for m in rows], fontsize=8, ncol=min(len(rows), 5),
+               loc="lower center", bbox_to_anchor=(0.5, -0.02), frameon=False)
+    fig.suptitle(f"{suite}: ability profile, success rate pooled over seeds with seed-aware 95% intervals "
+                 "(hatched: expert references)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.08 + 0.05 * ((len(rows) - 1) // 5), 1, 1))
+    return save(fig, out_base, header)
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
     parser.add_argument("--kind", default="all",
-                        choices=("all", "infractions", "scores", "weather", "robustness"),
-                        help="robustness: DS per corruption from the runs' corrupted evaluations "
-                             "(with all: drawn when there are any)")
+                        choices=("all", "infractions", "scores", "weather", "robustness", "abilities"),
+                        help="robustness: DS per corruption from the runs' corrupted evaluations; "
+                             "abilities: success rate per ability from the scenario outcomes of the route "
+                             "records (with all: each drawn when there are any)")
     parser.add_argument("--suite", default="longest6")
     parser.add_argument("--method", default="spatial", help="method of the weather plot (default: spatial)")
     parser.add_argument("--rows", default=None, help="';'-separated methods in order (default: all)")
@@ -307,6 +357,14 @@ def _plots(res, args, labels, header) -> list[Path]:
             print(f"ablate plot: skipping the weather plot: {e}", file=sys.stderr)
     if args.kind in ("all", "robustness"):
         written += _robustness(args, methods, labels, header, out)
+    if args.kind in ("all", "abilities"):
+        try:
+            written += plot_abilities(res, suite, out / f"abilities_{suite}", methods, labels,
+                                      args.n_resamples, header)
+        except ValueError as e:
+            if args.kind == "abilities":
+                raise
+            print(f"ablate plot: skipping the abilities plot: {e}", file=sys.stderr)
     return written
 
 
