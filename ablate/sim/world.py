@@ -820,9 +820,10 @@ MAPS = {
 }
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=8)
 def get_world(name: str, seed: int) -> World:
-    """The map `name` built from `seed` (cached: a few maps per process)."""
+    """The map `name` built from `seed` (cached: the six longest6 maps and town05's fit, so a
+    batched evaluation that starts routes of every map in turn builds each map once)."""
     if name not in MAPS:
         raise KeyError(f"unknown map '{name}' (known: {', '.join(MAPS)})")
     builder, kw = MAPS[name]
