@@ -16,6 +16,9 @@ from ablate.identity import train_hash
 
 CKPT = "checkpoint.pt"
 SIDECAR = "checkpoint.json"
+#: The weights of the epoch with the lowest validation loss (the last without validation), next
+#: to the last checkpoint: what evaluation drives with `train.keep = "best"`.
+BEST = "best.pt"
 CKPT_FORMAT = 1
 
 
@@ -77,18 +80,44 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     return state
 
 
-def checkpoint_complete(run_dir, cfg=None) -> bool:
-    """True if run_dir holds a finished checkpoint (of cfg's training spec, if given)."""
-    p = Path(run_dir) / CKPT
+def _complete_sidecar(p: Path, cfg) -> dict | None:
+    """The sidecar of a finished checkpoint `p` (of cfg's training spec, if given), else None."""
     if not p.exists() or not p.with_suffix(".json").exists():
-        return False
+        return None
     try:
         side = read_sidecar(p)
     except CheckpointError:
-        return False
+        return None
     if cfg is not None and side.get("train_hash") != train_hash(cfg):
+        return None
+    return side if side.get("complete") else None
+
+
+def checkpoint_complete(run_dir, cfg=None) -> bool:
+    """True if run_dir holds a finished checkpoint (of cfg's training spec, if given) and, when
+    it records a best epoch, the finished best.pt of that epoch (a kill between the two writes
+    leaves training to be resumed, which writes it)."""
+    side = _complete_sidecar(Path(run_dir) / CKPT, cfg)
+    if side is None:
         return False
-    return bool(side.get("complete"))
+    if "best_epoch" not in side:
+        return True
+    best = _complete_sidecar(Path(run_dir) / BEST, cfg)
+    return best is not None and best.get("epoch") == side["best_epoch"]
+
+
+def kept_checkpoint(run_dir, keep: str) -> Path:
+    """The checkpoint of a run that evaluation drives: best.pt for keep = "best", checkpoint.pt
+    for "last". A run trained before best.pt existed (its sidecar records no best epoch) has
+    only its last checkpoint, and drives that."""
+    last = Path(run_dir) / CKPT
+    if keep != "best":
+        return last
+    try:
+        side = read_sidecar(last)
+    except CheckpointError:
+        return last             # missing or broken: named when it is loaded
+    return Path(run_dir) / BEST if "best_epoch" in side else last
 
 
 def model_from_checkpoint(path, device="cpu"):

@@ -35,15 +35,18 @@ _SECTION = object()        # "the stage of the field's section" (its STAGE class
 
 
 def opt(default, help: str, *, stage=_SECTION, named: bool = False, choices=None, ge=None, gt=None,
-        le=None, length: int | None = None, codec: dict | None = None, check=None):
+        le=None, length: int | None = None, codec: dict | None = None, check=None,
+        omit_default: bool = False):
     """A dataclass field with a help line and what validation and run identity need:
     `stage` (see STAGES), `named` (spelled out in the readable run name), `choices` (a tuple, or
     a zero-argument callable for vocabularies owned elsewhere), bounds `ge`/`gt`/`le` (applied to
     each item of a list), a list `length`, a `codec` {value in code: serialised form} for a
     field whose config.json spelling differs from its Python value, and a `check(item)` that
-    raises ConfigError for vocabularies too open for `choices`. Lists are copied per instance."""
+    raises ConfigError for vocabularies too open for `choices`. `omit_default` marks a field added
+    after datasets were collected: it enters the dataset key only when set away from its default,
+    so the keys of the datasets already collected stay. Lists are copied per instance."""
     meta = {"help": help, "stage": stage, "named": named, "choices": choices, "ge": ge, "gt": gt, "le": le,
-            "length": length, "codec": codec, "check": check}
+            "length": length, "codec": codec, "check": check, "omit_default": omit_default}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -185,6 +188,18 @@ class DataConfig:
     perturb_steer: float = opt(0.3, "size of a perturbation: added steering, fraction of the max angle",
                                **FRACTION)
     perturb_s: float = opt(0.8, "duration of a perturbation, seconds", gt=0.0)
+    perturb_lateral_m: float = opt(0.0, "lateral-offset perturbations: the expert's lateral target shifted "
+                                        "by up to this many metres for a burst, then it steers back "
+                                        "(0 = off; a second kind next to the steering bursts)",
+                                   ge=0.0, le=5.0, omit_default=True)
+    perturb_lateral_s: float = opt(2.0, "duration of a lateral-offset perturbation, seconds", gt=0.0,
+                                   omit_default=True)
+    standstill_keep: float = opt(1.0, "fraction of the training frames with ego speed < 0.1 m/s kept, "
+                                      "drawn per epoch from the seed (validation keeps all); 1.0 = all",
+                                 stage="train", **FRACTION)
+    extra: list = opt([], "extra datasets (names under data_dir, e.g. onpolicy-<key> from `ablate collect "
+                          "--from-run`) whose frames of the training routes join the training split",
+                      stage="train")
     data_dir: str = opt("data", "root of the cached datasets (one directory per data config)",
                         stage=None)
 
@@ -197,6 +212,11 @@ class TrainConfig:
     lr: float = opt(1e-3, "AdamW learning rate", gt=0.0, le=1.0)
     weight_decay: float = opt(1e-2, "AdamW weight decay", ge=0.0)
     val_fraction: float = opt(0.1, "fraction of routes held out for validation", ge=0.0, le=0.5)
+    val_min_routes: int = opt(10, "at least this many routes held out for validation when val_fraction > 0 "
+                                  "(never more than half the routes)", **POS)
+    keep: str = opt("best", "the checkpoint evaluation drives: best (the epoch of the lowest validation "
+                            "loss; the last without validation) | last", stage="evaluate",
+                    choices=("best", "last"))
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
     device: str = opt("cpu", "cpu | cuda", stage=None, choices=("cpu", "cuda"))
     threads: int = opt(0, "torch intra-op threads, fixed for a whole run and recorded; 0 = torch's default "
@@ -300,7 +320,7 @@ _PRESET_OVERRIDES = {
         "world": {"route_length_m": 120.0, "longest6_routes": 6, "town05_routes": 2,
                   "town05_length_factor": 1.0, "train_routes": 4, "density": 0.5},
         "data": {"shard_frames": 32, "workers": 1},
-        "train": {"epochs": 2, "batch_size": 8, "bf16": False},
+        "train": {"epochs": 2, "batch_size": 8, "bf16": False, "val_min_routes": 1},
         "eval": {"workers": 1},
     },
     "paper": {

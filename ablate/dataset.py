@@ -78,10 +78,12 @@ def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
     return p
 
 
-def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1) -> Path:
+def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1,
+                      standstill: float = 0.0) -> Path:
     """A dataset in the collected format with random sensors and smooth random-curvature
     labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
-    frames (the same `frames` distinct frames, `repeat` times). Returns root."""
+    frames (the same `frames` distinct frames, `repeat` times); a `standstill` fraction of the
+    frames stands still (speed 0, waypoints at the origin). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -98,6 +100,9 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
         k, bent = curv[:, None], np.abs(curv[:, None]) > 1e-6
         wp = np.stack([np.where(bent, np.sin(k * s) / k, s), np.where(bent, (1 - np.cos(k * s)) / k, 0)],
                       -1).astype(np.float32)
+        if standstill > 0:                   # its own stream: the other arrays stay as without it
+            still = np.random.default_rng([seed, r, 99]).random(n) < standstill
+            speed[still], wp[still] = 0.0, 0.0
         arrays = {
             "camera": rng.integers(0, 256, (n, 3, H, W), dtype=np.uint8),
             "lidar": rng.integers(0, BEV_CLIP + 1, (n, 2, hb, wb), dtype=np.uint8),
@@ -269,18 +274,24 @@ class ShardDataset:
     random stream, so an epoch is the same whatever the loader's worker count.
     `ds[list_of_indices]` (`batch`) reads a whole batch at once, what the trainer's DataLoader
     asks for (a BatchSampler with `batch_size=None`): the same tensors as collating the frames
-    one by one, at a fraction of the cost.
+    one by one, at a fraction of the cost. `extra` dataset directories (on-policy data) add
+    their shards of the same `routes` after the base dataset's.
     """
 
     def __init__(self, root, routes=None, augment: YawAugment | None = None, seed: int = 0,
-                 verify: bool = True):
+                 verify: bool = True, extra=()):
         self.root = Path(root)
         self.manifest = load_manifest(self.root)
         wanted = None if routes is None else {int(r) for r in routes}
-        self.shards = [s for s in self.manifest["shards"] if wanted is None or int(s["route"]) in wanted]
+        self.shards, self.roots = [], []
+        for r in (self.root, *map(Path, extra)):           # extra datasets: their shards follow
+            for s in (self.manifest if r == self.root else load_manifest(r))["shards"]:
+                if wanted is None or int(s["route"]) in wanted:
+                    self.shards.append(s)
+                    self.roots.append(r)
         if verify:
-            for s in self.shards:
-                verify_shard(self.root, s)
+            for r, s in zip(self.roots, self.shards):
+                verify_shard(r, s)
         self.augment = augment
         self.seed = int(seed)
         self.epoch = 0
@@ -291,6 +302,11 @@ class ShardDataset:
     @property
     def routes(self) -> list[int]:
         return sorted({int(s["route"]) for s in self.shards})
+
+    def speeds(self) -> np.ndarray:
+        """[N] float32 ego speed of every frame (one small read per shard)."""
+        return np.concatenate([np.asarray(self._arrays(si)["speed"], np.float32)
+                               for si in range(len(self.shards))] or [np.zeros(0, np.float32)])
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -306,7 +322,7 @@ class ShardDataset:
     def _arrays(self, si: int) -> dict:
         m = self._maps.get(si)
         if m is None:
-            d = self.root / "shards" / self.shards[si]["name"]
+            d = self.roots[si] / "shards" / self.shards[si]["name"]
             m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in ARRAYS}
             self._maps[si] = m
         return m
@@ -369,12 +385,17 @@ class ShardDataset:
         return b
 
 
-def split_routes(manifest: dict, val_fraction: float, salt: int = 0) -> tuple[list[int], list[int]]:
+def split_routes(manifest: dict, val_fraction: float, salt: int = 0,
+                 min_routes: int = 0) -> tuple[list[int], list[int]]:
     """(train_routes, val_routes): a fixed, seeded choice of whole routes held out for
-    validation (the same for every fusion and seed of a dataset). With fewer than 2 routes,
-    or val_fraction 0, nothing is held out."""
+    validation (the same for every fusion and seed of a dataset): ceil(val_fraction x routes),
+    at least `min_routes` but never more than half of them (a validation loss on 5 routes is
+    too noisy to pick a checkpoint by). With fewer than 2 routes, or val_fraction 0, nothing is
+    held out. The permutation does not depend on the count, so a larger minimum only adds routes."""
     routes = sorted({int(s["route"]) for s in manifest["shards"]})
     n_val = int(math.ceil(len(routes) * float(val_fraction))) if val_fraction > 0 else 0
+    if n_val:
+        n_val = max(n_val, min(int(min_routes), len(routes) // 2))
     if len(routes) < 2:
         n_val = 0
     n_val = min(n_val, len(routes) - 1) if routes else 0
@@ -383,3 +404,18 @@ def split_routes(manifest: dict, val_fraction: float, salt: int = 0) -> tuple[li
     return [r for r in routes if r not in val], val
 
 
+STANDSTILL_MPS = 0.1       # a frame slower than this stands still (standstill_keep)
+
+
+def standstill_subsample(speeds: np.ndarray, keep: float, seed: int, epoch: int) -> np.ndarray:
+    """Indices of the frames an epoch trains on: every moving frame and round(keep x n) of the n
+    standing still (speed < STANDSTILL_MPS), drawn from (seed, epoch), in frame order. Nearly half
+    of the expert's frames stand still (lights, queues): they teach waiting more than driving.
+    keep = 1 gives every frame."""
+    idx = np.arange(len(speeds))
+    if keep >= 1.0:
+        return idx
+    still = np.flatnonzero(np.asarray(speeds) < STANDSTILL_MPS)
+    rng = np.random.default_rng([int(seed), int(epoch), 5151])
+    dropped = rng.permutation(still)[int(round(keep * len(still))):]
+    return np.setdiff1d(idx, dropped)

@@ -26,7 +26,8 @@ import traceback
 from pathlib import Path
 
 from ablate import config as C
-from ablate.checkpoint import CKPT, CheckpointError, load_checkpoint, model_from_checkpoint, read_sidecar
+from ablate.checkpoint import (CheckpointError, kept_checkpoint, load_checkpoint, model_from_checkpoint,
+                               read_sidecar)
 from ablate.files import (atomic_write, ensure_dir, read_json, sweep_temp_files, write_json_atomic,
                           write_text_atomic)
 from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
@@ -383,7 +384,8 @@ def summary_table(suites: dict, title: str = "") -> str:
 def add_arguments(p) -> None:
     C.add_config_arguments(p)
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--run", default=None, help="a run directory (its config.json and checkpoint.pt)")
+    g.add_argument("--run", default=None,
+                   help="a run directory (its config.json and the checkpoint train.keep names)")
     g.add_argument("--checkpoint", default=None, help="a checkpoint.pt (its config is stored inside)")
     g.add_argument("--agent", choices=[EXPERT], default=None, help="evaluate the privileged expert")
     p.add_argument("--suite", action="append", default=None,
@@ -426,7 +428,8 @@ def _target(args):
         base = run_config(run)
         if base is None:
             raise C.ConfigError(f"--run {run}: no config.json there")
-        return C.from_dict(C.RunConfig, C.merge(C.to_dict(base), over)), run / CKPT, run
+        cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(base), over))
+        return cfg, kept_checkpoint(run, cfg.train.keep), run
     if args.checkpoint:
         state = load_checkpoint(args.checkpoint)
         return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \

@@ -523,10 +523,10 @@ def _route(cfg, suite: str, index: int):
 
 
 def _agent(run: Path, cfg, corrupt):
-    from ablate.checkpoint import CKPT
+    from ablate.checkpoint import kept_checkpoint
     from ablate.corrupt import CorruptedAgent
     from ablate.evaluate import make_agent
-    agent, _ = make_agent(run / CKPT, cfg)
+    agent, _ = make_agent(kept_checkpoint(run, cfg.train.keep), cfg)
     return CorruptedAgent(agent, corrupt, cfg.eval.seed), agent.model
 
 

@@ -6,7 +6,8 @@ metadata (`ablate.config.opt`: `stage`, `named`), not from lists kept here.
 
 - dataset key: the fields whose stage is `collect` (plus the data format version);
 - training hash: fusion, seed, model, sensors, the trainer fields that change results, the
-  dataset key and the augmentation;
+  dataset key, the augmentation and the train-stage fields of data (standstill subsampling,
+  extra datasets such as on-policy data);
 - run name: `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>[-<suite version>]-s<seed>` (the
   version is left out for v1, the benchmark the first runs were named under), with `-<hash>`
   appended when any other result-relevant field differs from the preset.
@@ -58,8 +59,13 @@ def resolve_encodings(cfg):
 # the dataset
 # ---------------------------------------------------------------------------------------------
 def _section(cfg, name: str, pred) -> dict:
+    """The fields of section `name` whose metadata satisfies `pred`; a field marked
+    `omit_default` only when it differs from its default (so adding it kept existing keys)."""
+    meta = C.field_meta()
+    default = C.to_dict(getattr(C.RunConfig(), name))
     keep = set(C.keys_where(pred, name))
-    return {k: v for k, v in C.to_dict(getattr(cfg, name)).items() if k in keep}
+    return {k: v for k, v in C.to_dict(getattr(cfg, name)).items()
+            if k in keep and not (meta[f"{name}.{k}"]["omit_default"] and v == default[k])}
 
 
 def dataset_spec(cfg) -> dict:
@@ -84,10 +90,13 @@ def dataset_dir(cfg) -> Path:
 def train_spec(cfg) -> dict:
     """What determines a trained model: fusion, seed, model, sensors, trainer, data. Takes the
     config as given; `train_hash` resolves the encodings first."""
-    trainer = _section(cfg, "train", lambda m: not C.never_changes_results(m))
+    trainer = _section(cfg, "train", lambda m: m["stage"] == "train")
+    augment = ("augment", "aug_yaw_deg", "aug_prob")
+    sampling = {k: v for k, v in _section(cfg, "data", lambda m: m["stage"] == "train").items()
+                if k not in augment}
     return {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
             "sensors": C.to_dict(cfg.sensors), "train": trainer, "data": dataset_key(cfg),
-            "augment": [cfg.data.augment, cfg.data.aug_yaw_deg, cfg.data.aug_prob]}
+            "augment": [getattr(cfg.data, k) for k in augment], "sampling": sampling}
 
 
 def train_hash(cfg) -> str:

@@ -1,10 +1,11 @@
 """`ablate run`: collect -> train -> evaluate for one run, skipping stages already done.
 
 A run is (fusion, encodings, other config, seed). Its directory `results/<run-name>/` holds
-config.json, checkpoint.pt (+ checkpoint.json), curves.csv, routes/<suite>.jsonl, metrics.json
-and stages.json (the stage markers: a stage is skipped when its marker's key matches the
-current config: collect <- the dataset key, train <- the training hash and a complete
-checkpoint, evaluate:<suite> <- the checkpoint's sha256 + the agent/world/seed config).
+config.json, checkpoint.pt (+ checkpoint.json), best.pt (+ best.json: the epoch of the lowest
+validation loss, what is evaluated unless `train.keep = "last"`), curves.csv,
+routes/<suite>.jsonl, metrics.json and stages.json (the stage markers: a stage is skipped when
+its marker's key matches the current config: collect <- the dataset key, train <- the training
+hash and a complete checkpoint, evaluate:<suite> <- the checkpoint's sha256 + the agent/world/seed config).
 
 `run_name(cfg)` = `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>-s<seed>`, with `-<hash>` appended
 when any result-relevant field differs from the preset (device, worker counts and directories
@@ -78,7 +79,7 @@ def _train(cfg, run_dir: Path, stages: dict, progress: bool, log) -> dict:
 def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log) -> tuple[dict, float]:
     """The run's evaluation on `suite` with cfg's settings: in the run directory for the
     standard settings, in <run>/eval/<settings>/ for others (never over the standard one)."""
-    ckpt, out = run_dir / ck.CKPT, evaluation_dir(run_dir, cfg)
+    ckpt, out = ck.kept_checkpoint(run_dir, cfg.train.keep), evaluation_dir(run_dir, cfg)
     key = ev.eval_key(cfg, ckpt, suite)
     marker = f"evaluate:{suite}" if out == run_dir else f"evaluate:{out.name}:{suite}"
     metrics_p = out / "metrics.json"
@@ -95,6 +96,15 @@ def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log)
     seconds = round(time.time() - t0, 2)
     mark_stage(run_dir, marker, key, seconds)
     return result, seconds
+
+
+def kept_record(run_dir: Path, cfg) -> dict:
+    """What metrics.json records of the model evaluated: its sha256 and which epoch was kept."""
+    path = ck.kept_checkpoint(run_dir, cfg.train.keep)
+    side = ck.read_sidecar(path)
+    return {"checkpoint_sha256": side["sha256"],
+            "checkpoint_kept": {"file": path.name, "keep": cfg.train.keep, "epoch": side.get("epoch"),
+                                "epochs": side.get("epochs"), "val_loss": side.get("val_loss")}}
 
 
 def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -> Path:
@@ -128,7 +138,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
         "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg),
         "train_hash": train_hash(cfg),
-        "checkpoint_sha256": ck.read_sidecar(run_dir / ck.CKPT)["sha256"], "timings": timings})
+        **kept_record(run_dir, cfg), "timings": timings})
     print(ev.summary_table(results, title=f"{name}"), flush=True)
     reused = "" if collect_s is not None else "dataset reused, "
     print("timings: " + reused + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)

@@ -3,7 +3,10 @@
 AdamW on the L1 waypoint loss of the paper (eq. 2: L = sum_t ||w_t - w_t^gt||_1, averaged over
 the batch), a cosine (per step) or step schedule, bf16 autocast on CPUs with native bf16
 (AMX / AVX512-BF16) or on CUDA, a validation split by route, one checkpoint per epoch written
-atomically with a sha256 sidecar, resume from the last checkpoint, curves.csv, a progress bar
+atomically with a sha256 sidecar and best.pt (the weights of the epoch with the lowest validation
+loss, which evaluation drives by default: `train.keep`), resume from the last checkpoint,
+standstill subsampling of the training split (`data.standstill_keep`), extra datasets joining
+the training split (`data.extra`: on-policy data), curves.csv, a progress bar
 with loss and samples/s, and a clean stop on a non-finite loss that keeps the last good
 checkpoint. Checkpoints hold tensors and plain containers only and load with
 `torch.load(weights_only=True)`; a checkpoint whose sha256 differs from its sidecar is refused.
@@ -22,9 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config as C
-from ablate.checkpoint import (CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
-                               save_checkpoint)
-from ablate.dataset import DataError, ShardDataset, YawAugment, load_manifest, split_routes
+from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
+                               read_sidecar, save_checkpoint)
+from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, split_routes,
+                            standstill_subsample)
 from ablate.files import atomic_write, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.schedules import lr_factor
@@ -113,6 +117,24 @@ def write_curves(path: Path, history: list[dict]) -> None:
         w.writeheader()
         for row in history:
             w.writerow(row)
+
+
+def best_epoch(history: list[dict]) -> int:
+    """The epoch (1-based) of the lowest validation loss in `history` (the first on a tie); the
+    last epoch when no epoch has one (no validation split)."""
+    scored = [(float(r["val_loss"]), r["epoch"]) for r in history if r.get("val_loss") not in ("", None)]
+    scored = [(v, e) for v, e in scored if math.isfinite(v)]
+    return min(scored)[1] if scored else history[-1]["epoch"]
+
+
+def extra_dirs(cfg) -> list[Path]:
+    """The directories of `data.extra` (names under data_dir); a missing one is a DataError."""
+    dirs = [Path(cfg.data.data_dir) / name for name in cfg.data.extra]
+    for d in dirs:
+        if not (d / "manifest.json").exists():
+            raise DataError(f"extra dataset {d} (data.extra) has no manifest.json; make it with "
+                            f"`ablate collect --from-run RUN` or drop it from data.extra")
+    return dirs
 
 
 def resolve_device(name: str):
@@ -239,7 +261,8 @@ class Trainer:
         self.cfg, self.progress = resolve_encodings(cfg), progress
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.ckpt = self.run_dir / CKPT
+        self.ckpt, self.best = self.run_dir / CKPT, self.run_dir / BEST
+        self.best_model: dict | None = None     # weights of the best epoch so far (best_epoch)
         self.device = resolve_device(cfg.train.device)
         self.thash = train_hash(cfg)
         self.epochs = int(cfg.train.epochs)
@@ -255,16 +278,26 @@ class Trainer:
     def _load_data(self, root: Path) -> None:
         from fusions.calibration import Calibration
         cfg = self.cfg
-        self.train_routes, self.val_routes = split_routes(load_manifest(root), cfg.train.val_fraction)
+        self.train_routes, self.val_routes = split_routes(load_manifest(root), cfg.train.val_fraction,
+                                                          min_routes=cfg.train.val_min_routes)
         calib = Calibration.from_sensor_config(cfg.sensors)
         aug = YawAugment(calib, cfg.data.aug_yaw_deg, cfg.data.aug_prob) if cfg.data.augment else None
-        self.train_ds = ShardDataset(root, routes=self.train_routes, augment=aug, seed=int(cfg.seed))
+        self.train_ds = ShardDataset(root, routes=self.train_routes, augment=aug, seed=int(cfg.seed),
+                                     extra=extra_dirs(cfg))
         self.val_ds = ShardDataset(root, routes=self.val_routes, verify=True) if self.val_routes else None
         if len(self.train_ds) == 0:
             raise DataError(f"dataset {root} has no training frames")
-        n, bs = len(self.train_ds), int(cfg.train.batch_size)
+        self.speeds = self.train_ds.speeds() if cfg.data.standstill_keep < 1.0 else None
+        n, bs = len(self.frames(0)), int(cfg.train.batch_size)
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)
         self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
+
+    def frames(self, epoch: int) -> np.ndarray:
+        """The training frames of an epoch: all, or with standstill frames subsampled
+        (`data.standstill_keep`, training split only); the same count every epoch."""
+        if self.speeds is None:
+            return np.arange(len(self.train_ds))
+        return standstill_subsample(self.speeds, self.cfg.data.standstill_keep, int(self.cfg.seed), epoch)
 
     def _loader(self, ds, order=None, drop_last: bool = False):
         """Whole batches of `order` (default: the dataset's order) from `ShardDataset.batch`,
@@ -289,6 +322,7 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         self.opt.load_state_dict(state["optimizer"])
         self.history = list(state["history"])
+        self.best_model = state.get("best_model")
         self.start_epoch = int(state["epoch"])
         self.threads = int(state.get("threads") or self.threads)     # the run keeps its thread count
         torch.set_rng_state(state["rng_torch"])
@@ -304,6 +338,8 @@ class Trainer:
             loss, lr, n, dt = self.train_epoch(epoch)
             val = evaluate_loss(self.model, val_loader, self.cfg, self.device) if val_loader else float("nan")
             self._record(epoch, loss, val, lr, n, dt)
+        if self.history and not self._best_written():
+            self._save_best()          # a kill came between checkpoint.pt and best.pt
         write_curves(self.run_dir / CURVES, self.history)
         return self.ckpt
 
@@ -319,7 +355,8 @@ class Trainer:
         import torch
         self.train_ds.set_epoch(epoch)
         g = torch.Generator().manual_seed(int(self.cfg.seed) * 100003 + epoch)
-        order = torch.randperm(len(self.train_ds), generator=g).tolist()
+        frames = self.frames(epoch)
+        order = frames[torch.randperm(len(frames), generator=g).numpy()].tolist()
         loader = self._loader(self.train_ds, order, self.drop_last)
         return Prefetch(loader, self.prefetch) if self.prefetch else loader
 
@@ -370,20 +407,51 @@ class Trainer:
                "samples_per_s": round(n / max(dt, 1e-6), 2), "epoch_s": round(dt, 2),
                "threads": torch.get_num_threads()}
         self.history.append(row)
+        kept = best_epoch(self.history)
+        if kept == epoch + 1:
+            self.best_model = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         cfg, done = self.cfg, epoch + 1 >= self.epochs
         state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": self.epochs, "fusion": cfg.fusion,
                  "train_hash": self.thash, "config": C.to_dict(cfg), "model": self.model.state_dict(),
                  "optimizer": self.opt.state_dict(), "history": self.history,
                  "rng_torch": torch.get_rng_state(), "train_routes": self.train_routes,
-                 "val_routes": self.val_routes, "threads": self.threads}
+                 "val_routes": self.val_routes, "threads": self.threads,
+                 "best_epoch": kept, "best_model": self.best_model}
         side = {"epoch": epoch + 1, "epochs": self.epochs, "complete": done, "train_hash": self.thash,
                 "fusion": cfg.fusion, "threads": self.threads, "train_loss": row["train_loss"],
-                "val_loss": row["val_loss"]}
-        save_checkpoint(self.ckpt, state, side)
+                "val_loss": row["val_loss"], "best_epoch": kept}
+        save_checkpoint(self.ckpt, state, side)      # first: it holds the best weights too
+        self._save_best()
         write_curves(self.run_dir / CURVES, self.history)
         if self.progress:
             print(f"epoch {epoch + 1}/{self.epochs}: train L1 {row['train_loss']:.4f}  val L1 {val:.4f}  "
                   f"lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
+
+
+    def _best_written(self) -> bool:
+        """Whether best.pt is the one of the history so far."""
+        try:
+            side = read_sidecar(self.best) if self.best.exists() else {}
+        except CheckpointError:
+            return False
+        return (side.get("epoch") == best_epoch(self.history)
+                and side.get("after_epoch") == self.history[-1]["epoch"])
+
+    def _save_best(self) -> None:
+        """best.pt: the weights of the best epoch so far, loadable by everything that loads a
+        checkpoint (model_from_checkpoint), its sidecar naming the epoch. Derived from the
+        last checkpoint (which holds the same weights), so it can always be rewritten."""
+        if self.best_model is None:
+            return
+        kept = best_epoch(self.history)
+        row = next(r for r in self.history if r["epoch"] == kept)
+        done = self.history[-1]["epoch"] >= self.epochs
+        state = {"format": CKPT_FORMAT, "epoch": kept, "epochs": self.epochs, "fusion": self.cfg.fusion,
+                 "train_hash": self.thash, "config": C.to_dict(self.cfg), "model": self.best_model}
+        side = {"epoch": kept, "epochs": self.epochs, "complete": done, "train_hash": self.thash,
+                "fusion": self.cfg.fusion, "kept": "best", "after_epoch": self.history[-1]["epoch"],
+                "train_loss": row["train_loss"], "val_loss": row["val_loss"]}
+        save_checkpoint(self.best, state, side)
 
 
 def train(cfg, dataset_dir, run_dir, progress: bool = True, model=None,

@@ -1,0 +1,196 @@
+"""Learning to drive (issue 13): standstill subsampling, a validation split of at least ten
+routes, the best checkpoint by validation loss, lateral-offset perturbations, on-policy data."""
+
+import json
+
+import numpy as np
+import torch
+
+from ablate import checkpoint, dataset, identity, train
+from ablate import config as C
+
+
+def tiny_cfg(tmp_path, train_over=None, data_over=None):
+    t = dict({"epochs": 3, "batch_size": 8, "threads": 1, "bf16": False}, **(train_over or {}))
+    d = dict({"data_dir": str(tmp_path / "data")}, **(data_over or {}))
+    return C.preset("tiny", {"fusion": "spatial", "train": t, "data": d})
+
+
+# ---------------------------------------------------------------------------------------------
+# standstill subsampling
+# ---------------------------------------------------------------------------------------------
+def test_standstill_subsampling_keeps_every_moving_frame_and_a_seeded_share_of_the_still():
+    speeds = np.array([0.0, 3.0, 0.05, 0.0, 5.0, 0.0, 0.0, 8.0, 0.0, 0.0], np.float32)
+    assert np.array_equal(dataset.standstill_subsample(speeds, 1.0, 0, 0), np.arange(10))
+    a = dataset.standstill_subsample(speeds, 0.5, 3, 1)
+    assert {1, 4, 7} <= set(a.tolist()) and len(a) == 3 + 4          # 7 still frames -> 4 kept
+    assert np.array_equal(a, dataset.standstill_subsample(speeds, 0.5, 3, 1))   # deterministic
+    epochs = {tuple(dataset.standstill_subsample(speeds, 0.5, 3, e)) for e in range(6)}
+    assert len(epochs) > 1                              # drawn afresh each epoch, same count
+    assert len(dataset.standstill_subsample(speeds, 0.0, 3, 1)) == 3
+
+
+def test_the_trainer_subsamples_standstill_in_the_training_split_only(tmp_path):
+    cfg = tiny_cfg(tmp_path, data_over={"standstill_keep": 0.25})
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=32, standstill=0.5)
+    t = train.Trainer(cfg, ds, tmp_path / "run", progress=False)
+    still = int((t.train_ds.speeds() < dataset.STANDSTILL_MPS).sum())
+    assert still > 8
+    assert len(t.frames(0)) == len(t.train_ds) - still + round(0.25 * still)
+    assert len(t.val_ds) == 32                          # validation keeps its standstill frames
+    seen = {i for b in t._epoch_batches(0) for i in b["speed"].tolist()}
+    assert seen                                          # the epoch trains on the subsample
+    full = train.Trainer(tiny_cfg(tmp_path), ds, tmp_path / "run2", progress=False)
+    assert full.steps_per_epoch > t.steps_per_epoch
+    assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path))
+
+
+# ---------------------------------------------------------------------------------------------
+# validation split
+# ---------------------------------------------------------------------------------------------
+def _manifest(n):
+    return {"shards": [{"route": r} for r in range(n)]}
+
+
+def test_validation_holds_out_at_least_ten_routes_and_at_most_half():
+    train_r, val = dataset.split_routes(_manifest(48), 0.1, min_routes=10)
+    assert len(val) == 10 and set(train_r).isdisjoint(val) and len(train_r) == 38
+    assert dataset.split_routes(_manifest(48), 0.1, min_routes=10) == (train_r, val)   # fixed
+    old = dataset.split_routes(_manifest(48), 0.1)[1]
+    assert len(old) == 5 and set(old) <= set(val)       # the minimum only adds routes
+    assert len(dataset.split_routes(_manifest(6), 0.1, min_routes=10)[1]) == 3
+    assert len(dataset.split_routes(_manifest(200), 0.1, min_routes=10)[1]) == 20
+    assert dataset.split_routes(_manifest(48), 0.0, min_routes=10)[1] == []
+    assert C.RunConfig().train.val_min_routes == 10
+    assert "train.val_min_routes" in identity.differing_fields(
+        C.preset("quick", {"train": {"val_min_routes": 5}}))      # it names a run
+
+
+# ---------------------------------------------------------------------------------------------
+# the best checkpoint
+# ---------------------------------------------------------------------------------------------
+def _scripted_val(monkeypatch, losses):
+    it = iter(losses)
+    monkeypatch.setattr(train, "evaluate_loss", lambda *a, **k: next(it))
+
+
+def test_the_best_epoch_is_kept_next_to_the_last_and_evaluation_drives_it(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path)
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12)
+    _scripted_val(monkeypatch, [3.0, 1.0, 2.0])
+    run = tmp_path / "run"
+    train.train(cfg, ds, run, progress=False)
+    side = json.loads((run / "checkpoint.json").read_text())
+    best = json.loads((run / "best.json").read_text())
+    assert side["best_epoch"] == best["epoch"] == 2 and best["complete"] and best["val_loss"] == 1.0
+    assert checkpoint.checkpoint_complete(run, cfg)
+    assert checkpoint.kept_checkpoint(run, "best") == run / "best.pt"
+    assert checkpoint.kept_checkpoint(run, "last") == run / "checkpoint.pt"
+    model, _ = checkpoint.model_from_checkpoint(run / "best.pt")      # loads as any checkpoint
+    # the weights are those of epoch 2: the same as a run stopped there
+    _scripted_val(monkeypatch, [3.0, 1.0])
+    train.train(cfg, ds, tmp_path / "two", progress=False, stop_after_epoch=2)
+    two = checkpoint.load_checkpoint(tmp_path / "two" / "checkpoint.pt")["model"]
+    got = checkpoint.load_checkpoint(run / "best.pt")["model"]
+    assert all(torch.equal(two[k], got[k]) for k in two)
+    last = checkpoint.load_checkpoint(run / "checkpoint.pt")["model"]
+    assert not all(torch.equal(last[k], got[k]) for k in last)
+
+
+def test_a_kill_between_the_last_checkpoint_and_best_pt_is_resumed(tmp_path, monkeypatch):
+    cfg = tiny_cfg(tmp_path, {"epochs": 2})
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12)
+    _scripted_val(monkeypatch, [2.0, 1.0])
+    run = tmp_path / "run"
+    train.train(cfg, ds, run, progress=False)
+    (run / "best.pt").unlink()
+    (run / "best.json").unlink()
+    assert not checkpoint.checkpoint_complete(run, cfg)     # the pipeline trains again ...
+    train.train(cfg, ds, run, progress=False)               # ... which only writes best.pt
+    assert checkpoint.checkpoint_complete(run, cfg)
+    assert json.loads((run / "best.json").read_text())["epoch"] == 2
+
+
+def test_without_validation_the_last_epoch_is_the_best(tmp_path):
+    cfg = tiny_cfg(tmp_path, {"epochs": 2, "val_fraction": 0.0})
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=2, frames=12)
+    train.train(cfg, ds, tmp_path / "run", progress=False)
+    assert json.loads((tmp_path / "run" / "best.json").read_text())["epoch"] == 2
+
+
+def test_a_run_trained_before_best_pt_drives_its_last_checkpoint(tmp_path):
+    from ablate.perf.eval import initial_checkpoint
+    cfg = tiny_cfg(tmp_path)
+    initial_checkpoint(cfg, tmp_path)
+    assert checkpoint.kept_checkpoint(tmp_path, "best") == tmp_path / "checkpoint.pt"
+
+
+def test_keep_last_is_an_evaluation_setting_not_another_model():
+    base = C.preset("quick")
+    last = C.preset("quick", {"train": {"keep": "last"}})
+    assert identity.train_hash(base) == identity.train_hash(last)
+    assert identity.run_name(base) == identity.run_name(last)
+    assert identity.evaluation_name(last, base).startswith("keep=last")
+
+
+# ---------------------------------------------------------------------------------------------
+# lateral-offset perturbations
+# ---------------------------------------------------------------------------------------------
+def _drive_perturbed(cfg, steps=260):
+    from _scenes import clear
+    from ablate.data import Perturbations
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
+    from ablate.sim.suites import get_suite
+    env = DrivingEnv(list(get_suite("train", cfg.world))[0], cfg, sensors=False, seed=1)
+    obs, _ = env.reset(seed=1)
+    clear(env)
+    expert, perturb, lat = Expert(env), Perturbations(cfg.data, 1, float(cfg.world.sim_hz)), []
+    for k in range(steps):
+        perturb.before(k, float(obs["speed"]), expert)
+        obs, _, term, trunc, _ = env.step(perturb.apply(k, np.array(expert.act(), np.float32)))
+        lat.append(expert._window(env.ego.speed).ego_lat)
+        if term or trunc:
+            break
+    return perturb, np.array(lat)
+
+
+def test_a_lateral_offset_moves_the_expert_over_and_it_steers_back():
+    plain = C.preset("tiny")
+    cfg = C.preset("tiny", {"data": {"perturb_every_s": 3.0, "perturb_lateral_m": 1.5, "perturb_steer": 0.0}})
+    perturb, lat = _drive_perturbed(cfg)
+    _, ref = _drive_perturbed(plain)
+    assert perturb.kinds == ["lateral"] and perturb.bursts
+    n = min(len(lat), len(ref))
+    away = np.abs(lat[:n] - ref[:n])
+    inside = [away[a:b].max() for a, b in perturb.bursts if b < n]
+    assert max(inside) > 0.9                            # moved over by about the drawn shift
+    a, b = perturb.bursts[0]
+    assert away[:a].max() < 1e-6                         # the same drive until the first burst
+    # back towards its plan 2-3 s later (unless it waits at a light meanwhile: one burst suffices)
+    starts = [a for a, _ in perturb.bursts[1:]] + [n]
+    assert any(away[b + 20:b + 30].max() < 0.5 * away[a:b + 1].max()
+               for (a, b), nxt in zip(perturb.bursts, starts) if b + 30 < nxt)
+
+
+def test_lateral_offsets_are_off_and_leave_the_dataset_keys_as_they_were():
+    cfg = C.preset("quick")
+    from ablate.data import Perturbations
+    assert Perturbations(cfg.data, 0, 10.0).kinds == ["steer"]
+    assert not {"perturb_lateral_m", "perturb_lateral_s"} & set(identity.dataset_spec(cfg)["data"])
+    on = C.preset("quick", {"data": {"perturb_lateral_m": 1.0}})
+    assert identity.dataset_spec(on)["data"]["perturb_lateral_m"] == 1.0
+    assert identity.dataset_key(on) != identity.dataset_key(cfg)
+    assert "standstill_keep" not in identity.dataset_spec(cfg)["data"]     # a training setting
+
+
+# ---------------------------------------------------------------------------------------------
+# the speed input on the command line
+# ---------------------------------------------------------------------------------------------
+def test_the_speed_input_is_accepted_on_the_command_line():
+    import argparse
+    p = argparse.ArgumentParser()
+    C.add_config_arguments(p)
+    cfg = C.from_args(p.parse_args(["--preset", "tiny", "--set", "model.use_speed=true"]))
+    assert cfg.model.use_speed is True
+    assert identity.run_name(cfg) != identity.run_name(C.preset("tiny"))
