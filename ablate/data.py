@@ -93,8 +93,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         while True:
             if n_steps % frame_every == 0:
                 frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid))
-            action = perturb.apply(n_steps, float(np.asarray(obs["speed"])),
-                                   np.array(expert.act(), np.float32))
+            perturb.before(n_steps, float(np.asarray(obs["speed"])), expert)
+            action = perturb.apply(n_steps, np.array(expert.act(), np.float32))
             env.set_sensors((n_steps + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)
             n_steps += 1
@@ -124,24 +124,40 @@ def _frame(obs, pose, t: float, rid: int) -> dict:
 
 
 class Perturbations:
-    """Steering perturbations of the expert (off unless `data.perturb_every_s > 0`): bursts of
-    added steering at exponential intervals while moving; the expert recovers from them."""
+    """Perturbations of the expert (off unless `data.perturb_every_s > 0`): bursts at exponential
+    intervals while moving, each of one kind drawn from those switched on: added steering
+    (`perturb_steer`) or a lateral offset of the expert's plan (`perturb_lateral_m`: its lateral
+    target shifted for `perturb_lateral_s`, then it steers back). The frames whose input or
+    labels meet a burst are dropped; the recovery after it is kept."""
 
     def __init__(self, data_cfg, seed: int, sim_hz: float):
         self.every, self.cfg, self.sim_hz = float(data_cfg.perturb_every_s), data_cfg, sim_hz
+        self.kinds = [k for k, size in (("steer", data_cfg.perturb_steer),
+                                        ("lateral", data_cfg.perturb_lateral_m)) if size > 0]
+        if not self.kinds:
+            self.every = 0.0
         self.rng = np.random.default_rng([int(seed), 4242])
         self.bursts: list[tuple[int, int]] = []          # (first step, end step)
         self.next_t = 3.0 + self.rng.exponential(self.every) if self.every > 0 else float("inf")
-        self.end, self.offset = -1, 0.0
+        self.end, self.offset, self.kind = -1, 0.0, "steer"
 
-    def apply(self, step: int, speed: float, action: np.ndarray) -> np.ndarray:
+    def before(self, step: int, speed: float, expert) -> None:
+        """Before the expert plans step `step`: start a burst when one is due, and shift the
+        expert's lateral plan while a lateral burst lasts."""
         if step / self.sim_hz >= self.next_t and speed > 2.0:
-            self.end = step + max(1, int(round(self.cfg.perturb_s * self.sim_hz)))
-            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.5, 1.0)
-                                * self.cfg.perturb_steer)
+            # one kind: no draw, so the steering-only stream is the one it always was
+            self.kind = self.kinds[0] if len(self.kinds) == 1 else str(self.rng.choice(self.kinds))
+            size, seconds = ((self.cfg.perturb_steer, self.cfg.perturb_s) if self.kind == "steer"
+                             else (self.cfg.perturb_lateral_m, self.cfg.perturb_lateral_s))
+            self.end = step + max(1, int(round(seconds * self.sim_hz)))
+            self.offset = float(self.rng.choice([-1.0, 1.0]) * self.rng.uniform(0.5, 1.0) * size)
             self.bursts.append((step, self.end))
             self.next_t = self.end / self.sim_hz + self.rng.exponential(self.every)
-        if step < self.end:
+        expert.lateral_shift = self.offset if self.kind == "lateral" and step < self.end else 0.0
+
+    def apply(self, step: int, action: np.ndarray) -> np.ndarray:
+        """The expert's action with the added steering of a steering burst."""
+        if self.kind == "steer" and step < self.end:
             action[1] = float(np.clip(action[1] + self.offset, -1.0, 1.0))
         return action
 

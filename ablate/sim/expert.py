@@ -133,6 +133,10 @@ class Expert:
         self.reset()
 
     def reset(self) -> None:
+        #: a shift (metres, the sign of the planned offsets) of the whole lateral plan: the
+        #: lateral-offset perturbations of data collection set it for a burst, then clear it,
+        #: and the expert steers back to its plan like from any other offset
+        self.lateral_shift = 0.0
         self.zones = []          # avoidance zones: [s_a, s_b, offset, started]
         self.committed = set()   # stop-line indices where it decided to go on yellow
         self.committed_changes = {}   # route lane changes under way -> route s of the commitment
@@ -262,7 +266,7 @@ class Expert:
             mask = S >= S[k_c] - 22.0
             off = np.where(mask, keep, off)
             hold_gap = float(S[k_c] + 8.0 - ego_s - EgoVehicle.LENGTH / 2)
-        return off, hold_gap
+        return off + self.lateral_shift, hold_gap
 
     def _zone_profile(self, z: list, path: "_Path"):
         """The offset profile of one avoidance zone, or None while its target lane is not free
