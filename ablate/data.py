@@ -364,9 +364,16 @@ def add_arguments(p) -> None:
                    help="check every shard's checksum of an existing dataset and "
                         "re-collect the routes whose shards are missing or corrupt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--from-run", default=None, metavar="RUN",
+                   help="on-policy data instead: RUN's model drives its training routes, the expert "
+                        "labels the states it visits (ablate/onpolicy.py); prints the data.extra to "
+                        "train with")
 
 
 def main(args) -> int:
+    if args.from_run:
+        from ablate import onpolicy
+        return onpolicy.main(args)
     extra = {"data": {"data_dir": args.data_dir}} if args.data_dir else {}
     cfg = C.from_args(args, **extra)
     t0 = time.time()

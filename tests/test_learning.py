@@ -4,6 +4,7 @@ routes, the best checkpoint by validation loss, lateral-offset perturbations, on
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from ablate import checkpoint, dataset, identity, train
@@ -194,3 +195,62 @@ def test_the_speed_input_is_accepted_on_the_command_line():
     cfg = C.from_args(p.parse_args(["--preset", "tiny", "--set", "model.use_speed=true"]))
     assert cfg.model.use_speed is True
     assert identity.run_name(cfg) != identity.run_name(C.preset("tiny"))
+
+
+# ---------------------------------------------------------------------------------------------
+# on-policy data
+# ---------------------------------------------------------------------------------------------
+def test_the_expert_label_of_a_copy_is_the_drive_the_expert_makes_and_leaves_the_env_alone():
+    from ablate.data import _pose, future_waypoints
+    from ablate.onpolicy import expert_label
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
+    from ablate.sim.suites import get_suite
+    cfg = C.preset("tiny")
+    env = DrivingEnv(list(get_suite("train", cfg.world))[0], cfg, sensors=False, seed=3)
+    _, info = env.reset(seed=3)
+    expert = Expert(env)
+    for _ in range(30):
+        _, _, _, _, info = env.step(expert.act())
+    before = (env.t, env.ego.position.copy(), len(env.actors.vehicles))
+    label = expert_label(env, expert, 5, 4)
+    assert (env.t, len(env.actors.vehicles)) == (before[0], before[2])
+    assert np.array_equal(env.ego.position, before[1])
+    poses = [_pose(info)]
+    for _ in range(20):
+        _, _, _, _, info = env.step(expert.act())
+        poses.append(_pose(info))
+    assert np.allclose(label, future_waypoints(np.array(poses), 0, 5, 4), atol=1e-5)
+
+
+def test_on_policy_data_of_an_untrained_model_merges_with_the_base_data_and_trains(tmp_path):
+    from ablate import data, onpolicy
+    from ablate.files import write_json_atomic
+    from ablate.perf.eval import initial_checkpoint
+    cfg = C.preset("tiny", {"world": {"train_routes": 3, "route_length_m": 60.0},
+                            "data": {"data_dir": str(tmp_path / "data")},
+                            "train": {"epochs": 1, "threads": 1, "batch_size": 8}})
+    base = data.collect(cfg, progress=False, workers=1)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_json_atomic(run / "config.json", C.to_dict(cfg))
+    initial_checkpoint(cfg, run)
+    root = onpolicy.collect_onpolicy(cfg, run, progress=False, max_steps=40)
+    man = dataset.load_manifest(root)
+    train_routes = onpolicy.training_routes(cfg)
+    assert len(train_routes) == 2 and {r["route"] for r in man["routes"]} == set(train_routes)
+    assert man["n_frames"] > 0 and root.name.startswith("onpolicy-")
+    assert onpolicy.collect_onpolicy(cfg, run, progress=False, max_steps=40) == root    # cached
+    merged = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"data": {"extra": [root.name]}}))
+    assert identity.train_hash(merged) != identity.train_hash(cfg)
+    assert identity.run_name(merged) != identity.run_name(cfg)
+    assert identity.dataset_key(merged) == identity.dataset_key(cfg)      # the base data is reused
+    t = train.Trainer(merged, base, tmp_path / "merged", progress=False)
+    alone = train.Trainer(cfg, base, tmp_path / "alone", progress=False)
+    assert len(t.train_ds) == len(alone.train_ds) + man["n_frames"]
+    assert len(t.val_ds) == len(alone.val_ds)                   # validation stays the expert's
+    loss, _, n, _ = t.train_epoch(0, limit=1)
+    assert n > 0 and np.isfinite(loss)
+    missing = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"data": {"extra": ["onpolicy-nothing"]}}))
+    with pytest.raises(dataset.DataError, match="collect --from-run"):
+        train.Trainer(missing, base, tmp_path / "missing", progress=False)
