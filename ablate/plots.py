@@ -12,6 +12,9 @@
   95% interval (ablate.stats.method_ci); read from each run's clean evaluation and its
   corrupted evaluations in ``<run>/eval/`` (``ablate table --robustness``, docs/robustness.md).
 
+* ``learning`` — one figure per method: training and validation loss per epoch of each run
+  (seeds overlaid, from its curves.csv), the epoch evaluation drives (best.pt) marked; drawn
+  for the run directories read (a CSV source has no curves).
 Every figure is written as PNG and PDF, by default next to the results read (see `out_dir`).
 """
 
@@ -271,10 +274,68 @@ def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_
     return save(fig, out_base, header)
 
 
+def learning_runs(res: R.Results) -> dict:
+    """method -> [(seed, run directory)] of the runs read that have a curves.csv."""
+    out: dict = {}
+    rows = res.runs.drop_duplicates("run") if not res.runs.empty else res.runs
+    for _, r in rows.iterrows():
+        d = Path(str(r.get("source", "")))
+        if (d / "curves.csv").is_file():
+            out.setdefault(r["method"], []).append((r["seed"], d))
+    return out
+
+
+def read_curves(run_dir: Path):
+    """(epochs, train losses, val losses (NaN where none), the kept epoch or None) of a run."""
+    import csv
+    import json
+    with open(Path(run_dir) / "curves.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    num = lambda v: float(v) if v not in ("", None) else np.nan      # noqa: E731
+    epochs = np.array([int(r["epoch"]) for r in rows])
+    kept = None
+    for name, key in (("best.json", "epoch"), ("checkpoint.json", "best_epoch")):
+        p = Path(run_dir) / name
+        if kept is None and p.is_file():
+            kept = json.loads(p.read_text()).get(key)
+    return (epochs, np.array([num(r["train_loss"]) for r in rows]),
+            np.array([num(r["val_loss"]) for r in rows]), kept)
+
+
+def plot_learning(runs: list, out_base, title: str, header=None) -> list[Path]:
+    """Training (dashed) and validation (solid) L1 per epoch of each (seed, run dir), one colour
+    per seed; the kept epoch is a ring on the validation curve."""
+    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    for i, ((seed, d), c) in enumerate(zip(sorted(runs, key=lambda x: str(x[0])), _colors(len(runs)))):
+        ep, tr, va, kept = read_curves(d)
+        ax.plot(ep, tr, "--", color=c, label=f"seed {seed} train")
+        if np.isfinite(va).any():
+            ax.plot(ep, va, "-o", color=c, ms=3, label=f"seed {seed} val")
+        if kept in set(ep.tolist()):
+            k = int(np.flatnonzero(ep == kept)[0])
+            y = va[k] if np.isfinite(va[k]) else tr[k]
+            ax.plot([kept], [y], "o", mfc="none", mec="k", ms=10, label=None if i else "kept epoch")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("L1 waypoint loss (eq. 2)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save(fig, out_base, header)
+
+
+def _learning(res, out, labels, header) -> list[Path]:
+    written = []
+    for method, runs in learning_runs(res).items():
+        safe = str(method).replace(",", "_").replace("=", "-")
+        title = f"learning curves: {labels.get(method, method)}"
+        written += plot_learning(runs, out / f"learning_{safe}", title, header)
+    return written
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
     parser.add_argument("--kind", default="all",
-                        choices=("all", "infractions", "scores", "weather", "robustness"),
+                        choices=("all", "infractions", "scores", "weather", "robustness", "learning"),
                         help="robustness: DS per corruption from the runs' corrupted evaluations "
                              "(with all: drawn when there are any)")
     parser.add_argument("--suite", default="longest6")
@@ -307,6 +368,8 @@ def _plots(res, args, labels, header) -> list[Path]:
             print(f"ablate plot: skipping the weather plot: {e}", file=sys.stderr)
     if args.kind in ("all", "robustness"):
         written += _robustness(args, methods, labels, header, out)
+    if args.kind in ("all", "learning"):
+        written += _learning(res, out, labels or {}, header)
     return written
 
 

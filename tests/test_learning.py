@@ -254,3 +254,25 @@ def test_on_policy_data_of_an_untrained_model_merges_with_the_base_data_and_trai
     missing = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"data": {"extra": ["onpolicy-nothing"]}}))
     with pytest.raises(dataset.DataError, match="collect --from-run"):
         train.Trainer(missing, base, tmp_path / "missing", progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# learning curves
+# ---------------------------------------------------------------------------------------------
+def test_ablate_plot_draws_a_learning_curve_per_method_with_the_kept_epoch(tmp_path, capsys):
+    from _runs import make_results
+    from ablate import plots as P
+    from ablate.cli import main
+    root = make_results(tmp_path / "res")
+    for i, d in enumerate(sorted(root.glob("spatial-pe_default-se_default-*"))):
+        rows = ["epoch,train_loss,val_loss,lr,samples_per_s,epoch_s,threads"]
+        rows += [f"{e},{3.0 / e},{2.0 + (e - 2 - i) ** 2 * 0.1},0.001,10,1,1" for e in range(1, 5)]
+        (d / "curves.csv").write_text("\r\n".join(rows) + "\r\n")
+        (d / "best.json").write_text(json.dumps({"epoch": 2 + i}))
+    ep, tr, va, kept = P.read_curves(d)
+    assert list(ep) == [1, 2, 3, 4] and kept == 3 and va.argmin() + 1 == kept
+    out = tmp_path / "plots"
+    assert main(["plot", str(root), "--kind", "learning", "--out-dir", str(out)]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert len(names) == 2 and names[0].startswith("learning_spatial") and names[0].endswith(".pdf")
+    assert (out / names[1]).read_bytes()[:4] == b"\x89PNG"
