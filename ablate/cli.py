@@ -18,7 +18,7 @@ from ablate.files import FileError
 COMMANDS = {
     "run": ("ablate.pipeline", "collect -> train -> evaluate one run"),
     "sweep": ("ablate.sweep", "an ablation grid on a process pool or on Ray"),
-    "collect": ("ablate.data", "expert data collection into shards"),
+    "collect": ("ablate.collect", "expert data collection into shards (or on-policy data, --from-run)"),
     "train": ("ablate.train", "train a model on a collected dataset"),
     "evaluate": ("ablate.evaluate", "closed-loop evaluation of a checkpoint or the expert"),
     "table": ("ablate.tables", "LaTeX / Markdown Tables I and II from results"),
