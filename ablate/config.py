@@ -99,6 +99,11 @@ def _eval_suites():
     return tuple(s for s in SUITES if s != "train")
 
 
+def _suite_versions():
+    from ablate.sim.suites import VERSIONS
+    return VERSIONS
+
+
 POS = {"ge": 0}            # a count that may be zero
 ONE = {"ge": 1}            # a count of at least one
 FRACTION = {"ge": 0.0, "le": 1.0}
@@ -168,7 +173,7 @@ class WorldConfig:
     sim_hz: int = opt(10, "simulation and control frequency, Hz", ge=1, le=100)
     suite_version: str = opt("v2", "benchmark version: v2 = leaderboard scoring, contact physics and the "
                              "scenarios that need each sensor; v1 = the first benchmark (docs/benchmark.md)",
-                             named=True, choices=("v1", "v2"))
+                             named=True, choices=_suite_versions)
 
 
 @dataclass

@@ -5,6 +5,7 @@ ratios, because these machines are noisy; none of them is a unit test.
 """
 
 import importlib
+import os
 
 BENCHES = {
     "model": "ablate.perf.model",
@@ -13,6 +14,11 @@ BENCHES = {
     "sensors": "ablate.perf.sensors",
     "eval": "ablate.perf.eval",
 }
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages (rounded), recorded with every measurement."""
+    return [round(x, 2) for x in os.getloadavg()]
 
 
 def add_arguments(p):

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import time
+
+from ablate.perf import load_average
 
 
 def add_arguments(p) -> None:
@@ -107,7 +108,7 @@ def main(args) -> int:
     rows = [median_run(runs) | {"rtf_rounds": [round(r["rtf"], 2) for r in runs]} for runs in ours.values()]
     out = {"stock_highway_fast_v0": stock, "ours_expert": rows[0], "rtf_ratio": rows[0]["rtf"] / stock["rtf"],
            "target_rtf": 10.0, "meets_target": all(r["rtf"] >= 10.0 for r in rows),
-           "load_average": [round(x, 2) for x in os.getloadavg()]}
+           "load_average": load_average()}
     if len(rows) > 1:
         out["versions"] = rows
     if args.json:
@@ -126,4 +127,3 @@ def main(args) -> int:
     print(f"ratio ours/stock real-time factor: {out['rtf_ratio']:.2f}; target ours >= 10x real time: "
           f"{'met' if out['meets_target'] else 'NOT met'} (load average {out['load_average']})")
     return 0
-

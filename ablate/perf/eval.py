@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ablate.perf import load_average
+
 TARGET_RATIO = 2.0
 PATHS = ("batch1", "batched")
 
@@ -155,7 +157,7 @@ def run(cfg, ckpt, n_routes: int, rounds: int, batch: int, progress=print) -> di
             "target_ratio": TARGET_RATIO, "meets_target": statistics.median(ratios) >= TARGET_RATIO,
             "score": {p: {k: round(scores[p][k], 3) for k in ("DS", "RC", "IS")} for p in PATHS},
             "identical_records": _same_records(rows["batch1"][0]["records"], rows["batched"][0]["records"]),
-            "load_avg": list(os.getloadavg()), "cpus": os.cpu_count()}
+            "load_avg": load_average(), "cpus": os.cpu_count()}
 
 
 def _by_route(records) -> list:

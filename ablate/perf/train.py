@@ -17,6 +17,7 @@ import tempfile
 from pathlib import Path
 
 from ablate import config
+from ablate.perf import load_average
 
 TARGET_RATIO = 0.9                 # trainer / model samples/s at quick, default precision
 DEFAULT_FUSIONS = "late,transfuser,spatial"
@@ -124,13 +125,6 @@ def format_table(results) -> str:
         lines.append(f"{r['fusion']:<12} {r['precision']:>9} {r['prefetch']:>8} {r['model']:>9.0f} "
                      f"{r['trainer']:>10.0f} {r['ratio']:>6.2f}")
     return "\n".join(lines)
-
-
-def load_average() -> list[float]:
-    try:
-        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
-    except OSError:
-        return []
 
 
 def run(args, cfg, depths) -> list[dict]:
