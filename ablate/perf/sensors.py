@@ -13,6 +13,8 @@ import json
 import os
 import time
 
+from ablate.perf import load_average
+
 TARGET_MS = 5.0
 CONDITIONS = [("clear", "noon"), ("hard_rain", "dusk"), ("fog", "morning"), ("wet", "night"),
               ("cloudy", "sunset"), ("mid_rain", "dawn")]
@@ -65,7 +67,7 @@ def measure(preset: str, frames: int = 60) -> dict:
             "camera_ms": round(cam_ms, 3), "lidar_bev_ms": round(lidar_ms, 3),
             "lidar_points_ms": round(points_ms, 3),
             "camera_cpu_ms": round(cam_cpu, 3), "lidar_bev_cpu_ms": round(lidar_cpu, 3),
-            "lidar_points_cpu_ms": round(points_cpu, 3), "load_avg_1m": round(os.getloadavg()[0], 2),
+            "lidar_points_cpu_ms": round(points_cpu, 3), "load_avg_1m": load_average()[0],
             "cpus": os.cpu_count()}
 
 
