@@ -411,15 +411,13 @@ class Trainer:
         if kept == epoch + 1:
             self.best_model = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         cfg, done = self.cfg, epoch + 1 >= self.epochs
-        state = {"format": CKPT_FORMAT, "epoch": epoch + 1, "epochs": self.epochs, "fusion": cfg.fusion,
-                 "train_hash": self.thash, "config": C.to_dict(cfg), "model": self.model.state_dict(),
-                 "optimizer": self.opt.state_dict(), "history": self.history,
-                 "rng_torch": torch.get_rng_state(), "train_routes": self.train_routes,
-                 "val_routes": self.val_routes, "threads": self.threads,
+        state = {"format": CKPT_FORMAT, **self._identity(epoch + 1), "config": C.to_dict(cfg),
+                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                 "history": self.history, "rng_torch": torch.get_rng_state(),
+                 "train_routes": self.train_routes, "val_routes": self.val_routes, "threads": self.threads,
                  "best_epoch": kept, "best_model": self.best_model}
-        side = {"epoch": epoch + 1, "epochs": self.epochs, "complete": done, "train_hash": self.thash,
-                "fusion": cfg.fusion, "threads": self.threads, "train_loss": row["train_loss"],
-                "val_loss": row["val_loss"], "best_epoch": kept}
+        side = {**self._identity(epoch + 1), "complete": done, "threads": self.threads,
+                "train_loss": row["train_loss"], "val_loss": row["val_loss"], "best_epoch": kept}
         save_checkpoint(self.ckpt, state, side)      # first: it holds the best weights too
         self._save_best()
         write_curves(self.run_dir / CURVES, self.history)
@@ -427,6 +425,9 @@ class Trainer:
             print(f"epoch {epoch + 1}/{self.epochs}: train L1 {row['train_loss']:.4f}  val L1 {val:.4f}  "
                   f"lr {lr:.2e}  {row['samples_per_s']:.0f} samples/s  {dt:.0f} s", file=sys.stderr)
 
+    def _identity(self, epoch: int) -> dict:
+        """What a checkpoint and its sidecar both say of themselves."""
+        return {"epoch": epoch, "epochs": self.epochs, "fusion": self.cfg.fusion, "train_hash": self.thash}
 
     def _best_written(self) -> bool:
         """Whether best.pt is the one of the history so far."""
@@ -446,11 +447,11 @@ class Trainer:
         kept = best_epoch(self.history)
         row = next(r for r in self.history if r["epoch"] == kept)
         done = self.history[-1]["epoch"] >= self.epochs
-        state = {"format": CKPT_FORMAT, "epoch": kept, "epochs": self.epochs, "fusion": self.cfg.fusion,
-                 "train_hash": self.thash, "config": C.to_dict(self.cfg), "model": self.best_model}
-        side = {"epoch": kept, "epochs": self.epochs, "complete": done, "train_hash": self.thash,
-                "fusion": self.cfg.fusion, "kept": "best", "after_epoch": self.history[-1]["epoch"],
-                "train_loss": row["train_loss"], "val_loss": row["val_loss"]}
+        state = {"format": CKPT_FORMAT, **self._identity(kept), "config": C.to_dict(self.cfg),
+                 "model": self.best_model}
+        side = {**self._identity(kept), "complete": done, "kept": "best",
+                "after_epoch": self.history[-1]["epoch"], "train_loss": row["train_loss"],
+                "val_loss": row["val_loss"]}
         save_checkpoint(self.best, state, side)
 
 
