@@ -35,7 +35,7 @@ import numpy as np
 
 from ablate import config as C
 from ablate.config import WAYPOINT_DT
-from ablate.dataset import ARRAYS, DataError, load_manifest, verify_shard, write_manifest, write_shard
+from ablate.dataset import DataError, load_manifest, verify_shard, write_manifest, write_route_shard
 from ablate.files import sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_spec
 from ablate.sim.sensors import BEV_CLIP
@@ -66,6 +66,11 @@ def _pose(info) -> tuple[float, float, float]:
 STUCK_MARGIN_S = 2.0     # frames this long after the last progress of a blocked route are kept
 
 
+def collection_seed(rid: int) -> int:
+    """The traffic seed of training route `rid` when data is collected on it (expert or on-policy)."""
+    return 1000 + int(rid)
+
+
 def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     """Drive one training route with the expert, write its shards and its marker; returns the
     marker dict. Deterministic for (route, seed).
@@ -78,7 +83,7 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     from ablate.sim.expert import Expert
 
     root, rid = Path(root), int(route.index)
-    seed = 1000 + rid if seed is None else seed
+    seed = collection_seed(rid) if seed is None else seed
     sim_hz = float(cfg.world.sim_hz)
     frame_every = max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
     perturb = Perturbations(cfg.data, seed, sim_hz)
@@ -210,8 +215,7 @@ class RouteFrames:
     def _flush(self, final: bool) -> None:
         while len(self.buf) >= self.shard_frames or (final and self.buf):
             chunk, self.buf = self.buf[:self.shard_frames], self.buf[self.shard_frames:]
-            arrays = {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}
-            self.shards.append(write_shard(self.root, f"r{self.rid:04d}_{len(self.shards):03d}", arrays))
+            self.shards.append(write_route_shard(self.root, self.rid, len(self.shards), chunk))
 
     def finish(self, blocked: bool, margin_steps: float) -> None:
         """Keep the rest unless it is the final standstill of a blocked route; frames without a

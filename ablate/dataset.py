@@ -52,6 +52,12 @@ def write_shard(root: Path, name: str, arrays: dict) -> dict:
     return {"name": name, "n_frames": int(len(arrays["speed"])), "sha256": shas}
 
 
+def write_route_shard(root: Path, rid: int, index: int, frames: list[dict]) -> dict:
+    """Frames of route `rid` (dicts holding every key of ARRAYS) stacked into its index-th shard
+    (`r<rid>_<index>`); returns the manifest entry."""
+    return write_shard(root, f"r{rid:04d}_{index:03d}", {k: np.stack([f[k] for f in frames]) for k in ARRAYS})
+
+
 def verify_shard(root: Path, entry: dict) -> None:
     """Raise DataError naming the shard file whose checksum does not match the manifest."""
     d = Path(root) / "shards" / entry["name"]

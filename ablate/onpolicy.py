@@ -29,8 +29,8 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import ARRAYS, _frame, _pose, _route_done, future_waypoints
-from ablate.dataset import load_manifest, split_routes, write_manifest, write_shard
+from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
+from ablate.dataset import load_manifest, split_routes, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_key, short_hash
 
@@ -67,13 +67,13 @@ def expert_label(env, expert, wp_step: int, T: int) -> np.ndarray | None:
 
 def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None) -> dict:
     """Drive one route with the model, label its frames with the expert, write its shards and
-    marker; returns the marker. The traffic seed is the expert collection's (1000 + route)."""
+    marker; returns the marker. The traffic seed is the expert collection's (`collection_seed`)."""
     from ablate.evaluate import make_agent
     from ablate.sim.env import DrivingEnv
     from ablate.sim.expert import Expert
 
     rid, sim_hz = int(route.index), float(cfg.world.sim_hz)
-    seed, frame_every = 1000 + rid, max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
+    seed, frame_every = collection_seed(rid), max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
     wp_step, T = max(1, int(round(WAYPOINT_DT * sim_hz))), int(cfg.model.n_waypoints)
     agent, _ = make_agent(ckpt, cfg)
     env = DrivingEnv(route, cfg, sensors=True, seed=seed)
@@ -101,9 +101,7 @@ def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None
         env.close()
     size = int(cfg.data.shard_frames)
     for i in range(0, len(frames), size):
-        chunk = frames[i:i + size]
-        shards.append(write_shard(root, f"r{rid:04d}_{len(shards):03d}",
-                                  {k: np.stack([f[k] for f in chunk]) for k in ARRAYS}))
+        shards.append(write_route_shard(root, rid, len(shards), frames[i:i + size]))
     marker = {"route": rid, "map_name": route.map_name, "weather": route.weather, "daylight": route.daylight,
               "length_m": float(route.length_m), "status": status, "n_steps": n, "n_frames": len(frames),
               "n_unlabelled": unlabelled, "wall_s": round(time.time() - t0, 2), "shards": shards}
