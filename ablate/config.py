@@ -32,21 +32,23 @@ WAYPOINT_DT = 0.5
 #: a table are all derived from these tags, nowhere else.
 STAGES = ("collect", "train", "evaluate")
 _SECTION = object()        # "the stage of the field's section" (its STAGE class attribute)
+NO_LEGACY = object()       # a field that existed from the start (see `opt`'s `legacy`)
 
 
 def opt(default, help: str, *, stage=_SECTION, named: bool = False, choices=None, ge=None, gt=None,
         le=None, length: int | None = None, codec: dict | None = None, check=None,
-        omit_default: bool = False):
+        legacy=NO_LEGACY):
     """A dataclass field with a help line and what validation and run identity need:
     `stage` (see STAGES), `named` (spelled out in the readable run name), `choices` (a tuple, or
     a zero-argument callable for vocabularies owned elsewhere), bounds `ge`/`gt`/`le` (applied to
     each item of a list), a list `length`, a `codec` {value in code: serialised form} for a
     field whose config.json spelling differs from its Python value, and a `check(item)` that
-    raises ConfigError for vocabularies too open for `choices`. `omit_default` marks a field added
-    after datasets were collected: it enters the dataset key only when set away from its default,
-    so the keys of the datasets already collected stay. Lists are copied per instance."""
+    raises ConfigError for vocabularies too open for `choices`. `legacy` marks a field added after
+    runs and datasets existed with the value that reproduces them: a config.json without the field
+    reads as it, and run identity (dataset key, training hash) leaves the field out at that value,
+    so the keys made before the field existed stay. Lists are copied per instance."""
     meta = {"help": help, "stage": stage, "named": named, "choices": choices, "ge": ge, "gt": gt, "le": le,
-            "length": length, "codec": codec, "check": check, "omit_default": omit_default}
+            "length": length, "codec": codec, "check": check, "legacy": legacy}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -196,15 +198,15 @@ class DataConfig:
     perturb_lateral_m: float = opt(0.0, "lateral-offset perturbations: the expert's lateral target shifted "
                                         "by up to this many metres for a burst, then it steers back "
                                         "(0 = off; a second kind next to the steering bursts)",
-                                   ge=0.0, le=5.0, omit_default=True)
+                                   ge=0.0, le=5.0, legacy=0.0)
     perturb_lateral_s: float = opt(2.0, "duration of a lateral-offset perturbation, seconds", gt=0.0,
-                                   omit_default=True)
+                                   legacy=2.0)
     standstill_keep: float = opt(1.0, "fraction of the training frames with ego speed < 0.1 m/s kept, "
                                       "drawn per epoch from the seed (validation keeps all); 1.0 = all",
-                                 stage="train", **FRACTION)
+                                 stage="train", legacy=1.0, **FRACTION)
     extra: list = opt([], "extra datasets (names under data_dir, e.g. onpolicy-<key> from `ablate collect "
                           "--from-run`) whose frames of the training routes join the training split",
-                      stage="train")
+                      stage="train", legacy=[])
     data_dir: str = opt("data", "root of the cached datasets (one directory per data config)",
                         stage=None)
 
@@ -218,7 +220,8 @@ class TrainConfig:
     weight_decay: float = opt(1e-2, "AdamW weight decay", ge=0.0)
     val_fraction: float = opt(0.1, "fraction of routes held out for validation", ge=0.0, le=0.5)
     val_min_routes: int = opt(10, "at least this many routes held out for validation when val_fraction > 0 "
-                                  "(never more than half the routes)", **POS)
+                                  "(never more than half the routes; 0 = ceil(val_fraction x routes) "
+                                  "alone, as before the field existed)", legacy=0, **POS)
     keep: str = opt("best", "the checkpoint evaluation drives: best (the epoch of the lowest validation "
                             "loss; the last without validation) | last", stage="evaluate",
                     choices=("best", "last"))
@@ -386,6 +389,11 @@ def _check_value(key: str, value, meta: dict) -> None:
                               f"(known: {', '.join(map(str, choices))})")
 
 
+def legacy_values() -> dict:
+    """{"section.field": value} of every field declared with a `legacy` value."""
+    return {k: m["legacy"] for k, m in field_meta().items() if m["legacy"] is not NO_LEGACY}
+
+
 def from_dict(cls, data: dict, prefix: str = ""):
     """Build dataclass `cls` from a (possibly partial) nested dict, strictly: unknown keys, wrong
     types and values outside a field's declared range or choices raise ConfigError naming the key."""
@@ -522,11 +530,31 @@ def parse_set(items: list[str]) -> dict:
     return out
 
 
+#: The benchmark version of the runs made before the version was a setting.
+LEGACY_SUITE_VERSION = "v1"
+
+
+def as_written_then(raw: dict) -> dict:
+    """A run's config.json as the code that wrote it meant it: runs made before `eval.seed`
+    existed drove their evaluation traffic with the training seed, one route at a time; runs
+    made before `world.suite_version` existed drove v1; a field declared with a `legacy` value
+    and missing from the file reads as that value."""
+    if "seed" not in raw.get("eval", {}):
+        raw = merge(raw, {"eval": {"seed": raw.get("seed", 0), "batch": 1}})
+    if "suite_version" not in raw.get("world", {}):
+        raw = merge(raw, {"world": {"suite_version": LEGACY_SUITE_VERSION}})
+    for key, value in legacy_values().items():
+        section, name = key.split(".")
+        if name not in raw.get(section, {}):
+            raw = merge(raw, {section: {name: value}})
+    return raw
+
+
 def load(path: str | Path) -> RunConfig:
-    """Read a config.json written by a run (strict); a missing or broken file is a ConfigError
-    naming it."""
+    """Read a config.json written by a run (strict; read as written then, `as_written_then`); a
+    missing or broken file is a ConfigError naming it."""
     try:
-        return from_dict(RunConfig, read_json(path, "config", error=ConfigError))
+        return from_dict(RunConfig, as_written_then(read_json(path, "config", error=ConfigError)))
     except ConfigError as e:
         raise e if str(path) in str(e) else ConfigError(f"{path}: {e}") from e
 

@@ -26,9 +26,14 @@ from ablate import config as C
 from ablate.files import FileError, read_json, write_json_atomic
 
 DATA_VERSION = 1
+#: The revision of each benchmark version, raised when its routes, scenarios, traffic or expert
+#: change what is recorded or scored (docs/benchmark.md, Suites). A nonzero revision enters the
+#: dataset key and the evaluation key, so data and evaluations of an earlier revision are never
+#: taken for current ones; run names keep the version alone.
+SUITE_REVISIONS = {"v1": 0, "v2": 1}
 #: The benchmark version of the runs made before the version was a setting: their names,
 #: evaluation keys and configs read as v1.
-LEGACY_SUITE_VERSION = "v1"
+LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
 #: The committed reference study: written only when asked for by name (sweep --reference or
 #: --results-dir results); user runs go to the config's results_dir (runs/ by default).
 REFERENCE_RESULTS = "results"
@@ -59,18 +64,19 @@ def resolve_encodings(cfg):
 # the dataset
 # ---------------------------------------------------------------------------------------------
 def _section(cfg, name: str, pred) -> dict:
-    """The fields of section `name` whose metadata satisfies `pred`; a field marked
-    `omit_default` only when it differs from its default (so adding it kept existing keys)."""
-    meta = C.field_meta()
-    default = C.to_dict(getattr(C.RunConfig(), name))
+    """The fields of section `name` whose metadata satisfies `pred`; a field with a `legacy`
+    value only when it differs from it (so adding the field kept existing keys)."""
+    legacy = C.legacy_values()
     keep = set(C.keys_where(pred, name))
     return {k: v for k, v in C.to_dict(getattr(cfg, name)).items()
-            if k in keep and not (meta[f"{name}.{k}"]["omit_default"] and v == default[k])}
+            if k in keep and not (f"{name}.{k}" in legacy and v == legacy[f"{name}.{k}"])}
 
 
 def dataset_spec(cfg) -> dict:
     """The config subset that determines the recorded data."""
-    return {"version": DATA_VERSION, "sensors": C.to_dict(cfg.sensors),
+    revision = SUITE_REVISIONS.get(cfg.world.suite_version, 0)
+    return {"version": DATA_VERSION, **({"revision": revision} if revision else {}),
+            "sensors": C.to_dict(cfg.sensors),
             "world": _section(cfg, "world", C.changes_dataset),
             "data": _section(cfg, "data", C.changes_dataset),
             "n_waypoints": int(cfg.model.n_waypoints)}
@@ -94,9 +100,10 @@ def train_spec(cfg) -> dict:
     augment = ("augment", "aug_yaw_deg", "aug_prob")
     sampling = {k: v for k, v in _section(cfg, "data", lambda m: m["stage"] == "train").items()
                 if k not in augment}
-    return {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
+    spec = {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
             "sensors": C.to_dict(cfg.sensors), "train": trainer, "data": dataset_key(cfg),
-            "augment": [getattr(cfg.data, k) for k in augment], "sampling": sampling}
+            "augment": [getattr(cfg.data, k) for k in augment]}
+    return {**spec, "sampling": sampling} if sampling else spec
 
 
 def train_hash(cfg) -> str:
@@ -154,22 +161,16 @@ def evaluation_settings(cfg) -> dict:
     suite sizes, evaluation seed, repeats, route seed) and the suite version."""
     keys = C.keys_where(lambda m: m["stage"] == "evaluate")
     flat = _flat(C.to_dict(cfg))
-    return {"world.suite_version": cfg.world.suite_version, **{k: flat[k] for k in keys}}
+    revision = SUITE_REVISIONS.get(cfg.world.suite_version, 0)
+    return {"world.suite_version": cfg.world.suite_version,
+            **({"world.revision": revision} if revision else {}), **{k: flat[k] for k in keys}}
 
 
 def run_config(run: Path):
-    """The config a run was created with (its config.json), or None for a new run. Runs made
-    before `eval.seed` existed drove their evaluation traffic with the training seed, one route
-    at a time, and runs made before `world.suite_version` existed drove v1: their config reads so."""
+    """The config a run was created with (its config.json, read as written then:
+    `config.as_written_then`), or None for a new run."""
     p = Path(run) / "config.json"
-    if not p.exists():
-        return None
-    raw = read_json(p, "run config", error=C.ConfigError)
-    if "seed" not in raw.get("eval", {}):       # ... and one route at a time
-        raw = C.merge(raw, {"eval": {"seed": raw.get("seed", 0), "batch": 1}})
-    if "suite_version" not in raw.get("world", {}):
-        raw = C.merge(raw, {"world": {"suite_version": LEGACY_SUITE_VERSION}})
-    return C.from_dict(C.RunConfig, raw)
+    return C.load(p) if p.exists() else None
 
 
 def evaluation_name(cfg, base) -> str | None:

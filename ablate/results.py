@@ -411,8 +411,9 @@ def evaluation_label(metrics: dict, flat_config: dict, d: Path) -> str:
     describes that differ from the run's config; the directory name when it says nothing more.
     A run made before `eval.seed` existed evaluated with its training seed."""
     standard = {**flat_config, "eval.seed": flat_config.get("eval.seed", flat_config.get("seed"))}
+    unnamed = ("suite", "suites", "agent", "world.revision")
     parts = [f"{k.rpartition('.')[2]}={v}" for k, v in sorted(_evaluation_settings(metrics).items())
-             if k not in ("suite", "suites", "agent") and not _standard_setting(k, v, standard)]
+             if k not in unnamed and not _standard_setting(k, v, standard)]
     return " ".join(parts) or d.name
 
 

@@ -184,6 +184,12 @@ def test_lateral_offsets_are_off_and_leave_the_dataset_keys_as_they_were():
     assert identity.dataset_key(on) != identity.dataset_key(cfg)
     assert "standstill_keep" not in identity.dataset_spec(cfg)["data"]     # a training setting
 
+    # at their legacy values the training settings added since stay out of the training hash
+    assert "sampling" not in identity.train_spec(C.preset("quick", {"train": {"val_min_routes": 0}}))
+    assert identity.train_spec(cfg)["train"]["val_min_routes"] == 10
+    kept = C.preset("quick", {"data": {"standstill_keep": 0.5}})
+    assert identity.train_spec(kept)["sampling"] == {"standstill_keep": 0.5}
+
 
 # ---------------------------------------------------------------------------------------------
 # the speed input on the command line

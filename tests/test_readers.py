@@ -281,6 +281,19 @@ def test_the_committed_reference_runs_load_without_complaint():
     assert res.warnings == [] and len(set(res.runs["run"])) == 23
 
 
+def test_each_committed_run_is_finished_under_its_own_config():
+    # fields added since (train.val_min_routes, data.standstill_keep, ...) read as their legacy
+    # value and stay out of the training hash there: `ablate run --config <run>/config.json`
+    # finds the run finished instead of retraining it
+    from ablate import identity
+    runs = [d for d in sorted((REPO / "results").iterdir()) if (d / "config.json").exists()]
+    assert len(runs) == 23
+    for rd in runs:
+        cfg = identity.run_config(rd)
+        assert cfg.train.val_min_routes == 0 and cfg.world.suite_version == "v1", rd.name
+        assert identity.is_finished(cfg, rd), rd.name
+
+
 # --------------------------------------------------------------------------- evaluations with other settings
 def test_an_evaluation_with_other_settings_stays_out_of_the_standard_rows(tmp_path):
     make_results(tmp_path / "res")
