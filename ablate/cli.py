@@ -29,6 +29,7 @@ COMMANDS = {
     "config": ("ablate.listing_config", "print every config field with its default and help"),
     "export": ("ablate.export", "an evaluation as CARLA leaderboard 1.0 result files + routes XML"),
     "power": ("ablate.power", "variance components and detectable paired differences from runs"),
+    "scenarios": ("ablate.scenario_plan", "stop lines, scenarios and statics per route and km of a suite"),
     "explain": ("ablate.explain", "attention and Grad-CAM maps of a checkpoint on one route, in closed loop"),
 }
 

@@ -129,3 +129,23 @@ def test_expert_changes_lane_around_a_blocking_obstacle():
         if term or env.progress > r.s[k] + 20.0:
             break
     assert env.progress > r.s[k] + 20.0 or info.get("record") and info["record"].status == "Completed"
+
+
+def test_expert_turns_left_across_a_steady_oncoming_stream():
+    # longest6 route 25 (quick, v2) starts with an unprotected left turn against oncoming traffic
+    # that keeps coming through the whole green: the expert pulls forward into the box, waits
+    # there and turns when the stream stops for the light, without a Red
+    quick = C.preset("quick")
+    env = E.DrivingEnv(get_route("longest6", 25, quick.world), quick, sensors=False, seed=0)
+    env.reset(seed=0)
+    s_stop = env.route.stops[0][0]
+    ex = X.Expert(env)
+    pulled = False
+    for _ in range(900):
+        _, _, term, _, info = env.step(ex.act())
+        assert "Red" not in info["new_events"]
+        pulled |= bool(ex.left_waits)
+        if term or env.progress > s_stop + 20.0:
+            break
+    assert pulled, "the route no longer waits for oncoming traffic at its first stop line"
+    assert env.progress > s_stop + 20.0, f"held at the line until t = {env.t:.0f} s"

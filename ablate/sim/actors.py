@@ -96,6 +96,7 @@ class TrafficVehicle(IDMVehicle, Actor):
         self.accel = 0.0
         self.lc_timer = float(rng.uniform(0, 1.0))
         self.runner = runner            # ignores red lights (adversarial)
+        self.ignores_ego = False        # does not yield to the ego moving into its lane (adversarial)
         self.stopped_s = 0.0
         self.forced_brake = None        # (until_t, decel) for the hard-brake event
         self.forced_lane = None         # lane id for a cut-in
@@ -458,10 +459,13 @@ class _TrafficRules:
     buckets, junction occupancy and the per-step arrays of `_rebuild`)."""
 
     def _first_in(self, lane: int, s_min: float, exclude) -> tuple | None:
+        """(s, object) of the first vehicle or static on the lane past s_min, not `exclude` (and
+        not the ego, for a vehicle that ignores it)."""
         best = None
+        ego = self._ego if getattr(exclude, "ignores_ego", False) else None
         for bucket in (self.buckets.get(lane, ()), self.static_buckets.get(lane, ())):
             for (s2, o) in bucket:
-                if s2 > s_min and o is not exclude:
+                if s2 > s_min and o is not exclude and o is not ego:
                     if best is None or s2 < best[0]:
                         best = (s2, o)
                     break
@@ -543,7 +547,7 @@ class _TrafficRules:
         """The ego, wherever it is (on a diverging connector, straddling lanes, off its lane)."""
         best_gap, best_v = best
         ego = self._ego
-        if ego is None or id(v) not in self._near_ego:
+        if ego is None or id(v) not in self._near_ego or v.ignores_ego:
             return best
         w = self.world
         half = v.LENGTH / 2

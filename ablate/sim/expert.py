@@ -35,6 +35,8 @@ BRAKE_START_M = 25.0     # never starts braking for a red light earlier than thi
 A_LAT = 2.0              # comfortable lateral acceleration in curves, m/s^2
 B_COMF = 2.5             # comfortable deceleration, m/s^2
 YELLOW_B = 3.5           # stops for yellow only if it can with this deceleration
+LEFT_PULL_M = EgoVehicle.LENGTH + 3.5  # the waiting point of an unprotected left turner:
+#   its rear 1.5 m past the line once IDM has kept its 2 m standstill gap to the point
 TAUS_VEHICLE = (0.5, 1.0, 1.5, 2.0, 2.5)          # prediction times of vehicles, s
 TAUS_PEDESTRIAN = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # and of pedestrians
 ONCOMING_GAP_S = 5.0     # an unprotected left turn waits for oncoming traffic closer than this
@@ -139,6 +141,7 @@ class Expert:
         self.lateral_shift = 0.0
         self.zones = []          # avoidance zones: [s_a, s_b, offset, started]
         self.committed = set()   # stop-line indices where it decided to go on yellow
+        self.left_waits = set()  # stop lines of unprotected left turns where it pulled forward to wait
         self.committed_changes = {}   # route lane changes under way -> route s of the commitment
         self._zone_ids = {}      # static id -> route s where its zone ends (long routes pass twice)
         self.perception = None
@@ -229,6 +232,8 @@ class Expert:
         if hold_gap is not None:
             gaps.append((max(hold_gap, 0.0), 0.0))
         stop_gap = self._light_gap(path.ego_s, v, EgoVehicle.LENGTH / 2)
+        if stop_gap is None:
+            stop_gap = self._short_of_line(path.ego_s, gaps)
         if stop_gap is not None:
             gaps.append((stop_gap, 0.0))
         a_cmd = self._acceleration(v, v_ref, gaps)
@@ -464,6 +469,8 @@ class Expert:
         front = ego_s + half_l
         for n, (s_stop, j, arm) in enumerate(env.route.stops):
             d = s_stop - front           # distance of the front bumper to the stop line
+            if n in self.left_waits and -LEFT_PULL_M - 0.5 < d < 0.0:
+                return self._left_hold(n, d, s_stop, w.junctions[j], arm)
             if s_stop < front - 0.5:
                 continue
             if d > max(BRAKE_START_M, 45.0):
@@ -489,15 +496,42 @@ class Expert:
                     ln = w.lanes[el[0]]
                     if ln.kind == "connector":
                         ego_arm = ln.arm
-                if ego_arm is None and any(a != arm for a in occ):
-                    return max(d, 0.0)
-                if ego_arm is None and self._exit_blocked(s_stop):
-                    return max(d, 0.0)
-                if ego_arm is None and self._oncoming_conflict(s_stop, J, arm):
-                    return max(d, 0.0)
+                if ego_arm is None:
+                    others = {a for a in occ if a != arm}
+                    opp = self._unprotected_left(s_stop, J, arm)
+                    if self._exit_blocked(s_stop) or others - {opp}:
+                        return max(d, 0.0)
+                    if others or self._oncoming_conflict(s_stop, J, arm):
+                        self.left_waits.add(n)      # pull forward into the box and wait there
+                        return max(d + LEFT_PULL_M, 0.0)
                 if J.time_to_change(arm, env.t) < 0.0:
                     return None
             return None
+        return None
+
+    def _left_hold(self, n: int, d: float, s_stop, J, arm: int):
+        """Pulled forward at an unprotected left turn (rear past the line): hold there while
+        oncoming traffic is in the box or near it, then turn; the light no longer concerns it
+        (cross traffic waits for a vehicle in the box), so a steady oncoming stream through the
+        green ends with the yellow, as for drivers."""
+        opp = self._unprotected_left(s_stop, J, arm)
+        if self._oncoming_conflict(s_stop, J, arm) or opp in self._occupants(J.idx):
+            return max(d + LEFT_PULL_M, 0.0)
+        self.left_waits.discard(n)
+        return None
+
+    def _short_of_line(self, ego_s: float, gaps) -> float | None:
+        """The gap to the next stop line if the ego would otherwise come to a stop with its tail
+        over it (something standing in the corridor less than a car length past the line): a
+        light that turns red then charges it (RunningRedLightTest checks the rear)."""
+        front = ego_s + EgoVehicle.LENGTH / 2
+        for s_stop, _, _ in self.env.route.stops:
+            d = s_stop - front
+            if d >= 0.0:
+                clear = d + EgoVehicle.LENGTH + 1.0
+                if d < 12.0 and any(g < clear and vo < 1.0 for g, vo in gaps):
+                    return d
+                return None
         return None
 
     def _exit_blocked(self, s_stop) -> bool:
@@ -612,19 +646,27 @@ class Expert:
                     return False
         return True
 
+    def _unprotected_left(self, s_stop, J, arm: int) -> int | None:
+        """The opposite arm if the route turns left at this line and that arm has green too."""
+        w = self.env.world
+        k = min(int(np.searchsorted(self.env.route.s, s_stop + 1.0)), len(self.env.route.s) - 1)
+        conn = w.lanes[int(self.env.route.lane[k])]
+        opp = [b for b, dn in enumerate(J.arms) if dn == OPP[J.arms[arm]]]
+        if conn.turn != "L" or not opp or not J.shares_green(arm, opp[0]):
+            return None
+        return opp[0]
+
     def _oncoming_conflict(self, s_stop, J, arm: int) -> bool:
         """At an unprotected left turn (the opposite approach has green too): an oncoming
         vehicle it knows of is in the box or would reach it within ONCOMING_GAP_S."""
         env = self.env
         w = env.world
-        k = min(int(np.searchsorted(env.route.s, s_stop + 1.0)), len(env.route.s) - 1)
-        conn = w.lanes[int(env.route.lane[k])]
-        opp = [b for b, dn in enumerate(J.arms) if dn == OPP[J.arms[arm]]]
-        if conn.turn != "L" or not opp or not J.shares_green(arm, opp[0]):
+        opp = self._unprotected_left(s_stop, J, arm)
+        if opp is None:
             return False
         for v in self._known(env.actors.vehicles):
             ln = w.lanes[v.lane_id]
-            if ln.junction != J.idx or ln.arm != opp[0] or v.speed < 1.0:
+            if ln.junction != J.idx or ln.arm != opp or v.speed < 1.0:
                 continue
             if ln.kind == "connector" and ln.turn != "L":
                 return True

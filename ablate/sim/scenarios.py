@@ -19,8 +19,8 @@ __all__ = ["EVENT_SPACING_M", "SCENARIO_KINDS", "SCENARIO_SETS", "Scenario", "Sc
 @dataclass(frozen=True)
 class ScenarioSet:
     """What a suite version puts on its routes: the junction phasing and the event families
-    (planned in this order, each keeping clear of the route positions the earlier ones took),
-    then the v1 adversarial events where there is room."""
+    (planned in this order, each keeping clear of the route positions the earlier ones took;
+    the dark ones last), then the v1 adversarial events where there is room."""
     phasing: str
     families: tuple = ()
     dark_families: tuple = ()     # only on routes at dusk, night, fog or hard rain
@@ -31,13 +31,10 @@ class ScenarioSet:
             env.world = env.actors.world = phased_world(base, self.phasing)
         used: list = []
         events = []
-        for family in self.families:
+        families = self.families + (self.dark_families if dark_route(env.spec_route) else ())
+        for family in families:
             events += family(env, used)
-        events += _plan(env, used)
-        if dark_route(env.spec_route):
-            for family in self.dark_families:
-                events += family(env, used)
-        return events
+        return events + _plan(env, used)
 
 
 SCENARIO_SETS = {

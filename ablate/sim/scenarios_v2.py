@@ -28,25 +28,39 @@ from ablate.sim.world import LANE_W, OPP, TOWN_SPEED
 
 DARK_DAYLIGHTS = ("dusk", "night")
 DARK_WEATHERS = ("fog", "hard_rain")
-LATE_LIGHT_P = 0.85          # share of a route's signalised stop lines that get a late light
+LATE_LIGHT_P = 0.7           # share of a route's signalised stop lines that get a late light
 LATE_TRIGGER_M = 80.0        # the light is re-timed when the ego is this far from the line
 LATE_RED_S = (3.6, 5.0)      # the yellow starts this long (at the ego's speed) before the line
 PERMISSIVE_P = 0.7           # share of unprotected left turns with an oncoming car and a pedestrian
-BLIND_SPOT_P = 0.9           # share of the route's lane changes with a car coming up in the blind spot
+BLIND_SPOT_P = 1.0           # share of the lane changes (route and round statics) with a blind-spot car
 BLIND_SPOT_MAX = 3
 BLIND_SPOT_TRIGGER_M = 60.0  # looked for from this far before the route's lane switch
 BLIND_SPOT_MOVE_M = 17.0     # the route starts to move over about this far before the switch
 BLIND_SPOT_BEHIND_M = 4.0    # the car appears this far behind the ego
 BLIND_SPOT_BESIDE_M = 1.0    # and then drives this far ahead of it (centre to centre): beside it
+BLIND_SPOT_MIN_PACE = 0.8    # share of the lane's speed the car drives on at when the ego waits
+BLIND_SPOT_OBSTACLE_M = 10.0  # around a static, the "switch" is this far before its first piece
+BLIND_SPOT_CLEAR_M = 30.0    # the target lane is emptied of traffic this far past the switch
 UNLIT_SPACING_M = 110.0      # one unlit pedestrian per this many metres of town road (dark routes)
-UNLIT_OBSTACLE_P = 0.8       # chance of one unlit obstacle on a dark route with a multi-lane road
+UNLIT_OBSTACLE_P = 0.8       # chance that each unlit obstacle site gets its object
+UNLIT_OBSTACLE_SPACING_M = 100.0  # one site per this many metres of multi-lane road (dark routes)
 UNLIT_OBSTACLE_OPEN_M = 60.0  # its window opens this far before the object
+UNLIT_OBSTACLE_CLEAR_M = 150.0  # from this far before it, no traffic ahead of the ego up to it
 UNLIT_COLOUR = (69, 69, 74)  # dark clothes / a dark object: the albedo of asphalt (no contrast to the road)
 HALF_EGO = 2.3
 
 
 def dark_route(spec) -> bool:
     return spec.daylight in DARK_DAYLIGHTS or spec.weather in DARK_WEATHERS
+
+
+def remove_ahead(actors, ego, lanes, near: float, far: float = np.inf) -> None:
+    """Remove the traffic on `lanes` between `near` and `far` metres ahead of the ego (along its
+    heading): the scripted hazard is the first thing the ego meets there."""
+    fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
+    for v in [v for v in actors.vehicles if v.lane_id in lanes
+              and near < float((v.position - ego.position) @ fwd) < far]:
+        actors.vehicles.remove(v)
 
 
 # ------------------------------------------------------------------ camera-only: late lights
@@ -119,11 +133,7 @@ class LateLight(Scenario):
 
     def _keep_clear(self, actors, ego, min_ahead: float) -> None:
         """Nobody ahead of the ego on the approach (farther than min_ahead): it arrives first."""
-        fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
-        gone = [v for v in actors.vehicles if v.lane_id in self.approach
-                and float((v.position - ego.position) @ fwd) > max(min_ahead, 3.0)]
-        for v in gone:
-            actors.vehicles.remove(v)
+        remove_ahead(actors, ego, self.approach, max(min_ahead, 3.0))
 
 
 def _plan_late_lights(env, used: list) -> list:
@@ -228,7 +238,10 @@ def _plan_permissive_lefts(env, used: list) -> list:
 class BlindSpot(Scenario):
     """Where the route changes lanes on a multi-lane road, a car in the lane the ego changes
     into comes up from behind and drives beside it (outside the front camera's field of view,
-    in the LiDAR's) until the ego would start to move over; then it drives on at its own speed."""
+    in the LiDAR's) until the ego would start to move over; then it drives on at the ego's pace
+    (BLIND_SPOT_MIN_PACE of the lane's speed if the ego waits for it) until the ego is past the
+    switch. While beside or ahead it does not yield to the ego moving over (the driver checking
+    its mirror is the ego, as in CARLA's scripted scenarios); from behind it does."""
     kind = "blind_spot"
     ability = "merging"
     fails_on = ("Veh",) + ROUTE_ENDING
@@ -236,7 +249,7 @@ class BlindSpot(Scenario):
     def __init__(self, env, s_switch: float, lane_from: int, lane_to: int):
         super().__init__(env, s_switch - BLIND_SPOT_TRIGGER_M)
         self.s_switch, self.lane_from, self.lane_to = float(s_switch), int(lane_from), int(lane_to)
-        self.car, self.t0 = None, 0.0
+        self.car, self.t0, self.cruising = None, 0.0, False
 
     def site(self):
         return self.s_switch
@@ -248,15 +261,23 @@ class BlindSpot(Scenario):
             self._spawn(actors, ego, t)
             return
         car = self.car
-        move = self.env.progress >= self.s_switch - BLIND_SPOT_MOVE_M
-        if move or car not in actors.vehicles or t - self.t0 > 25.0:
-            car.factor = float(actors.rng.uniform(1.0, 1.15))       # on at its own pace
+        if car not in actors.vehicles or self.env.progress > self.s_switch + 10.0 or t - self.t0 > 40.0:
+            car.ignores_ego = False
             self.done = True
             return
         fwd = np.array([np.cos(ego.heading), np.sin(ego.heading)])
         rel = float((car.position - ego.position) @ fwd)
+        car.ignores_ego = rel > -car.LENGTH
+        lane_v = max(self.env.world.lanes[car.lane_id].speed, 1.0)
+        if self.cruising:
+            return
+        waits = ego.speed < 1.0 and t - self.t0 > 3.0      # the ego holds back: let it go
+        if waits or self.env.progress >= self.s_switch - BLIND_SPOT_MOVE_M or t - self.t0 > 25.0:
+            car.factor = BLIND_SPOT_MIN_PACE if waits else max(float(ego.speed) / lane_v, 0.3)
+            self.cruising = True
+            return
         v_des = max(0.0, float(ego.speed) + float(np.clip(1.2 * (BLIND_SPOT_BESIDE_M - rel), -4.0, 4.0)))
-        car.factor = v_des / max(self.env.world.lanes[car.lane_id].speed, 1.0)
+        car.factor = v_des / lane_v
 
     def _spawn(self, actors, ego, t) -> None:
         if self.env.progress > self.s_switch - BLIND_SPOT_MOVE_M - 4.0:
@@ -272,26 +293,54 @@ class BlindSpot(Scenario):
         car = TrafficVehicle(w, b.idx, s, float(ego.speed) + 3.0, actors.rng, actors.new_id())
         car.lc_timer = -1e9                          # it keeps its lane
         car.ensure_plan()
+        reach = self.s_switch - self.env.progress + BLIND_SPOT_CLEAR_M
+        remove_ahead(actors, ego, {b.idx}, -BLIND_SPOT_BEHIND_M + 1.0, reach)
         actors.vehicles.append(car)
         self.car, self.t0 = car, t
         self.fired = self.executed = True
 
 
 def _plan_blind_spots(env, used: list) -> list:
-    """One per lane change of the route within a road (at most BLIND_SPOT_MAX a route)."""
-    r, w = env.route, env.world
+    """One per lane change of the route within a road and per static blocking the route's lane
+    (at most BLIND_SPOT_MAX a route)."""
     rng = env.rng
     out = []
-    for k in range(1, len(r.s)):
-        a, b = w.lanes[int(r.lane[k - 1])], w.lanes[int(r.lane[k])]
-        s_sw = float(r.s[k])
-        if a.idx == b.idx or a.kind != "road" or b.kind != "road" or a.road != b.road:
-            continue
+    for s_sw, a, b in sorted(_route_lane_changes(env) + _obstacle_lane_changes(env)):
         if s_sw < 70.0 or any(abs(s_sw - u) < 30.0 for u in used) or len(out) >= BLIND_SPOT_MAX:
             continue
         if rng.random() < BLIND_SPOT_P:
-            out.append(BlindSpot(env, s_sw, a.idx, b.idx))
+            out.append(BlindSpot(env, s_sw, a, b))
             used.append(s_sw)
+    return out
+
+
+def _route_lane_changes(env) -> list:
+    """(route s, lane from, lane to) of the route's own lane changes within a road."""
+    r, w = env.route, env.world
+    out = []
+    for k in range(1, len(r.s)):
+        a, b = w.lanes[int(r.lane[k - 1])], w.lanes[int(r.lane[k])]
+        if a.idx != b.idx and a.kind == "road" and b.kind == "road" and a.road == b.road:
+            out.append((float(r.s[k]), a.idx, b.idx))
+    return out
+
+
+def _obstacle_lane_changes(env) -> list:
+    """(route s, lane from, lane to) of the way round each static group blocking the route's
+    lane: into the neighbour lane the expert takes (`Expert._avoidance_lane`: the lower index
+    of two equally near), with the switch BLIND_SPOT_OBSTACLE_M before the first static."""
+    r, w = env.route, env.world
+    firsts = {}
+    for o in env.actors.statics:
+        if o.blocking and o.lane_id >= 0 and (o.lane_id not in firsts or o.s < firsts[o.lane_id].s):
+            firsts[o.lane_id] = o
+    out = []
+    for lane, o in firsts.items():
+        k = int(np.argmin(np.hypot(*(r.xy - o.position[None]).T)))
+        ln = w.lanes[lane]
+        sides = [x for x in (ln.left, ln.right) if x >= 0]
+        if int(r.lane[k]) == lane and sides:
+            out.append((float(r.s[k]) - BLIND_SPOT_OBSTACLE_M, lane, min(sides)))
     return out
 
 
@@ -350,7 +399,9 @@ def _plan_unlit_peds(env, used: list) -> list:
 
 
 class UnlitObstacle(Scenario):
-    """A dark object lying in a lane (placed at reset; nothing to trigger)."""
+    """A dark object lying in a lane (placed at reset). From UNLIT_OBSTACLE_CLEAR_M before it the
+    route's lanes up to it are kept free of traffic, so the ego meets it first in line, at the
+    road's speed: a queue stopped behind it would show the LiDAR-blind driver where it is."""
     kind = "unlit_obstacle"
     ability = "dark_obstacles"
     fails_on = ("Stat",) + ROUTE_ENDING
@@ -358,7 +409,8 @@ class UnlitObstacle(Scenario):
     def __init__(self, env, route_s: float, obstacle: StaticObstacle):
         super().__init__(env, route_s)
         self.obstacle = obstacle
-        self.fired = self.done = self.executed = True
+        self.fired = self.executed = True
+        self.lanes = None
 
     def opens(self, progress):
         return progress >= self.s_trigger - UNLIT_OBSTACLE_OPEN_M
@@ -367,15 +419,43 @@ class UnlitObstacle(Scenario):
         return self.s_trigger
 
     def update(self, actors, ego, t):
-        pass
+        d = self.s_trigger - self.env.progress
+        if d < 0.0:
+            self.done = True
+        elif d < UNLIT_OBSTACLE_CLEAR_M:
+            first = self.lanes is None
+            if first:
+                r = self.env.route
+                k = int(np.searchsorted(r.s, self.s_trigger)) + 1
+                self.lanes = {int(x) for x in r.lane[self.env.idx:k]}
+            remove_ahead(actors, ego, self.lanes, 3.0 if first else 35.0, d + 8.0)
 
 
 def _plan_unlit_obstacle(env, used: list) -> list:
-    """In the route's lane of a multi-lane road (its neighbour lane is the way round)."""
-    r, w = env.route, env.world
+    """In the route's lane of multi-lane roads (the neighbour lane is the way round): one per
+    UNLIT_OBSTACLE_SPACING_M of such road the route drives, each kept with p = UNLIT_OBSTACLE_P."""
     rng = env.rng
-    if rng.random() >= UNLIT_OBSTACLE_P:
-        return []
+    cands = _unlit_obstacle_sites(env, used)
+    out = []
+    for _ in range(int(np.ceil(5.0 * len(cands) / UNLIT_OBSTACLE_SPACING_M))):
+        free = [c for c in cands if all(abs(c[0] - u) > 40.0 for u in used)]
+        if not free:
+            break
+        s_route, ln, s_l = free[int(rng.integers(len(free)))]
+        if rng.random() >= UNLIT_OBSTACLE_P:
+            continue
+        ob = StaticObstacle(ln.lane.position(s_l, 0.0), ln.lane.heading_at(s_l), (1.2, 1.4, 0.8),
+                            env.actors.new_id(), UNLIT_COLOUR, ln.idx, s_l, True, "debris")
+        env.actors.add_static(ob)
+        used.append(s_route)
+        out.append(UnlitObstacle(env, s_route, ob))
+    return out
+
+
+def _unlit_obstacle_sites(env, used: list) -> list:
+    """(route s, lane, lane s) every 5 m of route on a multi-lane road with room around: clear of
+    its lane ends and 50 m from any static on the road (the way round must be open)."""
+    r, w = env.route, env.world
     cands = []
     for k in range(0, len(r.s), 5):
         ln = w.lanes[int(r.lane[k])]
@@ -383,13 +463,8 @@ def _plan_unlit_obstacle(env, used: list) -> list:
         if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and 70.0 < s_route < r.length - 40.0 \
                 and all(abs(s_route - u) > 40.0 for u in used):
             s_l = ln.lane.local_coordinates(r.xy[k])[0]
-            if 30.0 < s_l < ln.length - 40.0 and all(w.lanes[g].succ for g in w.roads[ln.road]):
+            group = w.roads[ln.road]
+            if 30.0 < s_l < ln.length - 40.0 and all(w.lanes[g].succ for g in group) \
+                    and not any(o.lane_id in group and abs(o.s - s_l) < 50.0 for o in env.actors.statics):
                 cands.append((s_route, ln, s_l))
-    if not cands:
-        return []
-    s_route, ln, s_l = cands[int(rng.integers(len(cands)))]
-    ob = StaticObstacle(ln.lane.position(s_l, 0.0), ln.lane.heading_at(s_l), (1.2, 1.4, 0.8),
-                        env.actors.new_id(), UNLIT_COLOUR, ln.idx, s_l, True, "debris")
-    env.actors.add_static(ob)
-    used.append(s_route)
-    return [UnlitObstacle(env, s_route, ob)]
+    return cands
