@@ -102,16 +102,15 @@ class ModelAgent:
     """A trained DrivingModel driving through the PID controller; `act(obs) -> action`."""
 
     def __init__(self, model, cfg, device="cpu"):
+        """cfg: the RunConfig (its agent, world.sim_hz and sensors)."""
         import torch
-        agent_cfg = getattr(cfg, "agent", cfg)
-        sim_hz = float(cfg.world.sim_hz) if hasattr(cfg, "world") else 10.0
         self.model = model.to(device).eval()
         self.device = torch.device(device)
-        self.cfg = agent_cfg
-        self.sim_hz = sim_hz
-        self.controller = PIDController(agent_cfg, sim_hz)
-        self._box = safety_box_mask(cfg.sensors) if hasattr(cfg, "sensors") else None
-        self.every = max(1, int(getattr(agent_cfg, "model_every", 1)))
+        self.cfg = cfg.agent
+        self.sim_hz = float(cfg.world.sim_hz)
+        self.controller = PIDController(cfg.agent, self.sim_hz)
+        self._box = safety_box_mask(cfg.sensors)
+        self.every = max(1, int(cfg.agent.model_every))
         self.reset()
 
     def reset(self, env=None) -> None:
@@ -128,8 +127,6 @@ class ModelAgent:
 
     def _obstacle_ahead(self, obs) -> bool:
         """TransFuser's safety box for creeping: LiDAR returns above ground just ahead."""
-        if self._box is None:
-            return False
         lidar = np.asarray(obs["lidar"], np.float32)
         return float(lidar[1][self._box].sum() * BEV_CLIP) >= 3.0
 

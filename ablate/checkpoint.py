@@ -73,7 +73,7 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         with open(path, "rb") as f:
             state = torch.load(io.BytesIO(f.read()), map_location=map_location, weights_only=True)
-    except Exception as e:   # noqa: BLE001 - any unpickling failure means unusable
+    except Exception as e:
         raise CheckpointError(f"checkpoint {path} cannot be loaded safely: {e}") from e
     if not isinstance(state, dict) or state.get("format") != CKPT_FORMAT:
         raise CheckpointError(f"checkpoint {path} is not an ablate checkpoint (format {CKPT_FORMAT})")

@@ -515,6 +515,26 @@ def nested(key: str, value) -> dict:
     return out
 
 
+def parse_values(raw: str) -> list:
+    """'1e-3,3e-4' -> [0.001, 0.0003]; a JSON list ('[[2,8],[5,22]]') is taken as the values."""
+    raw = raw.strip()
+    if raw.startswith("["):
+        try:
+            v = json.loads(raw)
+            if isinstance(v, list):
+                return v
+        except json.JSONDecodeError:
+            pass
+    out = []
+    for item in raw.split(","):
+        item = item.strip()
+        try:
+            out.append(json.loads(item))
+        except json.JSONDecodeError:
+            out.append(item)
+    return out
+
+
 def parse_set(items: list[str]) -> dict:
     """Turn ["train.epochs=3", "model.use_speed=true"] into a nested dict (values parsed as JSON)."""
     out: dict = {}

@@ -253,7 +253,7 @@ def weather_attributes(weather: str, daylight: str) -> dict:
 def waypoints(route) -> list[tuple[float, float, float]]:
     """(x, y, yaw in degrees) every WAYPOINT_SPACING_M along a planned route, and its end.
     Our frame, like CARLA's, has y pointing right of x seen from above, so yaw carries over."""
-    import numpy as np  # noqa: PLC0415 - only the XML needs it
+    import numpy as np
     marks = np.arange(0.0, route.length, WAYPOINT_SPACING_M)
     idx = np.unique(np.append(np.searchsorted(route.s, marks), len(route.s) - 1))
     return [(float(route.xy[i, 0]), float(route.xy[i, 1]), math.degrees(float(route.heading[i])))
@@ -285,8 +285,8 @@ def routes_xml(pairs) -> ET.ElementTree:
 
 def plan_suite(suite: str, world_cfg, records: list[RouteRecord]) -> list:
     """(RouteSpec, Route) of every route of the suite; checks the records were driven on them."""
-    from ablate.sim.suites import get_suite  # noqa: PLC0415 - the simulator only for the geometry
-    from ablate.sim.world import get_world, plan_route  # noqa: PLC0415
+    from ablate.sim.suites import get_suite
+    from ablate.sim.world import get_world, plan_route
     specs = get_suite(suite, world_cfg)
     worlds = {}     # get_world builds a map on every call: once per map here
     for s in specs:
@@ -314,7 +314,7 @@ def read_records(eval_dir, suite: str) -> list[RouteRecord]:
         have = ", ".join(suites_in(eval_dir)) or "none"
         raise ExportError(f"{eval_dir}: no route records for suite {suite!r} (routes/{suite}.jsonl); "
                           f"suites there: {have}")
-    from ablate.results import ResultsError, read_routes  # noqa: PLC0415 - the tables' checked reader
+    from ablate.results import ResultsError, read_routes
     try:
         return read_routes(eval_dir, suite)
     except ResultsError as e:
@@ -326,7 +326,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _world_config(eval_dir: Path):
-    from ablate import config as C  # noqa: PLC0415
+    from ablate import config as C
     path = eval_dir / "config.json"
     if not path.is_file():
         raise ExportError(f"{eval_dir}: no config.json; its world config fixes the suite's route geometry")

@@ -29,7 +29,7 @@ from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revisio
                              resolve_encodings, run_name, train_hash)
 
 
-def inapplicable_flags(fusion: str, pos_enc_given: bool, sensor_enc_given: bool) -> list[str]:
+def inapplicable_flags(fusion: str, sensor_enc_given: bool) -> list[str]:
     """Messages for encoding flags that do not apply to `fusion`: a single-sensor fusion has
     nothing for a per-sensor encoding to distinguish."""
     from fusions.registry import get_fusion
@@ -199,8 +199,7 @@ def config_from_args(args):
     if args.suite:
         extra.setdefault("eval", {})["suites"] = list(args.suite)
     cfg = C.from_args(args, **extra)
-    msgs = inapplicable_flags(cfg.fusion, args.pos_enc is not None or args.no_pos_enc,
-                              args.sensor_enc is not None)
+    msgs = inapplicable_flags(cfg.fusion, args.sensor_enc is not None)
     if msgs:
         raise C.ConfigError("; ".join(msgs))
     if cfg.train.device == "cuda":

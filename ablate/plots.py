@@ -31,12 +31,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from ablate import results as R  # noqa: E402
-from ablate.report import add_source_arguments, default_sources, header_line  # noqa: E402
-from ablate.report import parse_labels, run_command, warn  # noqa: E402
+from ablate import results as R
+from ablate.report import add_source_arguments, default_sources, header_line
+from ablate.report import parse_labels, run_command, warn
 
 EVENT_RATES = ("Ped", "Veh", "Stat", "Red", "Dev", "TO", "Block")
 NAMES = {"Ped": "Pedestrian\ncollisions", "Veh": "Vehicle\ncollisions", "Stat": "Static\ncollisions",
@@ -255,11 +255,11 @@ def plot_weather(res: R.Results, suite: str, method: str, out_base, labels=None,
 def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_resamples=1000,
                     header=None, allow_mixed=False) -> list[Path]:
     """Grouped bars: DS per corruption column per method, seed-aware 95% intervals."""
-    from ablate import tables as T
-    res, columns = T.robustness_results(sources, allow_mixed)
+    from ablate import summary as S
+    res, columns = S.robustness_results(sources, allow_mixed)
     if len(columns) == 1:
         raise ValueError(f"no corrupted evaluations in {', '.join(map(str, sources))}")
-    frame = T.robustness_frame(res, columns, suite, rows=methods, n_resamples=n_resamples)
+    frame = S.robustness_frame(res, columns, suite, rows=methods, n_resamples=n_resamples)
     fig, ax = plt.subplots(figsize=(1.6 * len(columns) + 3, 4.2))
     width = 0.8 / max(len(frame.index), 1)
     x = np.arange(len(columns))
@@ -287,9 +287,9 @@ def _is_reference(mid: str) -> bool:
 def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=None, n_resamples=1000,
                    header=None) -> list[Path]:
     """One panel per ability: success rate (%) per method, seed-aware 95% intervals, n below."""
-    from ablate import tables as T
+    from ablate import summary as S
     from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
-    frame = T.ability_frame(res, suite, methods, n_resamples=n_resamples)
+    frame = S.ability_frame(res, suite, methods, n_resamples=n_resamples)
     rows = list(frame.index)
     colors = _colors(len(rows))
     fig, axes = plt.subplots(1, len(ABILITIES), figsize=(2.1 * len(ABILITIES) + 1, 3.6), sharey=True)

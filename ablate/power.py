@@ -161,7 +161,7 @@ def print_report(r: dict, file=None) -> None:
 
 
 def main(args) -> int:
-    from ablate.results import load_sources  # noqa: PLC0415 - the CLI stays lazy
+    from ablate.results import load_sources
 
     try:
         routes = load_sources(args.sources).routes

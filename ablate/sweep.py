@@ -38,6 +38,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
+from ablate.files import write_text_atomic
 from ablate.identity import REFERENCE_RESULTS, dataset_key, is_finished, run_dir
 from fusions import registry
 
@@ -74,33 +75,13 @@ def _spec_of(fn):
 
 
 # --------------------------------------------------------------------------- the grid
-def parse_values(raw: str) -> list:
-    """'1e-3,3e-4' -> [0.001, 0.0003]; a JSON list ('[[2,8],[5,22]]') is taken as the values."""
-    raw = raw.strip()
-    if raw.startswith("["):
-        try:
-            v = json.loads(raw)
-            if isinstance(v, list):
-                return v
-        except json.JSONDecodeError:
-            pass
-    out = []
-    for item in raw.split(","):
-        item = item.strip()
-        try:
-            out.append(json.loads(item))
-        except json.JSONDecodeError:
-            out.append(item)
-    return out
-
-
 def parse_grid(items) -> dict:
     grid = {}
     for item in items or []:
         key, sep, raw = item.partition("=")
         if not sep or not key:
             raise C.ConfigError(f"--grid expects key=v1,v2,..., got '{item}'")
-        grid[key.strip()] = parse_values(raw)
+        grid[key.strip()] = C.parse_values(raw)
     return grid
 
 
@@ -146,9 +127,7 @@ def reference_sweep(base) -> list:
 # --------------------------------------------------------------------------- one run
 def _write_error(rd: Path, text: str) -> None:
     rd.mkdir(parents=True, exist_ok=True)
-    tmp = rd / f".{ERROR_FILE}.tmp{os.getpid()}"
-    tmp.write_text(text)
-    os.replace(tmp, rd / ERROR_FILE)
+    write_text_atomic(rd / ERROR_FILE, text)
 
 
 def _set_threads(threads: int) -> None:
@@ -242,7 +221,7 @@ def _run_inline(jobs, runner, threads, report):
 
 def _run_ray(jobs, runner, address, cpus_per_run, gpus_per_run, report):
     try:
-        import ray  # noqa: PLC0415
+        import ray
     except ImportError as e:
         raise C.ConfigError("the Ray backend needs Ray: pip install ray (or the 'ray' extra: "
                             "pip install -e '.[ray]')") from e
@@ -383,7 +362,7 @@ def write_summary(rows, path) -> None:
     if path.suffix == ".json":
         path.write_text(json.dumps(rows, indent=1, default=str))
         return
-    import csv  # noqa: PLC0415
+    import csv
     suites = list(dict.fromkeys(s for r in rows for s in r["suites"]))
     with open(path, "w", newline="") as f:
         w = csv.writer(f)

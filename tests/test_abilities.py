@@ -10,7 +10,7 @@ from _runs import write_expert, write_run
 
 from ablate import results as R
 from ablate import stats as ST
-from ablate import tables as T
+from ablate import summary as S
 from ablate.cli import main
 from ablate.sim.scoring import Event, RouteRecord, ScenarioOutcome, ScenarioWindow, scenario_outcomes
 
@@ -97,12 +97,12 @@ def test_ability_rates_are_passed_over_attempted_with_seed_aware_intervals(sweep
     for a in ("traffic_signs", "emergency_brake"):
         n, ok = g[f"n_{a}"].sum(), g[f"ok_{a}"].sum()
         if n:
-            v = T.ability_value(res, "longest6", "spatial", a, n_resamples=200)
+            v = S.ability_value(res, "longest6", "spatial", a, n_resamples=200)
             assert v["mean"] == pytest.approx(100.0 * ok / n) and v["n"] == n
             assert v["lo"] <= v["mean"] <= v["hi"]
     c = ST.cells(res.routes, "longest6", "spatial", ST.ABILITY + "merging")
     assert c.counts and c.shape[0] == 2
-    frame = T.ability_frame(res, "longest6", n_resamples=100)
+    frame = S.ability_frame(res, "longest6", n_resamples=100)
     assert "transfuser" not in frame.index and "expert [blind=camera]" in frame.index
 
 

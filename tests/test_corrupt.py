@@ -263,11 +263,11 @@ def _study(root):
 
 def test_corrupted_evaluations_are_named_apart_and_never_mixed_with_the_clean_one(tmp_path):
     from ablate import results as R
-    from ablate import tables as T
+    from ablate import summary as S
     root = _study(tmp_path)
     clean = R.load_runs([root])                                 # the standard rows: no eval/ inside
     assert set(clean.runs["method"]) == {"late", "transfuser"}
-    res, columns = T.robustness_results([root])
+    res, columns = S.robustness_results([root])
     assert columns == ["clean", "camera_drop:p=0.5:mode=zero", "extrinsic:yaw_deg=3:dx=0:dy=0"]
     assert set(res.runs["method"]) == {f"{m}{c}" for m in ("late", "transfuser")
                                        for c in ("", " [camera_drop:p=0.5:mode=zero]",
@@ -276,7 +276,7 @@ def test_corrupted_evaluations_are_named_apart_and_never_mixed_with_the_clean_on
         a = clean.runs[clean.runs["method"] == mid].sort_values("seed")["DS"].to_numpy()
         b = res.runs[res.runs["method"] == mid].sort_values("seed")["DS"].to_numpy()
         assert np.array_equal(a, b)
-    frame = T.robustness_frame(res, columns, "longest6", n_resamples=200)
+    frame = S.robustness_frame(res, columns, "longest6", n_resamples=200)
     assert list(frame.index) == ["late", "transfuser"]
     assert (frame[columns[1]] < frame["clean"]).all()          # much worse quality written for it
     assert (frame[[f"{c}_n" for c in columns]] == 2).all().all()

@@ -62,7 +62,7 @@ def test_expand_grid_and_strictness(tmp_path):
     with pytest.raises(C.ConfigError, match="nope"):
         S.expand(base(tmp_path), ["late"], grid={"train.nope": [1]})
     assert S.parse_seeds("0-2,5") == [0, 1, 2, 5]
-    assert S.parse_values("[[2,8],[5,22]]") == [[2, 8], [5, 22]]
+    assert C.parse_values("[[2,8],[5,22]]") == [[2, 8], [5, 22]]
     ref = S.reference_sweep(base(tmp_path))
     assert len(ref) == 5 * 3 + 3 + 3 + 2
 

@@ -183,7 +183,7 @@ def format_table(rows) -> str:
 
 def variant_configs(args) -> dict:
     """{"KEY=V": RunConfig} for each value of --vary KEY=V1,V2 (on top of --preset/--config/--set)."""
-    from ablate.sweep import parse_values
+    from ablate.config import parse_values
     key, sep, raw = args.vary.partition("=")
     if not (sep and key and raw.strip()):
         raise config.ConfigError(f"--vary expects KEY=V1,V2, got '{args.vary}'")
