@@ -18,22 +18,36 @@ from ablate.sim.scoring import Event, RouteRecord, ScenarioOutcome, ScenarioWind
 FAMILIES = [
     ("traffic_signs", "late_light", "longest6", 0, 0, "Red"),
     ("give_way", "permissive_left", "longest6", 17, 0, "Ped"),
+    ("give_way", "red_runner", "longest6", 29, 0, "Veh"),
     ("emergency_brake", "hard_brake", "longest6", 3, 0, "Veh"),
+    ("emergency_brake", "cut_in", "longest6", 10, 0, "Veh"),
     ("merging", "blind_spot", "longest6", 3, 0, "Veh"),
     ("pedestrians", "occluded_ped", "longest6", 1, 0, "Ped"),
     ("dark_obstacles", "unlit_ped", "town05long", 5, 0, "Ped"),
     ("dark_obstacles", "unlit_obstacle", "longest6", 10, 0, "Stat"),
 ]
+# what a manoeuvre needs that the scene without traffic does not give (drive_one's options)
+SETTINGS = {
+    # the car runs the red only while the ego's light is green with >= 5 s left at the trigger
+    "red_runner": {"green": True},
+    # the car overtakes from 25 m behind at the ego's speed + 4.5 m/s: the ego at the road's speed
+    # (accelerating from 5 m/s it would outrun the car), on a lane with room for the ~160 m overtake;
+    # the car cuts into the gap to a slower car ahead and brakes for it (with nothing ahead it would
+    # pull away, and an agent ignoring it would never meet it)
+    "cut_in": {"speed": 18.0, "lead": (90.0, 12.0)},
+}
 
 
 @pytest.mark.parametrize("ability,kind,suite,route,nth,fails", FAMILIES, ids=[f[1] for f in FAMILIES])
 def test_the_expert_passes_each_family_and_an_agent_ignoring_it_fails(ability, kind, suite, route, nth,
                                                                       fails):
-    passed = drive_one(suite, route, kind, nth)
+    setting = SETTINGS.get(kind, {})
+    passed = drive_one(suite, route, kind, nth, **setting)
     assert (passed.ability, passed.outcome) == (ability, "success")
     assert passed.t_start is not None and passed.t_end is not None
-    ignored = drive_one(suite, route, kind, nth, oblivious=True)
+    ignored = drive_one(suite, route, kind, nth, oblivious=True, **setting)
     assert ignored.outcome == fails
+    assert {passed.outcome, ignored.outcome}.isdisjoint({"not_executed", "not_reached"})   # it happened
 
 
 def _w(kind="hard_brake", t0=10.0, t1=20.0, fails=("Veh", "Dev", "TO", "Block"), executed=True):
