@@ -36,7 +36,7 @@ import numpy as np
 from ablate import config as C
 from ablate.config import WAYPOINT_DT
 from ablate.dataset import DataError, load_manifest, verify_shard, write_manifest, write_route_shard
-from ablate.files import sweep_temp_files, write_json_atomic
+from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_spec
 from ablate.sim.sensors import BEV_CLIP
 
@@ -311,8 +311,8 @@ def collect(cfg, progress: bool = True, workers: int | None = None, verify: bool
         print(f"ablate collect: re-collecting {len(damaged)} damaged route(s) of {root}: {damaged}",
               file=sys.stderr)
         _reopen(root, damaged)
-    (root / "shards").mkdir(parents=True, exist_ok=True)
-    (root / "routes").mkdir(parents=True, exist_ok=True)
+    ensure_dir(root / "shards")
+    ensure_dir(root / "routes")
     for sub in ("shards", "routes", "."):
         sweep_temp_files(root / sub)
     write_json_atomic(root / "dataset.json", dataset_spec(cfg))

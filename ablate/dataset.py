@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ablate.config import WAYPOINT_DT
-from ablate.files import FileError, read_json, sha256_file, write_json_atomic
+from ablate.files import FileError, ensure_dir, read_json, sha256_file, write_json_atomic
 from ablate.identity import DATA_VERSION
 from ablate.sim.sensors import BEV_CLIP
 
@@ -34,7 +34,7 @@ def write_shard(root: Path, name: str, arrays: dict) -> dict:
     """Write one shard atomically; returns its manifest entry."""
     final = root / "shards" / name
     tmp = root / "shards" / f".{name}.tmp{os.getpid()}"
-    final.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(final.parent)
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     shas = {}
@@ -58,18 +58,21 @@ def write_route_shard(root: Path, rid: int, index: int, frames: list[dict]) -> d
     return write_shard(root, f"r{rid:04d}_{index:03d}", {k: np.stack([f[k] for f in frames]) for k in ARRAYS})
 
 
+#: What to do about a damaged shard: the verifying collect finds every damaged route and redoes it.
+REPAIR = "run `ablate collect --verify` (same settings) to re-collect the damaged routes"
+
+
 def verify_shard(root: Path, entry: dict) -> None:
     """Raise DataError naming the shard file whose checksum does not match the manifest."""
     d = Path(root) / "shards" / entry["name"]
     for key, sha in entry["sha256"].items():
         p = d / f"{key}.npy"
         if not p.exists():
-            raise DataError(f"dataset shard file {p} is missing; delete {d} and rerun `ablate collect`")
+            raise DataError(f"dataset shard file {p} is missing; {REPAIR}")
         got = sha256_file(p)
         if got != sha:
             raise DataError(f"corrupted dataset shard {p}: sha256 {got[:12]}... != manifest {sha[:12]}...; "
-                            f"delete {d} (or {Path(root) / 'routes'}/{entry['name'].split('_')[0]}.json) "
-                            f"and rerun `ablate collect` to redo it")
+                            f"{REPAIR}")
 
 
 def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ablate.files import ensure_dir
 from fusions.blocks import StageAttention, record_attention, record_join_inputs
 
 TARGETS = ("l1", "lateral")
@@ -428,7 +429,7 @@ def write_output(images: list, out: Path, fps: float) -> Path:
     """One PNG, or a GIF / MP4 of all frames (padded to one size)."""
     from PIL import Image
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out.parent)
     suffix = out.suffix.lower()
     if suffix == ".png":
         Image.fromarray(images[0]).save(out)

@@ -23,7 +23,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from ablate.files import read_json
+from ablate.files import ensure_dir, read_json
 from ablate.sim.scoring import Event, RouteRecord, off_route_m, off_route_pct, score_route
 
 FORMATS = ("carla",)
@@ -347,7 +347,7 @@ def export_carla(eval_dir, suite: str, out_dir, world_cfg=None) -> list[Path]:
     # a run's metrics.json names its fusion; an expert evaluation's does not (no sensors)
     fusion = _read_json(eval_dir / "metrics.json").get("fusion")
     data = result_file(records, total_routes=len(pairs), sensors=sensor_icons(fusion))
-    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_dir)
     json_path, xml_path = out_dir / f"{suite}.json", out_dir / f"{suite}.xml"
     # indent 4 and sorted keys: the leaderboard's own json.dump settings
     json_path.write_text(json.dumps(data, indent=4, sort_keys=True) + "\n")

@@ -49,11 +49,18 @@ def atomic_write(path, mode: str = "w"):
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise FileError(_os_message(path, e)) from e
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _discard(tmp)
         raise
+
+
+def _discard(tmp: Path) -> None:
+    """Remove a failed write's temp file; on a read-only disk there is none to remove, and the
+    removal's own error must not hide the write's."""
+    with contextlib.suppress(OSError):
+        tmp.unlink(missing_ok=True)
 
 
 def write_json_atomic(path, obj) -> None:

@@ -35,6 +35,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ablate import results as R
+from ablate.files import ensure_dir
 from ablate.report import add_source_arguments, default_sources, header_line
 from ablate.report import parse_labels, run_command, warn
 
@@ -47,7 +48,7 @@ NAMES = {"Ped": "Pedestrian\ncollisions", "Veh": "Vehicle\ncollisions", "Stat": 
 def save(fig, out_base, header: str | None = None) -> list[Path]:
     """PNG and PDF of fig; `header` (command and git revision) goes into each file's metadata."""
     out_base = Path(out_base)
-    out_base.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out_base.parent)
     paths = []
     for ext in (".png", ".pdf"):
         p = out_base.with_suffix(ext)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config
+from ablate.files import ensure_dir
 
 PANEL_H = 256
 
@@ -227,7 +228,7 @@ def _speed_label(obs) -> str:
 
 def _save(images, out: Path, sim_hz: float, every: int) -> None:
     """A .png of the last image, or a .gif / .mp4 clip of all of them (one per `every` steps)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(out.parent)
     kind = out.suffix.lower()
     if kind == ".png":
         images[-1].save(out)

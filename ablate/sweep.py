@@ -38,7 +38,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
-from ablate.files import write_text_atomic
+from ablate.files import ensure_dir, write_text_atomic
 from ablate.identity import REFERENCE_RESULTS, dataset_key, is_finished, run_dir
 from fusions import registry
 
@@ -126,7 +126,7 @@ def reference_sweep(base) -> list:
 
 # --------------------------------------------------------------------------- one run
 def _write_error(rd: Path, text: str) -> None:
-    rd.mkdir(parents=True, exist_ok=True)
+    ensure_dir(rd)
     write_text_atomic(rd / ERROR_FILE, text)
 
 
@@ -358,7 +358,7 @@ def format_summary(rows) -> str:
 
 def write_summary(rows, path) -> None:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(path.parent)
     if path.suffix == ".json":
         path.write_text(json.dumps(rows, indent=1, default=str))
         return

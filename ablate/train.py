@@ -29,7 +29,7 @@ from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_m
                                read_sidecar, save_checkpoint)
 from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, split_routes,
                             standstill_subsample)
-from ablate.files import atomic_write, write_json_atomic
+from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.schedules import lr_factor
 
@@ -260,7 +260,7 @@ class Trainer:
     def __init__(self, cfg, dataset_dir, run_dir, model=None, progress: bool = True):
         self.cfg, self.progress = resolve_encodings(cfg), progress
         self.run_dir = Path(run_dir)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        ensure_dir(self.run_dir)
         self.ckpt, self.best = self.run_dir / CKPT, self.run_dir / BEST
         self.best_model: dict | None = None     # weights of the best epoch so far (best_epoch)
         self.device = resolve_device(cfg.train.device)
@@ -498,7 +498,7 @@ def main(args) -> int:
     cfg = resolve_encodings(cfg)
     ds = Path(args.dataset) if args.dataset else dataset_dir(cfg)
     run_dir = Path(args.run_dir) if args.run_dir else Path(cfg.results_dir) / run_name(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    ensure_dir(run_dir)
     if own is None:
         write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     try:

@@ -135,6 +135,27 @@ def test_a_full_or_read_only_disk_is_a_message_and_leaves_no_temp_file(tmp_path,
     assert not list(tmp_path.iterdir()), "a temp file was left behind"
 
 
+def test_a_read_only_directory_that_exists_is_a_message(tmp_path, monkeypatch):
+    # on a read-only mount the temp file cannot be opened, and removing it fails the same way
+    import builtins
+    from pathlib import Path
+    target = tmp_path / "t.tex"
+
+    def read_only(*a, **k):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS))
+    monkeypatch.setattr(builtins, "open", read_only)
+    monkeypatch.setattr(Path, "unlink", read_only)
+    with pytest.raises(files.FileError, match=f"cannot write {target}: the file system is read-only"):
+        files.write_text_atomic(target, "x")
+
+
+def test_a_data_directory_under_a_regular_file_is_a_message(tmp_path):
+    (tmp_path / "plain").write_text("")
+    r = ablate("collect", "--preset", "tiny", "--data-dir", str(tmp_path / "plain" / "d"), "--no-progress")
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert "a parent of it is a regular file" in r.stderr or "a file of that name exists" in r.stderr
+
+
 def _tiny_weights(tmp_path, name):
     cfg = C.preset("tiny", {"fusion": "transfuser", "train": {"epochs": 1, "batch_size": 8}})
     ds = tmp_path / "ds"
