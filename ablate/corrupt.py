@@ -1,7 +1,7 @@
 """Closed-loop sensor corruption: spec strings, observation transforms and `CorruptedAgent`.
 
 A spec is `kind[:key=value...]`, e.g. `camera_drop:p=0.5:mode=stall` or `extrinsic:yaw_deg=3`
-(the kinds and their parameters are in `KINDS`; docs/robustness.md explains each). The
+(the kinds and their parameters are in `CORRUPTIONS`; docs/robustness.md explains each). The
 corruptions of an evaluation (`eval.corrupt`, a list of specs) are applied in order to every
 observation the network sees, before the agent sees it:
 
@@ -32,7 +32,7 @@ class CorruptionError(ConfigError):
 
 # --------------------------------------------------------------------------- the vocabulary
 #: kind -> {parameter: default}; a default of None means the parameter is required.
-KINDS: dict[str, dict] = {
+CORRUPTIONS: dict[str, dict] = {
     "camera_drop": {"p": None, "mode": "zero"},
     "lidar_drop": {"p": None, "mode": "zero"},
     "alternate": {"mode": "stall"},
@@ -63,7 +63,7 @@ HELP = {
 def known_kinds() -> str:
     """"camera_drop:p=?:mode=zero, ..." (? = required)."""
     return ", ".join(kind + "".join(f":{k}={'?' if v is None else v}" for k, v in params.items())
-                     for kind, params in KINDS.items())
+                     for kind, params in CORRUPTIONS.items())
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class Corruption:
     """One parsed spec: its kind and every parameter (defaults filled in)."""
 
     kind: str
-    params: tuple                       # ((name, value), ...) in KINDS order
+    params: tuple                       # ((name, value), ...) in CORRUPTIONS order
 
     def __getitem__(self, key):
         return dict(self.params)[key]
@@ -119,21 +119,21 @@ def _check_range(c: Corruption) -> None:
 def parse_spec(text: str) -> Corruption:
     """`kind[:key=value...]` -> Corruption; CorruptionError listing the known kinds otherwise."""
     kind, *items = str(text).strip().split(":")
-    if kind not in KINDS:
+    if kind not in CORRUPTIONS:
         raise CorruptionError(f"unknown corruption {kind!r} in {text!r} (known: {known_kinds()})")
     given = {}
     for item in items:
         key, sep, val = item.partition("=")
-        if not sep or key not in KINDS[kind]:
-            known = ", ".join(KINDS[kind]) or "none"
+        if not sep or key not in CORRUPTIONS[kind]:
+            known = ", ".join(CORRUPTIONS[kind]) or "none"
             raise CorruptionError(f"corruption {kind}: expected key=value with key in ({known}), "
                                   f"got {item!r}")
         given[key] = _value(kind, key, val)
-    missing = [k for k, v in KINDS[kind].items() if v is None and k not in given]
+    missing = [k for k, v in CORRUPTIONS[kind].items() if v is None and k not in given]
     if missing:
         raise CorruptionError(f"corruption {kind}: missing {', '.join(missing)} (e.g. "
                               f"{kind}:" + ":".join(f"{k}=..." for k in missing) + ")")
-    c = Corruption(kind, tuple((k, given.get(k, d)) for k, d in KINDS[kind].items()))
+    c = Corruption(kind, tuple((k, given.get(k, d)) for k, d in CORRUPTIONS[kind].items()))
     _check_range(c)
     return c
 
@@ -253,10 +253,10 @@ def shift_bev(bev: np.ndarray, calib, yaw: float, dx: float, dy: float) -> np.nd
 def route_streams(seed: int, env, n: int) -> list[np.random.Generator]:
     """One generator per corruption, from (seed, suite, route index, env seed): the repeats of a
     route (env seed = eval.seed + repeat) get different draws, reruns the same."""
-    spec = getattr(env, "spec_route", None)
+    spec = getattr(env, "spec_route", None)          # None: a test's bare observations
     suite = zlib.crc32(str(getattr(spec, "suite", "")).encode())
     index = int(getattr(spec, "index", 0))
-    env_seed = getattr(env, "_init_seed", None)
+    env_seed = getattr(env, "init_seed", None)
     return [np.random.default_rng([int(seed), suite, index, int(env_seed or 0), i]) for i in range(n)]
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ablate import config as C
-from ablate.corrupt import (KINDS, CorruptedAgent, CorruptionError, Corruptor, box_blur, parse_spec,
+from ablate.corrupt import (CORRUPTIONS, CorruptedAgent, CorruptionError, Corruptor, box_blur, parse_spec,
                             parse_specs)
 from ablate.sim.sensors import BEV_CLIP
 from fusions.calibration import Calibration
@@ -22,7 +22,7 @@ CAL = Calibration.from_sensor_config(CFG.sensors)
 
 def env(index=0, seed=0):
     """What a Corruptor reads from an env: the route, its seed and the calibration."""
-    return SimpleNamespace(spec_route=SimpleNamespace(suite="longest6", index=index), _init_seed=seed,
+    return SimpleNamespace(spec_route=SimpleNamespace(suite="longest6", index=index), init_seed=seed,
                            calibration=CAL)
 
 
@@ -63,7 +63,7 @@ def test_bad_specs_are_errors_naming_what_is_wrong(spec, words):
 def test_an_unknown_kind_lists_every_kind_and_its_parameters():
     with pytest.raises(CorruptionError) as e:
         parse_spec("fog")
-    for kind, params in KINDS.items():
+    for kind, params in CORRUPTIONS.items():
         assert kind in str(e.value)
         assert all(f"{p}=" in str(e.value) for p in params)
     assert isinstance(e.value, C.ConfigError)        # the CLI prints it as a message

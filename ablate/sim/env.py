@@ -147,7 +147,7 @@ class DrivingEnv(gym.Env):
         self.dt = 1.0 / float(cfg.world.sim_hz)
         self.use_sensors = bool(sensors)
         self._render = True
-        self._init_seed = seed
+        self.init_seed = seed       # the constructor's seed: the first reset's (None = 0)
         self._seeded = False
         self.rules = rules_for(cfg.world.suite_version)
         self.world = get_world(route.map_name, route.map_seed)
@@ -194,7 +194,7 @@ class DrivingEnv(gym.Env):
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options=None):
         if seed is None and not self._seeded:
-            seed = self._init_seed if self._init_seed is not None else 0
+            seed = self.init_seed if self.init_seed is not None else 0
         super().reset(seed=seed)
         self._seeded = True
         ep = int(self.np_random.integers(2 ** 31 - 1))
