@@ -591,7 +591,10 @@ def from_args(args, **extra) -> RunConfig:
     """RunConfig from --preset/--config/--set, then `extra` nested overrides (e.g. from flags)."""
     over = merge(parse_set(args.overrides), extra)
     if args.config:
-        return from_dict(RunConfig, merge(to_dict(load(args.config)), over))
+        # a config.json says what to compute; where runs go is this command's (default runs/),
+        # so a config taken from the committed study never writes into results/ unasked
+        base = {**to_dict(load(args.config)), "results_dir": RunConfig().results_dir}
+        return from_dict(RunConfig, merge(base, over))
     return preset(args.preset, over)
 
 

@@ -102,3 +102,16 @@ def test_a_missing_or_truncated_config_file_is_named(tmp_path):
     bad.write_text('{"fusion": "late", "mod')
     with pytest.raises(ConfigError, match=r"config\.json is not valid JSON"):
         config.load(bad)
+
+
+def test_a_config_from_the_committed_study_writes_runs_apart_unless_asked():
+    import argparse
+    from pathlib import Path
+    repo = Path(__file__).resolve().parents[1]
+    committed = repo / "results" / "late-pe_none-se_off-quick-s0" / "config.json"
+    assert json.loads(committed.read_text())["results_dir"] == "results"
+    p = argparse.ArgumentParser()
+    config.add_config_arguments(p)
+    assert config.from_args(p.parse_args(["--config", str(committed)])).results_dir == "runs"
+    asked = p.parse_args(["--config", str(committed), "--set", "results_dir=results"])
+    assert config.from_args(asked).results_dir == "results"
