@@ -31,6 +31,10 @@ DATA_VERSION = 1
 #: dataset key and the evaluation key, so data and evaluations of an earlier revision are never
 #: taken for current ones; run names keep the version alone.
 SUITE_REVISIONS = {"v1": 0, "v2": 1}
+
+
+def suite_revision(cfg) -> int:
+    return SUITE_REVISIONS.get(cfg.world.suite_version, 0)
 #: The benchmark version of the runs made before the version was a setting: their names,
 #: evaluation keys and configs read as v1.
 LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
@@ -74,7 +78,7 @@ def _section(cfg, name: str, pred) -> dict:
 
 def dataset_spec(cfg) -> dict:
     """The config subset that determines the recorded data."""
-    revision = SUITE_REVISIONS.get(cfg.world.suite_version, 0)
+    revision = suite_revision(cfg)
     return {"version": DATA_VERSION, **({"revision": revision} if revision else {}),
             "sensors": C.to_dict(cfg.sensors),
             "world": _section(cfg, "world", C.changes_dataset),
@@ -161,7 +165,7 @@ def evaluation_settings(cfg) -> dict:
     suite sizes, evaluation seed, repeats, route seed) and the suite version."""
     keys = C.keys_where(lambda m: m["stage"] == "evaluate")
     flat = _flat(C.to_dict(cfg))
-    revision = SUITE_REVISIONS.get(cfg.world.suite_version, 0)
+    revision = suite_revision(cfg)
     return {"world.suite_version": cfg.world.suite_version,
             **({"world.revision": revision} if revision else {}), **{k: flat[k] for k in keys}}
 

@@ -458,11 +458,11 @@ class _TrafficRules:
     pedestrian may step onto the road. A part of ActorManager (it reads the manager's
     buckets, junction occupancy and the per-step arrays of `_rebuild`)."""
 
-    def _first_in(self, lane: int, s_min: float, exclude) -> tuple | None:
+    def _first_in(self, lane: int, s_min: float, exclude: TrafficVehicle) -> tuple | None:
         """(s, object) of the first vehicle or static on the lane past s_min, not `exclude` (and
         not the ego, for a vehicle that ignores it)."""
         best = None
-        ego = self._ego if getattr(exclude, "ignores_ego", False) else None
+        ego = self._ego if exclude.ignores_ego else None
         for bucket in (self.buckets.get(lane, ()), self.static_buckets.get(lane, ())):
             for (s2, o) in bucket:
                 if s2 > s_min and o is not exclude and o is not ego:

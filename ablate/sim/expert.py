@@ -501,7 +501,7 @@ class Expert:
                     opp = self._unprotected_left(s_stop, J, arm)
                     if self._exit_blocked(s_stop) or others - {opp}:
                         return max(d, 0.0)
-                    if others or self._oncoming_conflict(s_stop, J, arm):
+                    if self._oncoming_held(s_stop, J, arm, others):
                         self.left_waits.add(n)      # pull forward into the box and wait there
                         return max(d + LEFT_PULL_M, 0.0)
                 if J.time_to_change(arm, env.t) < 0.0:
@@ -514,11 +514,16 @@ class Expert:
         oncoming traffic is in the box or near it, then turn; the light no longer concerns it
         (cross traffic waits for a vehicle in the box), so a steady oncoming stream through the
         green ends with the yellow, as for drivers."""
-        opp = self._unprotected_left(s_stop, J, arm)
-        if self._oncoming_conflict(s_stop, J, arm) or opp in self._occupants(J.idx):
+        if self._oncoming_held(s_stop, J, arm, self._occupants(J.idx)):
             return max(d + LEFT_PULL_M, 0.0)
         self.left_waits.discard(n)
         return None
+
+    def _oncoming_held(self, s_stop, J, arm: int, occupied_arms) -> bool:
+        """At an unprotected left turn: the opposite approach holds the box (`occupied_arms`, the
+        arms known in it) or an oncoming vehicle is near it."""
+        opp = self._unprotected_left(s_stop, J, arm)
+        return (opp is not None and opp in occupied_arms) or self._oncoming_conflict(s_stop, J, arm)
 
     def _short_of_line(self, ego_s: float, gaps) -> float | None:
         """The gap to the next stop line if the ego would otherwise come to a stop with its tail

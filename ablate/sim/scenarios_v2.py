@@ -43,6 +43,7 @@ BLIND_SPOT_OBSTACLE_M = 10.0  # around a static, the "switch" is this far before
 BLIND_SPOT_CLEAR_M = 30.0    # the target lane is emptied of traffic this far past the switch
 UNLIT_SPACING_M = 110.0      # one unlit pedestrian per this many metres of town road (dark routes)
 UNLIT_OBSTACLE_P = 0.8       # chance that each unlit obstacle site gets its object
+UNLIT_SITE_STEP_M = 5        # a candidate site every this many route points (~1 m apart), i.e. ~5 m
 UNLIT_OBSTACLE_SPACING_M = 100.0  # one site per this many metres of multi-lane road (dark routes)
 UNLIT_OBSTACLE_OPEN_M = 60.0  # its window opens this far before the object
 UNLIT_OBSTACLE_CLEAR_M = 150.0  # from this far before it, no traffic ahead of the ego up to it
@@ -437,7 +438,7 @@ def _plan_unlit_obstacle(env, used: list) -> list:
     rng = env.rng
     cands = _unlit_obstacle_sites(env, used)
     out = []
-    for _ in range(int(np.ceil(5.0 * len(cands) / UNLIT_OBSTACLE_SPACING_M))):
+    for _ in range(int(np.ceil(UNLIT_SITE_STEP_M * len(cands) / UNLIT_OBSTACLE_SPACING_M))):
         free = [c for c in cands if all(abs(c[0] - u) > 40.0 for u in used)]
         if not free:
             break
@@ -457,7 +458,7 @@ def _unlit_obstacle_sites(env, used: list) -> list:
     its lane ends and 50 m from any static on the road (the way round must be open)."""
     r, w = env.route, env.world
     cands = []
-    for k in range(0, len(r.s), 5):
+    for k in range(0, len(r.s), UNLIT_SITE_STEP_M):
         ln = w.lanes[int(r.lane[k])]
         s_route = float(r.s[k])
         if ln.kind == "road" and (ln.left >= 0 or ln.right >= 0) and 70.0 < s_route < r.length - 40.0 \
