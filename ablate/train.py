@@ -474,7 +474,7 @@ def add_arguments(p) -> None:
     p.add_argument("--fusion", default=None, help="registered fusion (default: the config's)")
     p.add_argument("--dataset", default=None, help="dataset directory (default: the config's cached one)")
     p.add_argument("--run-dir", default=None, help="where checkpoint.pt and curves.csv go "
-                   "(default: results/<run-name>)")
+                   "(default: <results_dir>/<run-name>, runs/ unless set)")
     p.add_argument("--device", choices=["cpu", "cuda"], default=None)
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
