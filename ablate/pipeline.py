@@ -164,7 +164,8 @@ def add_arguments(p) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="train.batch_size")
     p.add_argument("--lr", type=float, default=None, help="train.lr")
     p.add_argument("--workers", type=int, default=None, help="data.workers and eval.workers")
-    p.add_argument("--results-dir", default=None, help="root of the run directories (default: the config's results_dir, runs/)")
+    p.add_argument("--results-dir", default=None,
+                   help="root of the run directories (default: the config's results_dir, runs/)")
     p.add_argument("--data-dir", default=None, help="root of the cached datasets (default: data)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--print-name", action="store_true", help="print the run name and exit")
