@@ -373,6 +373,54 @@ def plot_learning(runs: list, out_base, title: str, header=None) -> list[Path]:
     return save(fig, out_base, header)
 
 
+DATASIZE_FIELD = "world.train_routes"
+
+
+def datasize_groups(methods) -> dict:
+    """{method id without its world.train_routes part: [(routes, method id), ...] by size}: the
+    methods that differ only in the number of training routes, at two sizes or more."""
+    groups: dict = {}
+    for m in methods:
+        parts = m.split(",")
+        size = [p for p in parts if p.startswith(DATASIZE_FIELD + "=")]
+        if size:
+            base = ",".join(p for p in parts if p not in size)
+            groups.setdefault(base, []).append((int(float(size[0].partition("=")[2])), m))
+    return {b: sorted(v) for b, v in groups.items() if len(v) >= 2}
+
+
+def plot_datasize(res: R.Results, suite: str, out_base, methods=None, labels=None, confidence=0.95,
+                  n_resamples=1000, header=None) -> list[Path]:
+    """The learning curve over data: closed-loop DS against the training routes, one line per
+    method, each seed's DS a dot, the seed-aware bootstrap interval a bar."""
+    groups = datasize_groups(methods or res.methods(suite))
+    if not groups:
+        raise ValueError(f"no methods that differ only in {DATASIZE_FIELD}: the data-size curve needs "
+                         f"runs trained with --set {DATASIZE_FIELD}=N at two sizes or more")
+    runs = res.runs[res.runs["suite"] == suite]
+    fig, ax = plt.subplots(figsize=(6.0, 3.8))
+    for (base, points), c in zip(groups.items(), _colors(len(groups)), strict=True):
+        sizes = np.array([n for n, _ in points], float)
+        seeds = [runs[runs["method"] == m]["DS"].to_numpy(float) for _, m in points]
+        cis = np.array([_intervals(res, suite, m, "DS", confidence, n_resamples) for _, m in points], float)
+        means = np.array([s.mean() for s in seeds])
+        ax.errorbar(sizes, means, yerr=[np.maximum(means - cis[:, 0], 0), np.maximum(cis[:, 1] - means, 0)],
+                    color=c, marker="o", capsize=3, label=R.method_label(base, labels))
+        for n, s in zip(sizes, seeds, strict=True):
+            ax.plot(np.full(len(s), n), s, ".", color=c, alpha=0.5)
+    ticks = sorted({n for pts in groups.values() for n, _ in pts})
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(ticks, [str(n) for n in ticks])
+    ax.set_xlabel("training routes")
+    ax.set_ylabel("driving score")
+    ax.set_title(f"{suite}: DS against training data (bars: {confidence:.0%} seed-aware CI; dots: seeds)",
+                 fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, out_base, header)
+
+
 def _learning(res, out, labels, header) -> list[Path]:
     written = []
     for method, runs in learning_runs(res).items():
@@ -386,10 +434,11 @@ def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
     parser.add_argument("--kind", default="all",
                         choices=("all", "infractions", "scores", "weather", "robustness", "abilities",
-                                 "learning"),
+                                 "learning", "datasize"),
                         help="robustness: DS per corruption from the runs' corrupted evaluations; "
                              "abilities: success rate per ability from the scenario outcomes of the route "
-                             "records (with all: each drawn when there are any)")
+                             "records (with all: each drawn when there are any); datasize: DS against "
+                             "world.train_routes, for methods run at two sizes or more")
     parser.add_argument("--suite", default="longest6")
     parser.add_argument("--method", default="spatial", help="method of the weather plot (default: spatial)")
     parser.add_argument("--rows", default=None, help="';'-separated methods in order (default: all)")
@@ -430,6 +479,10 @@ def _plots(res, args, labels, header) -> list[Path]:
             print(f"ablate plot: skipping the abilities plot: {e}", file=sys.stderr)
     if args.kind in ("all", "learning"):
         written += _learning(res, out, labels or {}, header)
+    # with all, drawn only where runs differ in size: most sources have one size
+    if args.kind == "datasize" or (args.kind == "all" and datasize_groups(methods or res.methods(suite))):
+        written += plot_datasize(res, suite, out / f"datasize_{suite}", methods, labels,
+                                 n_resamples=args.n_resamples, header=header)
     return written
 
 

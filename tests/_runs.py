@@ -57,14 +57,18 @@ def synthetic_records(suite: str, key: str, n_routes: int, quality: float,
 
 
 def write_run(root: Path, fusion: str, seed: int, quality: float, sensor_enc="default", pos_enc="default",
-              suites=(("longest6", 6), ("town05long", 2)), lr=None, abilities=False, **extra_metrics) -> Path:
+              suites=(("longest6", 6), ("town05long", 2)), lr=None, abilities=False, train_routes=None,
+              **extra_metrics) -> Path:
     """A finished run directory; `extra_metrics` go into its metrics.json (e.g. git_rev, code_hash)."""
     se_cfg = ("on" if sensor_enc else "off") if isinstance(sensor_enc, bool) else sensor_enc
     over = {"fusion": fusion, "seed": seed, "model": {"sensor_enc": se_cfg, "pos_enc": pos_enc}}
     if lr is not None:
         over["train"] = {"lr": lr}
+    if train_routes is not None:
+        over["world"] = {"train_routes": train_routes}
     cfg = to_dict(preset("tiny", over))
-    name = f"{fusion}-pe_{pos_enc}-se_{sensor_enc}" + (f"-lr{lr}" if lr else "") + f"-s{seed}"
+    name = (f"{fusion}-pe_{pos_enc}-se_{sensor_enc}" + (f"-lr{lr}" if lr else "")
+            + (f"-tr{train_routes}" if train_routes else "") + f"-s{seed}")
     d = Path(root) / name
     (d / "routes").mkdir(parents=True, exist_ok=True)
     (d / "config.json").write_text(json.dumps(cfg, indent=1))

@@ -40,3 +40,20 @@ def test_plots_from_csv_and_cli(tmp_path, capsys):
     with pytest.raises(ValueError, match="per-route"):
         P.plot_weather(R.load_csv(FIX / "seeds.csv"), "longest6", "spatial", tmp_path / "w")
     assert main(["plot", str(FIX / "seeds.csv"), "--kind", "weather", "--out-dir", str(tmp_path)]) == 2
+
+
+def test_datasize_plot_draws_the_methods_run_at_several_sizes(tmp_path):
+    from _runs import write_run
+    for routes, q in ((4, 0.5), (8, 0.7), (16, 0.8)):
+        for seed in (0, 1):
+            write_run(tmp_path / "res", "spatial", seed, q, train_routes=routes)
+    write_run(tmp_path / "res", "late", 0, 0.6, train_routes=4)          # one size: no curve
+    res = R.load_runs(tmp_path / "res")
+    groups = P.datasize_groups(res.methods("longest6"))
+    assert list(groups) == ["spatial"]
+    assert [n for n, _ in groups["spatial"]] == [4, 8, 16]
+    _ok(P.plot_datasize(res, "longest6", tmp_path / "out" / "datasize", n_resamples=100))
+    assert main(["plot", str(tmp_path / "res"), "--kind", "datasize", "--out-dir", str(tmp_path / "cli"),
+                 "--n-resamples", "100"]) == 0
+    assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == ["datasize_longest6.pdf", "datasize_longest6.png"]
+    assert main(["plot", str(FIX / "seeds.csv"), "--kind", "datasize", "--out-dir", str(tmp_path)]) == 2
