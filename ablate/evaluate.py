@@ -409,7 +409,29 @@ def add_arguments(p) -> None:
                    help="eval.route_seed: N > 0 drives fresh routes, weathers and traffic on the same maps")
     p.add_argument("--export", choices=["carla"], default=None,
                    help="also write each suite as CARLA leaderboard 1.0 files into OUT/carla")
+    p.add_argument("--offline", action="store_true",
+                   help="with --run: no driving; the kept checkpoint's validation L1 on the run's validation "
+                        "routes, split into longitudinal and lateral parts per ego-speed band")
     p.add_argument("--no-progress", action="store_true")
+
+
+def offline_report(cfg, ckpt) -> str:
+    """`--offline`: the validation L1 breakdown of a run's kept checkpoint, as a text table."""
+    from ablate.checkpoint import model_from_checkpoint
+    from ablate.dataset import ShardDataset, load_manifest, split_routes
+    from ablate.identity import dataset_dir
+    from ablate.train import validation_breakdown
+    root = dataset_dir(cfg)
+    val = split_routes(load_manifest(root), cfg.train.val_fraction, min_routes=cfg.train.val_min_routes)[1]
+    if not val:
+        raise C.ConfigError("the run holds out no validation routes (train.val_fraction = 0)")
+    model, _ = model_from_checkpoint(ckpt)
+    b = validation_breakdown(model, ShardDataset(root, routes=val))
+    lines = [f"{ckpt}: validation L1 on {len(val)} routes of {root} (x: along the ego's heading, y: lateral)",
+             f"{'speed m/s':<14}{'frames':>8}{'L1':>8}{'x':>8}{'y':>8}"]
+    for row in [*b["bands"], dict(b, speed="all")]:
+        lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
+    return "\n".join(lines)
 
 
 def _eval_flags(args) -> dict:
@@ -447,6 +469,11 @@ def main(args) -> int:
     except CheckpointError as e:
         print(f"ablate evaluate: error: {e}", file=sys.stderr)
         return 1
+    if args.offline:
+        if not args.run:
+            raise C.ConfigError("--offline needs --run (the run's validation split)")
+        print(offline_report(cfg, spec))
+        return 0
     suites = args.suite or list(cfg.eval.suites)
     for s in suites:
         check_suite(s, cfg)          # unknown suite -> error listing the known ones, before any work

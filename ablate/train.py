@@ -146,6 +146,34 @@ def resolve_device(name: str):
     return torch.device("cpu")
 
 
+SPEED_BANDS = (0.0, 0.1, 3.0, 8.0, math.inf)   # m/s: standing, creeping, town, highway
+
+
+def validation_breakdown(model, ds, batch: int = 256) -> dict:
+    """Where a model's validation L1 (eq. 2) comes from: its longitudinal (x) and lateral (y)
+    parts, over all frames of `ds` and per ego-speed band. One frame shows little of the ego's
+    speed, so a model without speed input loses most in x at speed (docs/training.md)."""
+    import torch
+    errs, speeds = [], []
+    model.eval()
+    with torch.inference_mode():
+        for i in range(0, len(ds), batch):
+            b = ds[list(range(i, min(i + batch, len(ds))))]
+            errs.append((model(b).float() - b["waypoints"].float()).abs().numpy())   # [B,T,2]
+            speeds.append(b["speed"].numpy())
+    err, speed = np.concatenate(errs), np.concatenate(speeds)
+
+    def part(mask) -> dict:
+        e = err[mask]
+        return {"frames": int(mask.sum()), "L1": float(e.sum((1, 2)).mean()) if len(e) else float("nan"),
+                "x": float(e[..., 0].sum(1).mean()) if len(e) else float("nan"),
+                "y": float(e[..., 1].sum(1).mean()) if len(e) else float("nan")}
+
+    bands = [dict(part((speed >= lo) & (speed < hi)), speed=f"[{lo:g}, {hi:g})")
+             for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:])]
+    return dict(part(np.ones(len(err), bool)), bands=bands)
+
+
 def evaluate_loss(model, loader, cfg, device) -> float:
     import torch
     model.eval()

@@ -227,3 +227,16 @@ print(torch.load(ck, weights_only=True)["threads"])
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.strip().endswith("2")          # the run keeps its two threads
+
+
+def test_the_validation_breakdown_splits_the_loss_the_trainer_reports(tmp_path):
+    cfg = tiny_cfg(tmp_path)
+    ds = dataset.ShardDataset(synth(cfg, tmp_path, routes=2, frames=16))
+    model = train.build_model(cfg).eval()
+    b = train.validation_breakdown(model, ds, batch=5)
+    loader = [ds[list(range(i, min(i + 8, len(ds))))] for i in range(0, len(ds), 8)]
+    assert b["L1"] == pytest.approx(train.evaluate_loss(model, loader, cfg, "cpu"), rel=1e-5)
+    assert b["L1"] == pytest.approx(b["x"] + b["y"], rel=1e-6)
+    assert sum(band["frames"] for band in b["bands"]) == b["frames"] == len(ds)
+    filled = [band for band in b["bands"] if band["frames"]]
+    assert sum(band["L1"] * band["frames"] for band in filled) == pytest.approx(b["L1"] * len(ds), rel=1e-5)
