@@ -68,8 +68,7 @@ class PIDController:
         wp = np.asarray(waypoints, np.float64).reshape(-1, 2)
         speed = float(speed)
         if desired_speed is None:
-            desired_speed = float(np.linalg.norm(wp[1] - wp[0])) / WAYPOINT_DT if len(wp) > 1 \
-                else float(np.linalg.norm(wp[0])) / WAYPOINT_DT
+            desired_speed = planned_speed(wp, a.desired_speed)
         desired_speed = min(desired_speed, float(a.max_speed))
         brake = desired_speed < a.brake_speed or (speed / max(desired_speed, 1e-6)) > a.brake_ratio
 
@@ -96,6 +95,20 @@ class PIDController:
         action = np.array([acc_cmd, STEER_SIGN * steer], np.float32)
         return action, {"desired_speed": desired_speed, "brake": bool(brake), "steer": steer,
                         "angle": angle, "aim": aim.tolist()}
+
+
+def planned_speed(wp, rule: str = "first") -> float:
+    """The speed a waypoint plan [T,2] asks for, m/s: the spacing of its first two waypoints over
+    their 0.5 s (TransFuser's rule), or with rule "max" the largest spacing of consecutive ones.
+    "max" follows a plan that accelerates at the speed it reaches: from standstill the first
+    spacing is small, so the first rule creeps after a model that knows its own speed (the
+    inertia of speed input); a plan that slows down has its largest spacing first, so both
+    rules brake alike."""
+    if len(wp) < 2:
+        return float(np.linalg.norm(wp[0])) / WAYPOINT_DT
+    if rule == "max":
+        return max(float(np.linalg.norm(b - a)) for a, b in zip(wp[:-1], wp[1:])) / WAYPOINT_DT
+    return float(np.linalg.norm(wp[1] - wp[0])) / WAYPOINT_DT
 
 
 class ModelAgent:

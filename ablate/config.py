@@ -268,6 +268,10 @@ class AgentConfig:
     creep_speed: float = opt(4.0, "creep target speed, m/s (TransFuser: 4.0)", ge=0.0)
     model_every: int = opt(2, "run the network every n-th control step, the PID every step (TransFuser: 2)",
                            **ONE)
+    desired_speed: str = opt("first", "desired speed of the speed loop: first = spacing of the first two "
+                                      "waypoints / 0.5 s (TransFuser) | max = the largest spacing of "
+                                      "consecutive waypoints, so a plan that speeds up is followed at "
+                                      "the speed it reaches", choices=("first", "max"), legacy="first")
     aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point "
                                   "when it needs less steering")
 

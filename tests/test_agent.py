@@ -167,3 +167,12 @@ def test_model_agent_drives_the_real_model_deterministically():
 def test_expert_agent_needs_the_env():
     with pytest.raises(ValueError, match="needs the env"):
         ExpertAgent().reset(None)
+
+
+def test_the_max_rule_follows_a_plan_that_speeds_up_and_brakes_like_transfusers():
+    from ablate.agent import planned_speed
+    speeding_up = np.array([[0.25, 0.0], [1.0, 0.0], [2.25, 0.0], [4.0, 0.0]])   # 0 -> 4 m/s^2 x 2 s
+    assert planned_speed(speeding_up) == pytest.approx(1.5)                    # (1.0 - 0.25) / 0.5 s
+    assert planned_speed(speeding_up, "max") == pytest.approx(3.5)             # (4.0 - 2.25) / 0.5 s
+    slowing = np.array([[4.0, 0.0], [7.0, 0.0], [9.0, 0.0], [10.0, 0.0]])
+    assert planned_speed(slowing, "max") == planned_speed(slowing) == pytest.approx(6.0)
