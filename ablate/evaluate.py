@@ -434,6 +434,18 @@ def offline_report(cfg, ckpt) -> str:
     return "\n".join(lines)
 
 
+def _offline(args, cfg, spec) -> int:
+    from ablate.dataset import DataError
+    if not args.run:
+        raise C.ConfigError("--offline needs --run (the run's validation split)")
+    try:
+        print(offline_report(cfg, spec))
+    except DataError as e:
+        print(f"ablate evaluate: error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _eval_flags(args) -> dict:
     """The eval.* fields the evaluation flags set."""
     ev = {k: v for k, v in (("seed", args.seed), ("repeats", args.repeats), ("route_seed", args.route_seed),
@@ -470,10 +482,7 @@ def main(args) -> int:
         print(f"ablate evaluate: error: {e}", file=sys.stderr)
         return 1
     if args.offline:
-        if not args.run:
-            raise C.ConfigError("--offline needs --run (the run's validation split)")
-        print(offline_report(cfg, spec))
-        return 0
+        return _offline(args, cfg, spec)
     suites = args.suite or list(cfg.eval.suites)
     for s in suites:
         check_suite(s, cfg)          # unknown suite -> error listing the known ones, before any work

@@ -187,3 +187,19 @@ def test_rerun_with_a_corrupted_checkpoint_names_it(smoke):
                "--data-dir", str(tmp / "data"))
     assert r.returncode == 1
     assert f"corrupted checkpoint {ck}" in r.stderr
+
+
+@pytest.mark.slow
+def test_offline_evaluation_splits_the_validation_loss_of_a_run(smoke):
+    tmp, _, _ = smoke
+    run = next((tmp / "results").iterdir())
+    r = ablate("evaluate", "--run", str(run), "--offline", "--set", f"data.data_dir={tmp / 'data'}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[2:]}
+    assert len(rows) == 5 and "all" in rows           # four speed bands and the total
+    frames, l1, x, y = (float(v) for v in rows["all"])
+    assert frames > 0 and abs(l1 - (x + y)) < 0.02
+    val_loss = json.loads((run / "best.json").read_text())["val_loss"]
+    assert abs(l1 - val_loss) < 0.01 * val_loss + 0.01       # the loss the trainer kept the checkpoint by
+    missing = ablate("evaluate", "--run", str(run), "--offline", "--set", f"data.data_dir={tmp / 'nope'}")
+    assert missing.returncode == 1 and "no dataset at" in missing.stderr

@@ -55,5 +55,6 @@ def test_datasize_plot_draws_the_methods_run_at_several_sizes(tmp_path):
     _ok(P.plot_datasize(res, "longest6", tmp_path / "out" / "datasize", n_resamples=100))
     assert main(["plot", str(tmp_path / "res"), "--kind", "datasize", "--out-dir", str(tmp_path / "cli"),
                  "--n-resamples", "100"]) == 0
-    assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == ["datasize_longest6.pdf", "datasize_longest6.png"]
+    written = sorted(p.name for p in (tmp_path / "cli").iterdir())
+    assert written == ["datasize_longest6.pdf", "datasize_longest6.png"]
     assert main(["plot", str(FIX / "seeds.csv"), "--kind", "datasize", "--out-dir", str(tmp_path)]) == 2
