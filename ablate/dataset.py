@@ -413,6 +413,12 @@ def split_routes(manifest: dict, val_fraction: float, salt: int = 0,
     return [r for r in routes if r not in val], val
 
 
+def run_split(manifest: dict, train_cfg) -> tuple[list[int], list[int]]:
+    """(train_routes, val_routes) of a run: `split_routes` with its `train.val_fraction` and
+    `train.val_min_routes`, what the trainer, on-policy collection and `evaluate --offline` share."""
+    return split_routes(manifest, train_cfg.val_fraction, min_routes=train_cfg.val_min_routes)
+
+
 STANDSTILL_MPS = 0.1       # a frame slower than this stands still (standstill_keep)
 
 

@@ -418,11 +418,11 @@ def add_arguments(p) -> None:
 def offline_report(cfg, ckpt) -> str:
     """`--offline`: the validation L1 breakdown of a run's kept checkpoint, as a text table."""
     from ablate.checkpoint import model_from_checkpoint
-    from ablate.dataset import ShardDataset, load_manifest, split_routes
+    from ablate.dataset import ShardDataset, load_manifest, run_split
     from ablate.identity import dataset_dir
     from ablate.train import validation_breakdown
     root = dataset_dir(cfg)
-    val = split_routes(load_manifest(root), cfg.train.val_fraction, min_routes=cfg.train.val_min_routes)[1]
+    val = run_split(load_manifest(root), cfg.train)[1]
     if not val:
         raise C.ConfigError("the run holds out no validation routes (train.val_fraction = 0)")
     model, _ = model_from_checkpoint(ckpt)

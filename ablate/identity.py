@@ -32,9 +32,6 @@ DATA_VERSION = 1
 #: taken for current ones; run names keep the version alone.
 SUITE_REVISIONS = {"v1": 0, "v2": 1}
 
-
-def suite_revision(cfg) -> int:
-    return SUITE_REVISIONS.get(cfg.world.suite_version, 0)
 #: The benchmark version of the runs made before the version was a setting: their names,
 #: evaluation keys and configs read as v1.
 LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
@@ -43,6 +40,11 @@ LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
 REFERENCE_RESULTS = "results"
 #: Committed output directories: changes there are results, not code.
 OUTPUT_DIRS = (REFERENCE_RESULTS, "paper_tables")
+
+
+def suite_revision(cfg) -> int:
+    """The revision of cfg's benchmark version (SUITE_REVISIONS; 0 for an unlisted one)."""
+    return SUITE_REVISIONS.get(cfg.world.suite_version, 0)
 
 
 def short_hash(obj, n: int) -> str:

@@ -30,7 +30,7 @@ from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
 from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
-from ablate.dataset import load_manifest, split_routes, write_manifest, write_route_shard
+from ablate.dataset import load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_key, short_hash
 
@@ -46,8 +46,7 @@ def onpolicy_spec(cfg, ckpt: Path, routes: list[int]) -> dict:
 
 def training_routes(cfg) -> list[int]:
     """The base dataset's training routes under cfg's validation split (validation stays expert)."""
-    return split_routes(load_manifest(dataset_dir(cfg)), cfg.train.val_fraction,
-                        min_routes=cfg.train.val_min_routes)[0]
+    return run_split(load_manifest(dataset_dir(cfg)), cfg.train)[0]
 
 
 def expert_label(env, expert, wp_step: int, T: int) -> np.ndarray | None:

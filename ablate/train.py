@@ -27,7 +27,7 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
                                read_sidecar, save_checkpoint)
-from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, split_routes,
+from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, run_split,
                             standstill_subsample)
 from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
@@ -162,12 +162,11 @@ def validation_breakdown(model, ds, batch: int = 256) -> dict:
             errs.append((model(b).float() - b["waypoints"].float()).abs().numpy())   # [B,T,2]
             speeds.append(b["speed"].numpy())
     err, speed = np.concatenate(errs), np.concatenate(speeds)
+    per_frame = {"L1": err.sum((1, 2)), "x": err[..., 0].sum(1), "y": err[..., 1].sum(1)}   # [N] each
 
     def part(mask) -> dict:
-        e = err[mask]
-        return {"frames": int(mask.sum()), "L1": float(e.sum((1, 2)).mean()) if len(e) else float("nan"),
-                "x": float(e[..., 0].sum(1).mean()) if len(e) else float("nan"),
-                "y": float(e[..., 1].sum(1).mean()) if len(e) else float("nan")}
+        return {"frames": int(mask.sum()),
+                **{k: float(v[mask].mean()) if mask.any() else float("nan") for k, v in per_frame.items()}}
 
     bands = [dict(part((speed >= lo) & (speed < hi)), speed=f"[{lo:g}, {hi:g})")
              for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:])]
@@ -306,8 +305,7 @@ class Trainer:
     def _load_data(self, root: Path) -> None:
         from fusions.calibration import Calibration
         cfg = self.cfg
-        self.train_routes, self.val_routes = split_routes(load_manifest(root), cfg.train.val_fraction,
-                                                          min_routes=cfg.train.val_min_routes)
+        self.train_routes, self.val_routes = run_split(load_manifest(root), cfg.train)
         calib = Calibration.from_sensor_config(cfg.sensors)
         aug = YawAugment(calib, cfg.data.aug_yaw_deg, cfg.data.aug_prob) if cfg.data.augment else None
         self.train_ds = ShardDataset(root, routes=self.train_routes, augment=aug, seed=int(cfg.seed),
