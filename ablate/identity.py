@@ -30,7 +30,7 @@ DATA_VERSION = 1
 #: change what is recorded or scored (docs/benchmark.md, Suites). A nonzero revision enters the
 #: dataset key and the evaluation key, so data and evaluations of an earlier revision are never
 #: taken for current ones; run names keep the version alone.
-SUITE_REVISIONS = {"v1": 0, "v2": 1}
+SUITE_REVISIONS = {"v1": 0, "v2": 2}
 
 #: The benchmark version of the runs made before the version was a setting: their names,
 #: evaluation keys and configs read as v1.

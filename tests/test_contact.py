@@ -122,6 +122,28 @@ def test_a_hit_traffic_car_stops_and_the_ego_stops_at_it():
     assert env.log.count("Veh") == 1
 
 
+def test_an_ego_pinned_against_a_car_it_hit_is_freed_by_the_gridlock_breaker():
+    """Pushing at full throttle, the pinned ego's speed variable regrows each step; the breaker
+    must still see it stopped (its driven speed) and take the crashed car away after 45 s."""
+    env = make(V2)
+    place_on_route(env, 20.0, speed=10.0)
+    k = int(np.searchsorted(env.route.s, 32.0))
+    lane = int(env.route.lane[k])
+    s_lane, _ = env.world.lanes[lane].lane.local_coordinates(env.route.xy[k])
+    car = TrafficVehicle(env.world, lane, float(s_lane), 0.0, env.rng, 4321)
+    car.forced_brake = (1e9, 8.0)
+    env.actors.vehicles.append(car)
+    env.actors._rebuild(env.ego)
+    drive(env, FULL_THROTTLE, 5.0)
+    assert car.crashed and car in env.actors.vehicles
+    progress = env.progress
+    drive(env, FULL_THROTTLE, env.actors.GRIDLOCK_S - 10.0)
+    assert car in env.actors.vehicles and env.progress == progress       # pinned, not yet freed
+    info = drive(env, FULL_THROTTLE, 20.0)
+    assert car not in env.actors.vehicles and env.progress > progress + 20.0
+    assert not info.get("record") or info["record"].status != "Failed - Block"
+
+
 def _route_with_stop(cfg):
     for i in range(cfg.world.longest6_routes):
         env = make(cfg, i)

@@ -711,12 +711,16 @@ class ActorManager(_StaticPlacement, _Population, _TrafficRules):
         self.spawn_peds(ego, initial=True)
         self._rebuild(ego)
 
-    def step(self, ego, t: float) -> None:
-        """Advance every actor by one dt (the ego is stepped by the env)."""
+    def step(self, ego, t: float, ego_driven: float | None = None) -> None:
+        """Advance every actor by one dt (the ego is stepped by the env). `ego_driven`: the speed
+        the ego actually drove in its last step, where contacts are solid: an ego pinned against
+        what it hit has its speed variable regrow by a step of throttle each step, so that
+        alone would never count it as stopped and the gridlock breaker would never free it."""
         dt = self.dt
         self.t = t
         self._steps += 1
-        self._ego_stopped = self._ego_stopped + dt if ego.speed < 0.2 else 0.0
+        stopped = ego.speed < 0.2 or (ego_driven is not None and ego_driven < 0.2)
+        self._ego_stopped = self._ego_stopped + dt if stopped else 0.0
         for v in self.vehicles:
             self._traffic_act(v, dt, ego)
         for v in self.vehicles:

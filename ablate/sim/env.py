@@ -243,7 +243,7 @@ class DrivingEnv(gym.Env):
             return self._end("Failed - Agent error", terminated=True, invalid=a)
         acc = a[0] * (EgoVehicle.MAX_ACCEL if a[0] >= 0 else EgoVehicle.MAX_BRAKE)
         self.ego.act({"acceleration": float(acc), "steering": float(a[1] * EgoVehicle.MAX_STEER)})
-        self.actors.step(self.ego, self.t)
+        self.actors.step(self.ego, self.t, self.ego_speed if self.rules.solid_contacts else None)
         hits = self._move_ego()
         self.t += self.dt
         self._check_events(hits)
