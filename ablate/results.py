@@ -596,12 +596,35 @@ def refuse_mixed_versions(runs: list[RunDir]) -> None:
         raise ResultsError(f"runs of different benchmark versions: {listed}; tabulate each version apart")
 
 
+def suite_revisions(run: RunDir) -> dict:
+    """{suite: the benchmark revision it was driven under} (0 where metrics.json names none:
+    evaluations made before revisions were recorded)."""
+    entries = run.metrics.get("evaluations") or {}
+    return {suite: int((entries.get(suite) or {}).get("world.revision", 0))
+            for suite in (run.metrics.get("suites") or {})}
+
+
+def refuse_mixed_revisions(runs: list[RunDir]) -> None:
+    """A revision changes what is scored (identity.SUITE_REVISIONS): one suite's scores of two
+    revisions are not comparable, so a table never pools them, with or without --allow-mixed."""
+    by_suite: dict = {}
+    for run in runs:
+        for suite, rev in suite_revisions(run).items():
+            by_suite.setdefault(suite, {}).setdefault(rev, run)
+    for suite, revs in sorted(by_suite.items()):
+        if len(revs) > 1:
+            listed = "; ".join(f"{r.dir} (revision {v})" for v, r in sorted(revs.items()))
+            raise ResultsError(f"{suite} evaluations of different benchmark revisions: {listed}; "
+                               "evaluate them again with the current code (ablate evaluate --run RUN)")
+
+
 def load_runs(paths, allow_mixed: bool = False) -> Results:
     """Read run directories (or roots holding them) into the runs and routes frames. Refuses
-    two directories of one run, runs of two benchmark versions, and runs of one method made
+    two directories of one run, runs of two benchmark versions or of one suite's two revisions, and runs of one method made
     from different code or data unless `allow_mixed` (then they are listed in `Results.warnings`)."""
     dirs = [read_run_dir(d) for d in find_run_dirs(paths)]
     refuse_mixed_versions(dirs)
+    refuse_mixed_revisions(dirs)
     varying = _varying_fields([r.flat for r in dirs if not is_expert(r)])   # its config trains nothing
     mids = [run_method(r, varying) for r in dirs]
     refuse_duplicate_runs(dirs, mids)

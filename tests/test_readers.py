@@ -401,6 +401,22 @@ def test_an_evaluation_is_labelled_from_the_settings_ablate_evaluate_records(tmp
     assert set(R.load_runs(ev).runs["method"]) == {"late [route_seed=7-1a2b3c]"}   # nothing differs
 
 
+def test_evaluations_of_two_benchmark_revisions_never_share_a_table(tmp_path):
+    old = write_run(tmp_path / "a", "late", 0, 0.6)
+    new = write_run(tmp_path / "b", "late", 1, 0.6)
+    m = json.loads((new / "metrics.json").read_text())
+    m["evaluations"] = {"longest6": {"key": "k", "world.suite_version": "v2", "world.revision": 2},
+                        "town05long": {"key": "k", "world.suite_version": "v2"}}
+    (new / "metrics.json").write_text(json.dumps(m))
+    for allow in (False, True):
+        with pytest.raises(R.ResultsError, match=r"longest6 evaluations of different benchmark revisions: "
+                                                 r".*\(revision 0\); .*\(revision 2\)"):
+            R.load_runs([old, new], allow_mixed=allow)
+    m["evaluations"]["longest6"].pop("world.revision")          # both at revision 0: one table
+    (new / "metrics.json").write_text(json.dumps(m))
+    assert len(R.load_runs([old, new]).runs) > 0
+
+
 def test_runs_of_two_benchmark_versions_never_share_a_table(tmp_path):
     v2 = write_run(tmp_path / "a", "late", 0, 0.6)
     v1 = write_run(tmp_path / "b", "late", 1, 0.6)
