@@ -57,24 +57,29 @@ class PIDController:
         self.dt = 1.0 / float(sim_hz)
         self.turn = PID(a.turn_kp, a.turn_ki, a.turn_kd, a.turn_n)
         self.speed_pid = PID(a.speed_kp, a.speed_ki, a.speed_kd, a.speed_n)
+        self.moving_angle = 0.0      # bearing of the last plan that asked to move (stop_steer = hold)
 
     def reset(self) -> None:
         self.turn.reset()
         self.speed_pid.reset()
+        self.moving_angle = 0.0
 
     def control(self, waypoints, speed: float, target_point=None, desired_speed: float | None = None):
         """Returns (action [2] float32 in [-1,1], info dict)."""
         a = self.cfg
         wp = np.asarray(waypoints, np.float64).reshape(-1, 2)
         speed = float(speed)
-        if desired_speed is None:
-            desired_speed = planned_speed(wp, a.desired_speed)
-        desired_speed = min(desired_speed, float(a.max_speed))
+        plan_speed = planned_speed(wp, a.desired_speed)
+        desired_speed = min(plan_speed if desired_speed is None else desired_speed, float(a.max_speed))
         brake = desired_speed < a.brake_speed or (speed / max(desired_speed, 1e-6)) > a.brake_ratio
 
         aim = (wp[1] + wp[0]) / 2.0 if len(wp) > 1 else wp[0]
         # bearing of the aim point, left positive, normalised by 90 degrees (TransFuser's angle)
         angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
+        if a.stop_steer == "hold" and plan_speed < a.brake_speed:
+            angle = self.moving_angle        # a stop plan (also under the creep rule) has no bearing
+        else:
+            self.moving_angle = angle
         if speed < 0.01:
             angle = 0.0          # standing still: do not wind up the integral
         if a.aim_target and target_point is not None:

@@ -274,6 +274,11 @@ class AgentConfig:
                                       "the speed it reaches", choices=("first", "max"), legacy="first")
     aim_target: bool = opt(False, "TransFuser-2021/AIM rule: steer at the target point "
                                   "when it needs less steering")
+    stop_steer: str = opt("aim", "steering while the plan asks to stop (desired speed < brake_speed): aim = "
+                                 "the aim point's bearing as always (TransFuser) | hold = the last "
+                                 "bearing of a plan that moved: a stop plan's waypoints collapse onto "
+                                 "the ego and their bearing is noise", choices=("aim", "hold"),
+                          legacy="aim")
 
 
 @dataclass

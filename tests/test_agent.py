@@ -176,3 +176,22 @@ def test_the_max_rule_follows_a_plan_that_speeds_up_and_brakes_like_transfusers(
     assert planned_speed(speeding_up, "max") == pytest.approx(3.5)             # (4.0 - 2.25) / 0.5 s
     slowing = np.array([[4.0, 0.0], [7.0, 0.0], [9.0, 0.0], [10.0, 0.0]])
     assert planned_speed(slowing, "max") == planned_speed(slowing) == pytest.approx(6.0)
+
+
+@pytest.mark.parametrize("rule", ["aim", "hold"])
+def test_a_stop_plan_steers_by_its_bearing_or_holds_the_last_moving_one(agent_cfg, rule):
+    """A stop plan's waypoints lie within centimetres of the ego, so their bearing is noise:
+    "aim" (TransFuser) steers by it anyway, "hold" keeps the bearing of the last moving plan."""
+    ctl = PIDController(dataclasses.replace(agent_cfg, stop_steer=rule))
+    turning_left = np.array([[2.0, 0.3], [4.0, 0.8], [6.0, 1.5], [8.0, 2.4]])
+    stop_pointing_right = np.array([[0.02, -0.05], [0.03, -0.09], [0.03, -0.1], [0.03, -0.1]])
+    _, moving = ctl.control(turning_left, speed=3.0)
+    a, stop = ctl.control(stop_pointing_right, speed=3.0)
+    assert stop["brake"] and a[0] == -1.0
+    if rule == "aim":
+        assert stop["angle"] < -0.5 and a[1] > 0                  # swerves right, braking
+    else:
+        assert stop["angle"] == moving["angle"] > 0 and a[1] < 0  # keeps turning left
+    ctl.reset()
+    _, first = ctl.control(stop_pointing_right, speed=3.0)        # "hold" with no moving plan yet: straight
+    assert (first["angle"] == 0.0) == (rule == "hold")
