@@ -88,6 +88,8 @@ def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what):
     rec = info["record"]
     assert rec.status == "Failed - Block"
     assert [e.kind for e in rec.events] == ["Stat", "Block"]  # one Stat for the whole contact
+    assert rec.events[0].label == ob.label and rec.events[1].label is None     # what was hit
+    assert "label" not in rec.events[1].to_dict()
     t_contact = rec.events[0].t                               # blocked 180 s after the contact stop
     assert t_contact - 0.2 < rec.duration_s - AgentBlockedTest.MAX_TIME < t_contact + 0.5
     assert front_gap(env, ob) > -1e-6
@@ -114,6 +116,7 @@ def test_a_hit_traffic_car_stops_and_the_ego_stops_at_it():
     env.actors._rebuild(env.ego)
     drive(env, FULL_THROTTLE, 3.0)
     assert env.log.count("Veh") == 1 and car.crashed
+    assert [e.label for e in env.log if e.kind == "Veh"] == ["vehicle"]
     at_hit = car.position.copy()
     drive(env, FULL_THROTTLE, 5.0)
     assert car.speed == 0.0 and np.allclose(car.position, at_hit)

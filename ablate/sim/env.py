@@ -95,6 +95,14 @@ def _collision_kind(o) -> str:
     return "Ped" if isinstance(o, Pedestrian) else "Veh" if isinstance(o, TrafficVehicle) else "Stat"
 
 
+def _collision_label(o) -> str:
+    """What was hit, for the records: a static's or map object's label (pole, railing, cone,
+    barrier, parked, debris, ...), "pedestrian:<role>" or "vehicle"."""
+    if isinstance(o, Pedestrian):
+        return f"pedestrian:{o.role}"
+    return "vehicle" if isinstance(o, TrafficVehicle) else str(getattr(o, "label", "static"))
+
+
 def _seg_cross(p0, p1, q0, q1) -> bool:
     def orient(a, b, c):
         return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
@@ -346,9 +354,9 @@ class DrivingEnv(gym.Env):
         half = e.LENGTH / 2
         return e.position - 0.8 * half * fwd, e.position - (half + 1.0) * fwd
 
-    def _add(self, kind, actor_id=None, value=0.0, layout=False) -> None:
+    def _add(self, kind, actor_id=None, value=0.0, layout=False, label=None) -> None:
         x, y = float(self.ego.position[0]), float(self.ego.position[1])
-        if self.log.add(kind, self.t, x, y, actor_id, value, layout):
+        if self.log.add(kind, self.t, x, y, actor_id, value, layout, label):
             self.new_events.append(kind)
 
     def _check_events(self, hits) -> None:
@@ -361,9 +369,9 @@ class DrivingEnv(gym.Env):
         """Collision events, and what a hit does: traffic stops, a pedestrian stops walking."""
         for o, layout in hits:
             if layout:
-                self._add("Stat", o.actor_id, layout=True)
+                self._add("Stat", o.actor_id, layout=True, label=_collision_label(o))
                 continue
-            self._add(_collision_kind(o), o.actor_id)
+            self._add(_collision_kind(o), o.actor_id, label=_collision_label(o))
             if isinstance(o, TrafficVehicle):
                 if self.rules.solid_contacts:
                     o.stop_on_contact()

@@ -60,18 +60,22 @@ class Event:
     y: float
     actor_id: int | str | None = None
     value: float = 0.0
+    label: str | None = None        # what a collision hit (pole, cone, vehicle, pedestrian:crosswalk, ...)
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise ValueError(f"unknown event kind {self.kind!r} (known: {', '.join(KINDS)})")
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["label"] is None:
+            del d["label"]          # records of events without one read as they did before labels
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "Event":
         return cls(kind=d["kind"], t=float(d["t"]), x=float(d["x"]), y=float(d["y"]),
-                   actor_id=d.get("actor_id"), value=float(d.get("value", 0.0)))
+                   actor_id=d.get("actor_id"), value=float(d.get("value", 0.0)), label=d.get("label"))
 
 
 class EventLog:
@@ -85,10 +89,10 @@ class EventLog:
         self._last: dict[tuple, float] = {}
 
     def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0,
-            layout: bool = False) -> bool:
+            layout: bool = False, label: str | None = None) -> bool:
         """Record an event; returns True if it was counted, False if it was a repeat. ``layout``
         (a hit on the map itself: pole, railing) matters only to the leaderboard's log."""
-        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value))
+        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value), label)
         if actor_id is not None:
             key = (kind, actor_id)
             last = self._last.get(key)
@@ -164,8 +168,8 @@ class LeaderboardEventLog(EventLog):
         self.last_red_light = None
 
     def add(self, kind: str, t: float, x: float, y: float, actor_id=None, value: float = 0.0,
-            layout: bool = False) -> bool:
-        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value))
+            layout: bool = False, label: str | None = None) -> bool:
+        ev = Event(kind, float(t), float(x), float(y), actor_id, float(value), label)
         if kind in COLLISION_KINDS and not self.collisions.admit(ev.t, ev.x, ev.y, actor_id, layout):
             return False
         if kind == "Red":
