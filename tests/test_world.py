@@ -187,3 +187,14 @@ def test_traffic_at_a_shared_green_yields_as_a_driver():
                     assert not ActorManager._must_yield(mgr, ln, {arm}, [ln.idx, by_turn["L"]], 0)
                     cases += 1
         assert cases > 0
+
+
+def test_a_phased_view_shares_the_maps_raster():
+    """Every v2 episode takes a permissive view of its cached map; the ground raster (the
+    costliest part of an env's construction) is built once on the map and shared, never per
+    view, and it is the raster a view would paint itself."""
+    world = W.get_world("town01", 1)
+    view = W.phased_world(world, "permissive")
+    assert view.raster is world.raster and view.junctions is not world.junctions
+    own = W.build_raster(view)
+    assert np.array_equal(own.sem, world.raster.sem) and np.array_equal(own.height, world.raster.height)
