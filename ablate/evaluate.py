@@ -411,7 +411,8 @@ def add_arguments(p) -> None:
                    help="also write each suite as CARLA leaderboard 1.0 files into OUT/carla")
     p.add_argument("--offline", action="store_true",
                    help="with --run: no driving; the kept checkpoint's validation L1 on the run's validation "
-                        "routes, split into longitudinal and lateral parts per ego-speed band")
+                        "routes, split into longitudinal and lateral parts per ego-speed band, and how "
+                        "often it plans to move near red, yellow and green lights against the expert")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -426,12 +427,25 @@ def offline_report(cfg, ckpt) -> str:
     if not val:
         raise C.ConfigError("the run holds out no validation routes (train.val_fraction = 0)")
     model, _ = model_from_checkpoint(ckpt)
-    b = validation_breakdown(model, ShardDataset(root, routes=val))
+    ds = ShardDataset(root, routes=val)
+    b = validation_breakdown(model, ds)
     lines = [f"{ckpt}: validation L1 on {len(val)} routes of {root} (x: along the ego's heading, y: lateral)",
              f"{'speed m/s':<14}{'frames':>8}{'L1':>8}{'x':>8}{'y':>8}"]
     for row in [*b["bands"], dict(b, speed="all")]:
         lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
-    return "\n".join(lines)
+    return "\n".join(lines + ["", light_report(cfg, model, ds, val)])
+
+
+def light_report(cfg, model, ds, val) -> str:
+    """The second `--offline` table: how often the expert's labels and the model's plans move on
+    near a red, yellow or green light (ablate.lights)."""
+    from ablate import lights
+    from ablate.sim.suites import get_suite
+    routes = [r for r in get_suite("train", cfg.world) if r.index in set(val)]
+    rows = lights.light_rows(model, ds, cfg, routes)
+    head = (f"plans near the next signalised stop line on the validation routes: share of frames "
+            f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under 0.5 m/s)")
+    return "\n".join([head, lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"])
 
 
 def _offline(args, cfg, spec) -> int:

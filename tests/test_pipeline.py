@@ -195,8 +195,12 @@ def test_offline_evaluation_splits_the_validation_loss_of_a_run(smoke):
     run = next((tmp / "results").iterdir())
     r = ablate("evaluate", "--run", str(run), "--offline", "--set", f"data.data_dir={tmp / 'data'}")
     assert r.returncode == 0, r.stderr[-2000:]
-    rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[2:]}
+    rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[2:7]}
     assert len(rows) == 5 and "all" in rows           # four speed bands and the total
+    lights = r.stdout.split("plans near the next signalised stop line")[1].splitlines()[2:]
+    for line in lights:                                 # the second table: shares in [0, 1]
+        *_, frames, expert_go, model_go = line.split()
+        assert int(frames) > 0 and 0 <= float(expert_go) <= 1 and 0 <= float(model_go) <= 1
     frames, l1, x, y = (float(v) for v in rows["all"])
     assert frames > 0 and abs(l1 - (x + y)) < 0.02
     val_loss = json.loads((run / "best.json").read_text())["val_loss"]

@@ -1,0 +1,96 @@
+"""Does a model read the lights? Its plans on the validation frames, next to the expert's, split
+by the state of the next signalised stop line ahead (`ablate evaluate --run R --offline`).
+
+Only the camera shows a light's state, so this is the camera's exclusive information at work
+(docs/benchmark.md). The frames carry no light label: each validation route is driven again by
+the expert with its collection seed, without rendering (the sensors draw from their own random
+stream, so the traffic and the lights are those the frames were recorded in), and each step is
+tagged with the distance to the route's next signalised stop line and that light's state.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ablate.sim.scene import GREEN, RED, YELLOW
+
+GO_SPEED = 1.0                          # m/s: a plan (or label) faster than this moves on
+BANDS = ((0.0, 8.0), (8.0, 20.0))       # metres to the stop line
+STATE_NAMES = {GREEN: "green", YELLOW: "yellow", RED: "red"}
+
+
+def next_light_tags(cfg, route, sensors: bool = False) -> dict:
+    """{control step: (metres to the next signalised stop line, its state)} of the expert's
+    drive of training route `route` as collected; steps with no such line ahead are absent.
+    `sensors` renders as collection did, to show that it changes nothing (tests)."""
+    from ablate.data import collection_seed
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
+    seed = collection_seed(route.index)
+    env = DrivingEnv(route, cfg, sensors=sensors, seed=seed)
+    tags, step = {}, 0
+    try:
+        env.reset(seed=seed)
+        expert = Expert(env)
+        while True:
+            ahead = [(s - env.progress, j, arm) for s, j, arm in env.route.stops if s - env.progress > -1.0]
+            if ahead:
+                d, j, arm = min(ahead)
+                tags[step] = (float(d), int(env.world.junctions[j].state(arm, env.t)))
+            _, _, terminated, truncated, _ = env.step(np.array(expert.act(), np.float32))
+            step += 1
+            if terminated or truncated:
+                return tags
+    finally:
+        env.close()
+
+
+def plans(model, ds, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """([N] speed the model plans, [N] speed the expert's label plans) on every frame of `ds`."""
+    import torch
+
+    from ablate.agent import planned_speed
+    model.eval()
+    out_model, out_label = [], []
+    with torch.inference_mode():
+        for i in range(0, len(ds), batch):
+            b = ds[list(range(i, min(i + batch, len(ds))))]
+            for pred, label in zip(model(b).float().numpy(), b["waypoints"].numpy()):
+                out_model.append(planned_speed(pred))
+                out_label.append(planned_speed(label))
+    return np.array(out_model), np.array(out_label)
+
+
+def light_rows(model, ds, cfg, routes) -> list[dict]:
+    """Per (distance band, state, ego stopped or moving): frames, and how often the expert's
+    label and the model's plan move on (planned speed > GO_SPEED)."""
+    sim_hz = float(cfg.world.sim_hz)
+    tags = {r.index: next_light_tags(cfg, r) for r in routes}
+    model_v, label_v = plans(model, ds)
+    dist, state, moving = [], [], []
+    for i in range(len(ds)):
+        raw = ds.raw(i)
+        tag = tags[int(raw["route"])].get(int(round(float(raw["t"]) * sim_hz)), (np.inf, -1))
+        dist.append(tag[0])
+        state.append(tag[1])
+        moving.append(float(raw["speed"]) >= 0.5)
+    dist, state, moving = np.array(dist), np.array(state), np.array(moving)
+    rows = []
+    for lo, hi in BANDS:
+        for st in (RED, YELLOW, GREEN):
+            for mv in (False, True):
+                m = (dist >= lo) & (dist < hi) & (state == st) & (moving == mv)
+                if m.any():
+                    rows.append({"band": f"[{lo:g}, {hi:g}) m", "light": STATE_NAMES[st],
+                                 "ego": "moving" if mv else "stopped", "frames": int(m.sum()),
+                                 "expert_go": float(np.mean(label_v[m] > GO_SPEED)),
+                                 "model_go": float(np.mean(model_v[m] > GO_SPEED))})
+    return rows
+
+
+def format_rows(rows: list[dict]) -> str:
+    lines = [f"{'next light':<14}{'state':<8}{'ego':<9}{'frames':>7}{'expert go':>11}{'model go':>10}"]
+    for r in rows:
+        lines.append(f"{r['band']:<14}{r['light']:<8}{r['ego']:<9}{r['frames']:>7}"
+                     f"{r['expert_go']:>11.2f}{r['model_go']:>10.2f}")
+    return "\n".join(lines)

@@ -1,0 +1,35 @@
+"""`ablate.lights`: the next light's state and distance for every step of a training route, as
+the frames were recorded (the expert's drive replayed with the collection seed)."""
+
+import numpy as np
+
+from ablate import config as C
+from ablate import lights
+from ablate.sim.scene import GREEN, RED, YELLOW
+from ablate.sim.suites import get_suite
+
+CFG = C.preset("tiny")
+
+
+def _route_with_lights():
+    return next(r for r in get_suite("train", CFG.world) if lights.next_light_tags(CFG, r))
+
+
+def test_tags_follow_the_route_and_do_not_depend_on_rendering():
+    route = _route_with_lights()
+    tags = lights.next_light_tags(CFG, route)
+    assert tags == lights.next_light_tags(CFG, route, sensors=True)    # the sensors' own stream
+    steps = sorted(tags)
+    dist = np.array([tags[k][0] for k in steps])
+    assert {tags[k][1] for k in steps} <= {GREEN, YELLOW, RED}
+    assert (dist > -1.0).all() and dist.max() <= route.length_m
+    # approaching one stop line the distance only shrinks (or stays, while stopped)
+    first = [d for d in dist[: int(np.argmax(np.diff(dist) > 1.0)) or len(dist)]]
+    assert np.all(np.diff(first) <= 1e-9)
+
+
+def test_format_rows_prints_one_line_per_cell():
+    rows = [{"band": "[0, 8) m", "light": "red", "ego": "moving", "frames": 3, "expert_go": 0.0,
+             "model_go": 1 / 3}]
+    out = lights.format_rows(rows).splitlines()
+    assert len(out) == 2 and out[1].split() == ["[0,", "8)", "m", "red", "moving", "3", "0.00", "0.33"]
