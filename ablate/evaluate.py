@@ -445,7 +445,8 @@ def light_report(cfg, model, ds, val) -> str:
     rows = lights.light_rows(model, ds, cfg, routes)
     head = (f"plans near the next signalised stop line on the validation routes: share of frames "
             f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under 0.5 m/s)")
-    return "\n".join([head, lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"])
+    table = lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"
+    return "\n".join([head, table])
 
 
 def _offline(args, cfg, spec) -> int:

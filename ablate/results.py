@@ -620,8 +620,9 @@ def refuse_mixed_revisions(runs: list[RunDir]) -> None:
 
 def load_runs(paths, allow_mixed: bool = False) -> Results:
     """Read run directories (or roots holding them) into the runs and routes frames. Refuses
-    two directories of one run, runs of two benchmark versions or of one suite's two revisions, and runs of one method made
-    from different code or data unless `allow_mixed` (then they are listed in `Results.warnings`)."""
+    two directories of one run, runs of two benchmark versions or of one suite's two revisions,
+    and runs of one method made from different code or data unless `allow_mixed` (then they are
+    listed in `Results.warnings`)."""
     dirs = [read_run_dir(d) for d in find_run_dirs(paths)]
     refuse_mixed_versions(dirs)
     refuse_mixed_revisions(dirs)

@@ -245,7 +245,7 @@ def phased_world(world: "World", phasing: str) -> "World":
         return world
     if phasing != "permissive":
         raise ValueError(f"unknown phasing {phasing!r} (known: protected, permissive)")
-    world.raster            # built once on the cached map, so every view shares it (it is lazy)
+    _ = world.raster        # built once on the cached map, so every view shares it (it is lazy)
     view = copy.copy(world)
     view.junctions = [dataclasses.replace(J, phases=permissive_phases(J) if J.signalised else None)
                       for J in world.junctions]
