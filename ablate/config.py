@@ -133,6 +133,10 @@ class ModelConfig:
     dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)", ge=0.0, le=0.9)
     n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder", stage="collect", ge=2)
     use_speed: bool = opt(False, "feed the ego speed to the waypoint decoder")
+    aux_light: float = opt(0.0, "weight of an auxiliary loss: a linear head on the fused vector predicts "
+                                "whether the next signalised stop line within 30 m shows red or yellow "
+                                "(binary cross-entropy; needs data.light_labels); 0 = the paper's waypoint "
+                                "loss alone, no head", ge=0.0, legacy=0.0)
     pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default "
                                   "(the fusion's own)",
                        named=True, choices=_pos_encodings)
@@ -201,6 +205,9 @@ class DataConfig:
                                    ge=0.0, le=5.0, legacy=0.0)
     perturb_lateral_s: float = opt(2.0, "duration of a lateral-offset perturbation, seconds", gt=0.0,
                                    legacy=2.0)
+    light_labels: bool = opt(False, "record with each frame the state of the next signalised stop line "
+                                    "within 30 m (`light`: -1 none, 0 green, 1 yellow, 2 red), the target "
+                                    "of model.aux_light", legacy=False)
     standstill_keep: float = opt(1.0, "fraction of the training frames with ego speed < 0.1 m/s kept, "
                                       "drawn per epoch from the seed (validation keeps all); 1.0 = all",
                                  stage="train", legacy=1.0, **FRACTION)
@@ -441,6 +448,9 @@ def _check_across_fields(cfg: RunConfig) -> None:
         lo, hi = getattr(cfg.sensors, key)
         if lo >= hi:
             raise ConfigError(f"config key 'sensors.{key}': expected low < high, got {[lo, hi]}")
+    if cfg.model.aux_light > 0 and not cfg.data.light_labels:
+        raise ConfigError("config key 'model.aux_light': the light loss needs frames with light labels; "
+                          "set data.light_labels=true as well (its dataset is collected apart)")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -97,7 +97,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         env.set_sensors(True)
         while True:
             if n_steps % frame_every == 0:
-                frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid))
+                frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid,
+                                           light_label(env) if cfg.data.light_labels else None))
             perturb.before(n_steps, float(np.asarray(obs["speed"])), expert)
             action = perturb.apply(n_steps, np.array(expert.act(), np.float32))
             env.set_sensors((n_steps + 1) % frame_every == 0)
@@ -120,12 +121,27 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     return marker
 
 
-def _frame(obs, pose, t: float, rid: int) -> dict:
-    """One recorded frame (its waypoints are added once its future poses exist)."""
-    return {"camera": np.asarray(obs["camera"], np.uint8), "lidar": lidar_to_counts(obs["lidar"]),
-            "target_point": np.asarray(obs["target_point"], np.float32).reshape(2),
-            "speed": np.float32(np.asarray(obs["speed"]).reshape(())), "pose": np.asarray(pose, np.float32),
-            "t": np.float32(t), "route": np.int32(rid)}
+def _frame(obs, pose, t: float, rid: int, light: int | None = None) -> dict:
+    """One recorded frame (its waypoints are added once its future poses exist); `light` with
+    data.light_labels."""
+    frame = {"camera": np.asarray(obs["camera"], np.uint8), "lidar": lidar_to_counts(obs["lidar"]),
+             "target_point": np.asarray(obs["target_point"], np.float32).reshape(2),
+             "speed": np.float32(np.asarray(obs["speed"]).reshape(())), "pose": np.asarray(pose, np.float32),
+             "t": np.float32(t), "route": np.int32(rid)}
+    if light is not None:
+        frame["light"] = np.int8(light)
+    return frame
+
+
+#: How far ahead a light labels a frame (`data.light_labels`): where the expert starts to care.
+LIGHT_LABEL_M = 30.0
+
+
+def light_label(env) -> int:
+    """The state of the next signalised stop line within LIGHT_LABEL_M, -1 for none."""
+    from ablate.lights import next_light
+    tag = next_light(env, LIGHT_LABEL_M)
+    return -1 if tag is None else tag[1]
 
 
 class Perturbations:

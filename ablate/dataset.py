@@ -21,6 +21,9 @@ from ablate.sim.sensors import BEV_CLIP
 
 ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
 BATCH_KEYS = ("camera", "lidar", "target_point", "speed", "waypoints", "route")    # what training reads
+#: Arrays a dataset holds only when collected with them (`data.light_labels`): written, checked
+#: and read like the others where the shard's manifest entry lists them.
+OPTIONAL_ARRAYS = ("light",)
 
 
 class DataError(RuntimeError):
@@ -38,7 +41,7 @@ def write_shard(root: Path, name: str, arrays: dict) -> dict:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     shas = {}
-    for key in ARRAYS:
+    for key in (*ARRAYS, *(k for k in OPTIONAL_ARRAYS if k in arrays)):
         arr = np.ascontiguousarray(arrays[key])
         p = tmp / f"{key}.npy"
         with open(p, "wb") as f:
@@ -55,7 +58,8 @@ def write_shard(root: Path, name: str, arrays: dict) -> dict:
 def write_route_shard(root: Path, rid: int, index: int, frames: list[dict]) -> dict:
     """Frames of route `rid` (dicts holding every key of ARRAYS) stacked into its index-th shard
     (`r<rid>_<index>`); returns the manifest entry."""
-    return write_shard(root, f"r{rid:04d}_{index:03d}", {k: np.stack([f[k] for f in frames]) for k in ARRAYS})
+    keys = (*ARRAYS, *(k for k in OPTIONAL_ARRAYS if k in frames[0]))
+    return write_shard(root, f"r{rid:04d}_{index:03d}", {k: np.stack([f[k] for f in frames]) for k in keys})
 
 
 #: What to do about a damaged shard: the verifying collect finds every damaged route and redoes it.
@@ -88,11 +92,12 @@ def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
 
 
 def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1,
-                      standstill: float = 0.0) -> Path:
+                      standstill: float = 0.0, light: bool = False) -> Path:
     """A dataset in the collected format with random sensors and smooth random-curvature
     labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
     frames (the same `frames` distinct frames, `repeat` times); a `standstill` fraction of the
-    frames stands still (speed 0, waypoints at the origin). Returns root."""
+    frames stands still (speed 0, waypoints at the origin); `light` adds random light labels
+    (-1..2, as data.light_labels records). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -119,6 +124,8 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
             "speed": speed, "waypoints": wp,
             "pose": np.zeros((n, 3), np.float32), "t": np.arange(n, dtype=np.float32) * 0.5,
             "route": np.full(n, r, np.int32)}
+        if light:                            # its own stream: the other arrays stay as without it
+            arrays["light"] = np.random.default_rng([seed, r, 98]).integers(-1, 3, n).astype(np.int8)
         if repeat > 1:
             arrays = {k: np.concatenate([v] * repeat) for k, v in arrays.items()}
         shard = write_shard(root, f"r{r:04d}_000", arrays)
@@ -304,6 +311,9 @@ class ShardDataset:
         self.augment = augment
         self.seed = int(seed)
         self.epoch = 0
+        #: the optional arrays every shard holds (a batch carries them too)
+        self.optional = tuple(k for k in OPTIONAL_ARRAYS if self.shards and all(k in s["sha256"] for s in self.shards))
+        self.batch_keys = (*BATCH_KEYS, *self.optional)
         sizes = np.array([s["n_frames"] for s in self.shards], np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(sizes)])
         self._maps: dict = {}
@@ -332,7 +342,7 @@ class ShardDataset:
         m = self._maps.get(si)
         if m is None:
             d = self.roots[si] / "shards" / self.shards[si]["name"]
-            m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in ARRAYS}
+            m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in (*ARRAYS, *self.optional)}
             self._maps[si] = m
         return m
 
@@ -343,7 +353,7 @@ class ShardDataset:
         si = int(np.searchsorted(self.offsets, i, side="right") - 1)
         j = i - int(self.offsets[si])
         a = self._arrays(si)
-        return {k: np.array(a[k][j]) for k in ARRAYS}
+        return {k: np.array(a[k][j]) for k in (*ARRAYS, *self.optional)}
 
     def __getitem__(self, i) -> dict:
         import torch
@@ -360,6 +370,7 @@ class ShardDataset:
             "speed": torch.tensor(float(s["speed"]), dtype=torch.float32),
             "waypoints": torch.from_numpy(np.asarray(s["waypoints"], np.float32)),
             "route": int(s["route"]),
+            **({"light": int(s["light"])} if "light" in s else {}),
         }
 
     def raw_batch(self, indices) -> dict:
@@ -374,7 +385,7 @@ class ShardDataset:
             at = np.flatnonzero(shard == si)                                  # batch positions
             a = self._arrays(int(si))
             rows = idx[at] - self.offsets[si]
-            for k in BATCH_KEYS:
+            for k in self.batch_keys:
                 if k not in out:
                     out[k] = np.empty((len(idx),) + a[k].shape[1:], a[k].dtype)
                 out[k][at] = a[k][rows]
@@ -391,6 +402,8 @@ class ShardDataset:
         for k in ("target_point", "speed", "waypoints"):
             b[k] = b[k].float()
         b["route"] = b["route"].long()
+        if "light" in b:
+            b["light"] = b["light"].long()                                    # [B] -1 none, GREEN..RED
         return b
 
 

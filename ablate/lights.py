@@ -19,6 +19,16 @@ BANDS = ((0.0, 8.0), (8.0, 20.0))       # metres to the stop line
 STATE_NAMES = {GREEN: "green", YELLOW: "yellow", RED: "red"}
 
 
+def next_light(env, max_m: float = np.inf):
+    """(metres to the route's next signalised stop line ahead of the ego, its light's state) or
+    None when there is none within `max_m`; a line passed by less than 1 m still counts."""
+    ahead = [(s - env.progress, j, arm) for s, j, arm in env.route.stops if -1.0 < s - env.progress < max_m]
+    if not ahead:
+        return None
+    d, j, arm = min(ahead)
+    return float(d), int(env.world.junctions[j].state(arm, env.t))
+
+
 def next_light_tags(cfg, route, sensors: bool = False) -> dict:
     """{control step: (metres to the next signalised stop line, its state)} of the expert's
     drive of training route `route` as collected; steps with no such line ahead are absent.
@@ -33,10 +43,9 @@ def next_light_tags(cfg, route, sensors: bool = False) -> dict:
         env.reset(seed=seed)
         expert = Expert(env)
         while True:
-            ahead = [(s - env.progress, j, arm) for s, j, arm in env.route.stops if s - env.progress > -1.0]
-            if ahead:
-                d, j, arm = min(ahead)
-                tags[step] = (float(d), int(env.world.junctions[j].state(arm, env.t)))
+            tag = next_light(env)
+            if tag is not None:
+                tags[step] = tag
             _, _, terminated, truncated, _ = env.step(np.array(expert.act(), np.float32))
             step += 1
             if terminated or truncated:

@@ -29,7 +29,7 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
+from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints, light_label
 from ablate.dataset import load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_key, short_hash
@@ -88,7 +88,8 @@ def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None
                 if label is None:
                     unlabelled += 1
                 else:
-                    frames.append(dict(_frame(obs, _pose(info), n / sim_hz, rid), waypoints=label))
+                    light = light_label(env) if cfg.data.light_labels else None
+                    frames.append(dict(_frame(obs, _pose(info), n / sim_hz, rid, light), waypoints=label))
             action = agent.act(obs)
             env.set_sensors(agent.needs_sensors_next() or (n + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)

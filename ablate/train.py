@@ -101,6 +101,14 @@ def default_threads() -> int:
     return torch.get_num_threads()
 
 
+def light_loss(logit, light):
+    """Binary cross-entropy of the red-ahead logit [B] against `light` [B] (-1 none, GREEN,
+    YELLOW, RED): the target is a red or yellow next stop line within 30 m."""
+    import torch
+    from ablate.sim.scene import YELLOW
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit, (light >= YELLOW).float())
+
+
 def waypoint_loss(pred, gt):
     """Eq. 2: sum over waypoints of the L1 distance, mean over the batch."""
     return (pred.float() - gt.float()).abs().sum(dim=(1, 2)).mean()
@@ -268,8 +276,10 @@ class TrainStep:
         for group in self.opt.param_groups:
             group["lr"] = lr
         with autocast_ctx(self.cfg, self.device, self.bf16):
-            pred = self.model(b)
+            pred, light = self.model.forward_train(b)
         loss = waypoint_loss(pred, b["waypoints"])
+        if light is not None:
+            loss = loss + float(self.cfg.model.aux_light) * light_loss(light, b["light"])
         if not torch.isfinite(loss):
             return loss
         self.opt.zero_grad(set_to_none=True)
@@ -313,6 +323,9 @@ class Trainer:
         self.val_ds = ShardDataset(root, routes=self.val_routes, verify=True) if self.val_routes else None
         if len(self.train_ds) == 0:
             raise DataError(f"dataset {root} has no training frames")
+        if cfg.model.aux_light > 0 and "light" not in self.train_ds.optional:
+            raise DataError(f"the training frames of {root} (and data.extra) carry no light labels, which "
+                            "model.aux_light needs; collect them with data.light_labels=true")
         self.speeds = self.train_ds.speeds() if cfg.data.standstill_keep < 1.0 else None
         n, bs = len(self.frames(0)), int(cfg.train.batch_size)
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)

@@ -34,10 +34,11 @@ def coordinate_image(hw) -> torch.Tensor:
 
 
 class DrivingModel(nn.Module):
-    def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw):
+    def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw, light_head=None):
         super().__init__()
         self.cam_backbone, self.lidar_backbone = cam_backbone, lidar_backbone
         self.fusion, self.head = fusion, head
+        self.light_head = light_head            # [B,512] -> [B,1] red-ahead logit (model.aux_light), or None
         self.image_hw, self.bev_hw = tuple(image_hw), tuple(bev_hw)
         self.lidar_input = fusion.lidar_input
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN) * 255, persistent=False)   # [3]
@@ -88,9 +89,17 @@ class DrivingModel(nn.Module):
 
     def forward(self, batch) -> torch.Tensor:
         """batch: camera, lidar, target_point [B,2], speed [B] -> waypoints [B,T,2] float32."""
+        return self._waypoints(self.features(batch), batch)
+
+    def forward_train(self, batch):
+        """(waypoints [B,T,2], red-ahead logit [B] or None without a light head): what the
+        training losses read, from one pass."""
         fused = self.features(batch)                             # [B,512]
-        wps = self.head(fused, batch["target_point"].float(), batch.get("speed"))
-        return wps.float()
+        light = None if self.light_head is None else self.light_head(fused)[:, 0].float()
+        return self._waypoints(fused, batch), light
+
+    def _waypoints(self, fused, batch) -> torch.Tensor:
+        return self.head(fused, batch["target_point"].float(), batch.get("speed")).float()
 
 
 def resolve_encodings(model_cfg, fusion_cls) -> tuple[str, bool]:
@@ -124,7 +133,8 @@ def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
         camera_tokens=tuple(model_cfg.camera_tokens), lidar_tokens=tuple(model_cfg.lidar_tokens),
         dropout=model_cfg.dropout, out_dim=512)
     head = WaypointHead(512, model_cfg.n_waypoints, model_cfg.use_speed)
-    model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw)
+    light_head = nn.Linear(512, 1) if getattr(model_cfg, "aux_light", 0.0) > 0 else None
+    model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw, light_head)
     return model.to(memory_format=torch.channels_last)     # oneDNN convs and BN are fastest NHWC
 
 

@@ -221,3 +221,25 @@ def test_augmentation_is_bounded_and_switchable(cal):
     rng = np.random.default_rng(0)
     assert all(abs(aug.sample(rng)) <= aug.max_yaw for _ in range(100))
     assert dataset.YawAugment(cal, 5.0, prob=0.0).sample(rng) == 0.0
+
+
+def test_light_labels_are_the_next_lights_state_and_change_nothing_else(tmp_path, collected):
+    from ablate import lights
+    from ablate.sim.suites import get_suite
+    base_cfg, base_root = collected
+    cfg = small_cfg(tmp_path, light_labels=True)
+    assert identity.dataset_key(cfg) != identity.dataset_key(base_cfg)   # collected apart
+    root = data.collect(cfg, progress=False)
+    base = dataset.ShardDataset(base_root)
+    ds = dataset.ShardDataset(root)
+    assert ds.optional == ("light",) and base.optional == ()
+    routes = {r.index: r for r in get_suite("train", cfg.world)}
+    tags = {rid: lights.next_light_tags(cfg, routes[rid]) for rid in ds.routes}
+    hz = cfg.world.sim_hz
+    for i in range(len(ds)):
+        got, want = ds.raw(i), base.raw(i)
+        assert all(np.array_equal(got[k], want[k]) for k in dataset.ARRAYS)   # the same frames
+        d, state = tags[int(got["route"])].get(int(round(float(got["t"]) * hz)), (np.inf, -1))
+        assert int(got["light"]) == (state if d < data.LIGHT_LABEL_M else -1)
+    labels = {int(ds.raw(i)["light"]) for i in range(len(ds))}
+    assert {-1, 2} <= labels                     # these routes meet red lights, and frames with none

@@ -240,3 +240,31 @@ def test_the_validation_breakdown_splits_the_loss_the_trainer_reports(tmp_path):
     assert sum(band["frames"] for band in b["bands"]) == b["frames"] == len(ds)
     filled = [band for band in b["bands"] if band["frames"]]
     assert sum(band["L1"] * band["frames"] for band in filled) == pytest.approx(b["L1"] * len(ds), rel=1e-5)
+
+
+def test_the_light_loss_adds_a_head_and_its_cross_entropy(tmp_path):
+    over = {"model": {"aux_light": 0.5}, "data": {"light_labels": True}}
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), over))
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=2, frames=16, light=True))
+    b = ds[list(range(8))]
+    assert b["light"].dtype == torch.int64 and set(b["light"].tolist()) <= {-1, 0, 1, 2}
+    torch.manual_seed(0)
+    step = train.TrainStep(cfg, train.build_model(cfg), torch.device("cpu"))
+    assert step.model.light_head is not None
+    with torch.no_grad():
+        wps, logit = step.model.forward_train(b)
+        assert logit.shape == (8,) and torch.equal(wps, step.model(b))     # the head leaves the plan alone
+        want = train.waypoint_loss(wps, b["waypoints"]) + 0.5 * train.light_loss(logit, b["light"])
+    assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)    # lr 0: nothing moves first
+    run = train.train(cfg, ds.root, tmp_path / "run", progress=False)     # and it trains end to end
+    assert run.exists()
+
+
+def test_the_light_loss_needs_labelled_frames(tmp_path):
+    with pytest.raises(C.ConfigError, match="data.light_labels=true"):
+        C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), {"model": {"aux_light": 0.5}}))
+    over = {"model": {"aux_light": 0.5}, "data": {"light_labels": True}}
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), over))
+    with pytest.raises(dataset.DataError, match="carry no light labels"):
+        train.Trainer(cfg, synth(cfg, tmp_path), tmp_path / "run", progress=False)
+    assert train.build_model(tiny_cfg(tmp_path)).light_head is None          # off: the paper's model
