@@ -312,7 +312,8 @@ class ShardDataset:
         self.seed = int(seed)
         self.epoch = 0
         #: the optional arrays every shard holds (a batch carries them too)
-        self.optional = tuple(k for k in OPTIONAL_ARRAYS if self.shards and all(k in s["sha256"] for s in self.shards))
+        self.optional = tuple(k for k in OPTIONAL_ARRAYS
+                              if self.shards and all(k in s["sha256"] for s in self.shards))
         self.batch_keys = (*BATCH_KEYS, *self.optional)
         sizes = np.array([s["n_frames"] for s in self.shards], np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(sizes)])
@@ -342,7 +343,8 @@ class ShardDataset:
         m = self._maps.get(si)
         if m is None:
             d = self.roots[si] / "shards" / self.shards[si]["name"]
-            m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False) for k in (*ARRAYS, *self.optional)}
+            m = {k: np.load(d / f"{k}.npy", mmap_mode="r", allow_pickle=False)
+                 for k in (*ARRAYS, *self.optional)}
             self._maps[si] = m
         return m
 

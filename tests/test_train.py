@@ -245,7 +245,7 @@ def test_the_validation_breakdown_splits_the_loss_the_trainer_reports(tmp_path):
 def test_the_light_loss_adds_a_head_and_its_cross_entropy(tmp_path):
     over = {"model": {"aux_light": 0.5}, "data": {"light_labels": True}}
     cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), over))
-    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=2, frames=16, light=True))
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds", frames=16, light=True))
     b = ds[list(range(8))]
     assert b["light"].dtype == torch.int64 and set(b["light"].tolist()) <= {-1, 0, 1, 2}
     torch.manual_seed(0)
