@@ -444,7 +444,7 @@ def light_report(cfg, model, ds, val) -> str:
     routes = [r for r in get_suite("train", cfg.world) if r.index in set(val)]
     rows = lights.light_rows(model, ds, cfg, routes)
     head = (f"plans near the next signalised stop line on the validation routes: share of frames "
-            f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under 0.5 m/s)")
+            f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under {lights.STOPPED_SPEED:g} m/s)")
     table = lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"
     return "\n".join([head, table])
 

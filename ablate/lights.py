@@ -15,6 +15,7 @@ import numpy as np
 from ablate.sim.scene import GREEN, RED, YELLOW
 
 GO_SPEED = 1.0                          # m/s: a plan (or label) faster than this moves on
+STOPPED_SPEED = 0.5                     # m/s: an ego slower than this stands at the light
 BANDS = ((0.0, 8.0), (8.0, 20.0))       # metres to the stop line
 STATE_NAMES = {GREEN: "green", YELLOW: "yellow", RED: "red"}
 
@@ -82,7 +83,7 @@ def light_rows(model, ds, cfg, routes) -> list[dict]:
         tag = tags[int(raw["route"])].get(int(round(float(raw["t"]) * sim_hz)), (np.inf, -1))
         dist.append(tag[0])
         state.append(tag[1])
-        moving.append(float(raw["speed"]) >= 0.5)
+        moving.append(float(raw["speed"]) >= STOPPED_SPEED)
     dist, state, moving = np.array(dist), np.array(state), np.array(moving)
     rows = []
     for lo, hi in BANDS:
