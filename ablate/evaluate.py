@@ -446,7 +446,11 @@ def light_report(cfg, model, ds, val) -> str:
     head = (f"plans near the next signalised stop line on the validation routes: share of frames "
             f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under {lights.STOPPED_SPEED:g} m/s)")
     table = lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"
-    return "\n".join([head, table])
+    out = [head, table]
+    if model.light_head is not None and "light" in ds.optional:
+        out += ["", "the light head (model.aux_light) on the validation frames: a red or yellow stop line "
+                    "within 30 m", lights.format_head_rows(lights.head_rows(model, ds))]
+    return "\n".join(out)
 
 
 def _offline(args, cfg, spec) -> int:

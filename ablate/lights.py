@@ -98,6 +98,42 @@ def light_rows(model, ds, cfg, routes) -> list[dict]:
     return rows
 
 
+def head_rows(model, ds, batch: int = 256) -> list[dict]:
+    """The light head's red-ahead predictions on `ds` (a model with `light_head`, a dataset with
+    light labels): per ego stopped / moving / all, frames, share of positives, accuracy at 0.5 and
+    the area under the ROC curve (the Mann-Whitney statistic)."""
+    import torch
+    from scipy.stats import mannwhitneyu
+
+    from ablate.sim.scene import YELLOW
+    probs, labels, speeds = [], [], []
+    model.eval()
+    with torch.inference_mode():
+        for i in range(0, len(ds), batch):
+            b = ds[list(range(i, min(i + batch, len(ds))))]
+            probs.append(torch.sigmoid(model.forward_train(b)[1]).numpy())
+            labels.append((b["light"] >= YELLOW).numpy())
+            speeds.append(b["speed"].numpy())
+    p, y, v = np.concatenate(probs), np.concatenate(labels), np.concatenate(speeds)
+    rows = []
+    groups = (("stopped", v < STOPPED_SPEED), ("moving", v >= STOPPED_SPEED), ("all", np.ones(len(v), bool)))
+    for name, m in groups:
+        if not m.any():
+            continue
+        pos, neg = p[m & y], p[m & ~y]
+        auc = mannwhitneyu(pos, neg).statistic / (len(pos) * len(neg)) if len(pos) and len(neg) else np.nan
+        rows.append({"ego": name, "frames": int(m.sum()), "positives": float(y[m].mean()),
+                     "accuracy": float(((p[m] > 0.5) == y[m]).mean()), "auc": float(auc)})
+    return rows
+
+
+def format_head_rows(rows: list[dict]) -> str:
+    lines = [f"{'ego':<9}{'frames':>7}{'red ahead':>11}{'accuracy':>10}{'AUC':>7}"]
+    for r in rows:
+        lines.append(f"{r['ego']:<9}{r['frames']:>7}{r['positives']:>11.2f}{r['accuracy']:>10.2f}{r['auc']:>7.3f}")
+    return "\n".join(lines)
+
+
 def format_rows(rows: list[dict]) -> str:
     lines = [f"{'next light':<14}{'state':<8}{'ego':<9}{'frames':>7}{'expert go':>11}{'model go':>10}"]
     for r in rows:

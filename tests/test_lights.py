@@ -33,3 +33,29 @@ def test_format_rows_prints_one_line_per_cell():
              "model_go": 1 / 3}]
     out = lights.format_rows(rows).splitlines()
     assert len(out) == 2 and out[1].split() == ["[0,", "8)", "m", "red", "moving", "3", "0.00", "0.33"]
+
+
+def test_head_rows_score_a_perfect_and_an_inverted_head(tmp_path):
+    import torch
+    from ablate import dataset
+
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(CFG, tmp_path / "ds", frames=40, light=True,
+                                                        standstill=0.4))
+
+    class Oracle:
+        def __init__(self, sign):
+            self.sign = sign
+
+        def eval(self):
+            return self
+
+        def forward_train(self, b):
+            return None, self.sign * ((b["light"] >= YELLOW).float() * 2 - 1) * 5.0
+
+    for sign, want in ((1.0, 1.0), (-1.0, 0.0)):
+        rows = {r["ego"]: r for r in lights.head_rows(Oracle(sign), ds, batch=16)}
+        assert rows["all"]["frames"] == len(ds) == rows["stopped"]["frames"] + rows["moving"]["frames"]
+        assert rows["all"]["auc"] == want and rows["all"]["accuracy"] == want
+    labels = np.array([int(ds.raw(i)["light"]) >= YELLOW for i in range(len(ds))])
+    assert rows["all"]["positives"] == labels.mean()
+    assert torch.is_tensor(ds[[0]]["light"])
