@@ -104,16 +104,23 @@ def test_v1_drives_through_the_same_cone():
     assert env.log.count("Stat") == 1
 
 
-def test_a_hit_traffic_car_stops_and_the_ego_stops_at_it():
-    env = make(V2)
+def car_ahead(env, speed: float, decel: float, s: float = 32.0):
+    """A traffic car on the route `s` metres in, braking at `decel` for good, and the ego at 20 m
+    driving 10 m/s towards it."""
     place_on_route(env, 20.0, speed=10.0)
-    k = int(np.searchsorted(env.route.s, 32.0))
+    k = int(np.searchsorted(env.route.s, s))
     lane = int(env.route.lane[k])
     s_lane, _ = env.world.lanes[lane].lane.local_coordinates(env.route.xy[k])
-    car = TrafficVehicle(env.world, lane, float(s_lane), 2.0, env.rng, 4321)
-    car.forced_brake = (1e9, 0.0)
+    car = TrafficVehicle(env.world, lane, float(s_lane), speed, env.rng, 4321)
+    car.forced_brake = (1e9, decel)
     env.actors.vehicles.append(car)
     env.actors._rebuild(env.ego)
+    return car
+
+
+def test_a_hit_traffic_car_stops_and_the_ego_stops_at_it():
+    env = make(V2)
+    car = car_ahead(env, speed=2.0, decel=0.0)
     drive(env, FULL_THROTTLE, 3.0)
     assert env.log.count("Veh") == 1 and car.crashed
     assert [e.label for e in env.log if e.kind == "Veh"] == ["vehicle"]
@@ -129,14 +136,7 @@ def test_an_ego_pinned_against_a_car_it_hit_is_freed_by_the_gridlock_breaker():
     """Pushing at full throttle, the pinned ego's speed variable regrows each step; the breaker
     must still see it stopped (its driven speed) and take the crashed car away after 45 s."""
     env = make(V2)
-    place_on_route(env, 20.0, speed=10.0)
-    k = int(np.searchsorted(env.route.s, 32.0))
-    lane = int(env.route.lane[k])
-    s_lane, _ = env.world.lanes[lane].lane.local_coordinates(env.route.xy[k])
-    car = TrafficVehicle(env.world, lane, float(s_lane), 0.0, env.rng, 4321)
-    car.forced_brake = (1e9, 8.0)
-    env.actors.vehicles.append(car)
-    env.actors._rebuild(env.ego)
+    car = car_ahead(env, speed=0.0, decel=8.0)
     drive(env, FULL_THROTTLE, 5.0)
     assert car.crashed and car in env.actors.vehicles
     progress = env.progress
