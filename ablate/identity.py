@@ -106,7 +106,7 @@ def train_spec(cfg) -> dict:
     augment = ("augment", "aug_yaw_deg", "aug_prob")
     sampling = {k: v for k, v in _section(cfg, "data", lambda m: m["stage"] == "train").items()
                 if k not in augment}
-    spec = {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": C.to_dict(cfg.model),
+    spec = {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": _section(cfg, "model", lambda m: True),
             "sensors": C.to_dict(cfg.sensors), "train": trainer, "data": dataset_key(cfg),
             "augment": [getattr(cfg.data, k) for k in augment]}
     return {**spec, "sampling": sampling} if sampling else spec
