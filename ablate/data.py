@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from ablate import config as C
+from ablate import lights
 from ablate.config import WAYPOINT_DT
 from ablate.dataset import DataError, load_manifest, verify_shard, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
@@ -98,7 +99,7 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         while True:
             if n_steps % frame_every == 0:
                 frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid,
-                                           light_label(env) if cfg.data.light_labels else None))
+                                           lights.light_label(env) if cfg.data.light_labels else None))
             perturb.before(n_steps, float(np.asarray(obs["speed"])), expert)
             action = perturb.apply(n_steps, np.array(expert.act(), np.float32))
             env.set_sensors((n_steps + 1) % frame_every == 0)
@@ -132,16 +133,6 @@ def _frame(obs, pose, t: float, rid: int, light: int | None = None) -> dict:
         frame["light"] = np.int8(light)
     return frame
 
-
-#: How far ahead a light labels a frame (`data.light_labels`): where the expert starts to care.
-LIGHT_LABEL_M = 30.0
-
-
-def light_label(env) -> int:
-    """The state of the next signalised stop line within LIGHT_LABEL_M, -1 for none."""
-    from ablate.lights import next_light
-    tag = next_light(env, LIGHT_LABEL_M)
-    return -1 if tag is None else tag[1]
 
 
 class Perturbations:

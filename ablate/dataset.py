@@ -323,10 +323,15 @@ class ShardDataset:
     def routes(self) -> list[int]:
         return sorted({int(s["route"]) for s in self.shards})
 
+    def column(self, key: str) -> np.ndarray:
+        """[N] one per-frame array of every frame (`speed`, `t`, `route`, `light`): one small read
+        per shard, no sensors."""
+        parts = [np.asarray(self._arrays(si)[key]) for si in range(len(self.shards))]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
     def speeds(self) -> np.ndarray:
-        """[N] float32 ego speed of every frame (one small read per shard)."""
-        return np.concatenate([np.asarray(self._arrays(si)["speed"], np.float32)
-                               for si in range(len(self.shards))] or [np.zeros(0, np.float32)])
+        """[N] float32 ego speed of every frame."""
+        return self.column("speed").astype(np.float32)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)

@@ -442,14 +442,15 @@ def light_report(cfg, model, ds, val) -> str:
     from ablate import lights
     from ablate.sim.suites import get_suite
     routes = [r for r in get_suite("train", cfg.world) if r.index in set(val)]
-    rows = lights.light_rows(model, ds, cfg, routes)
+    outs = lights.outputs(model, ds)
+    rows = lights.light_rows(outs, ds, cfg, routes)
     head = (f"plans near the next signalised stop line on the validation routes: share of frames "
             f"planned faster than {lights.GO_SPEED:g} m/s (ego stopped: under {lights.STOPPED_SPEED:g} m/s)")
     table = lights.format_rows(rows) if rows else "(no validation frame near a signalised stop line)"
     out = [head, table]
     if model.light_head is not None and "light" in ds.optional:
         out += ["", "the light head (model.aux_light) on the validation frames: a red or yellow stop line "
-                    "within 30 m", lights.format_head_rows(lights.head_rows(model, ds))]
+                    f"within {lights.LIGHT_LABEL_M:g} m", lights.format_head_rows(lights.head_rows(outs, ds))]
     return "\n".join(out)
 
 

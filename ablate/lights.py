@@ -20,6 +20,22 @@ BANDS = ((0.0, 8.0), (8.0, 20.0))       # metres to the stop line
 STATE_NAMES = {GREEN: "green", YELLOW: "yellow", RED: "red"}
 
 
+#: How far ahead a light labels a frame (`data.light_labels`): where the expert starts to care.
+LIGHT_LABEL_M = 30.0
+
+
+def light_label(env) -> int:
+    """A frame's light label: the state of the next signalised stop line within LIGHT_LABEL_M,
+    -1 for none."""
+    tag = next_light(env, LIGHT_LABEL_M)
+    return -1 if tag is None else tag[1]
+
+
+def red_ahead(light):
+    """The light loss's target from labels (numpy or torch): a red or yellow stop line ahead."""
+    return light >= YELLOW
+
+
 def next_light(env, max_m: float = np.inf):
     """(metres to the route's next signalised stop line ahead of the ego, its light's state) or
     None when there is none within `max_m`; a line passed by less than 1 m still counts."""
@@ -55,36 +71,37 @@ def next_light_tags(cfg, route, sensors: bool = False) -> dict:
         env.close()
 
 
-def plans(model, ds, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-    """([N] speed the model plans, [N] speed the expert's label plans) on every frame of `ds`."""
+def outputs(model, ds, batch: int = 256) -> dict:
+    """One pass over `ds`: [N] arrays of the speed the model plans (`plan`), the speed the
+    expert's label plans (`label_plan`) and, for a model with a light head, its red-ahead
+    probability (`head`, else None)."""
     import torch
 
     from ablate.agent import planned_speed
+    plan, label, head = [], [], []
     model.eval()
-    out_model, out_label = [], []
     with torch.inference_mode():
         for i in range(0, len(ds), batch):
             b = ds[list(range(i, min(i + batch, len(ds))))]
-            for pred, label in zip(model(b).float().numpy(), b["waypoints"].numpy()):
-                out_model.append(planned_speed(pred))
-                out_label.append(planned_speed(label))
-    return np.array(out_model), np.array(out_label)
+            wps, logit = model.forward_train(b)
+            plan += [planned_speed(w) for w in wps.float().numpy()]
+            label += [planned_speed(w) for w in b["waypoints"].numpy()]
+            if logit is not None:
+                head.append(torch.sigmoid(logit).numpy())
+    return {"plan": np.array(plan), "label_plan": np.array(label),
+            "head": np.concatenate(head) if head else None}
 
 
-def light_rows(model, ds, cfg, routes) -> list[dict]:
+def light_rows(outs: dict, ds, cfg, routes) -> list[dict]:
     """Per (distance band, state, ego stopped or moving): frames, and how often the expert's
-    label and the model's plan move on (planned speed > GO_SPEED)."""
+    label and the model's plan (`outputs`) move on (planned speed > GO_SPEED)."""
     sim_hz = float(cfg.world.sim_hz)
     tags = {r.index: next_light_tags(cfg, r) for r in routes}
-    model_v, label_v = plans(model, ds)
-    dist, state, moving = [], [], []
-    for i in range(len(ds)):
-        raw = ds.raw(i)
-        tag = tags[int(raw["route"])].get(int(round(float(raw["t"]) * sim_hz)), (np.inf, -1))
-        dist.append(tag[0])
-        state.append(tag[1])
-        moving.append(float(raw["speed"]) >= STOPPED_SPEED)
-    dist, state, moving = np.array(dist), np.array(state), np.array(moving)
+    none = (np.inf, -1)
+    tagged = [tags[int(r)].get(int(round(float(t) * sim_hz)), none)
+              for r, t in zip(ds.column("route"), ds.column("t"))]
+    dist, state = np.array([d for d, _ in tagged]), np.array([st for _, st in tagged])
+    moving = ds.column("speed") >= STOPPED_SPEED
     rows = []
     for lo, hi in BANDS:
         for st in (RED, YELLOW, GREEN):
@@ -93,28 +110,17 @@ def light_rows(model, ds, cfg, routes) -> list[dict]:
                 if m.any():
                     rows.append({"band": f"[{lo:g}, {hi:g}) m", "light": STATE_NAMES[st],
                                  "ego": "moving" if mv else "stopped", "frames": int(m.sum()),
-                                 "expert_go": float(np.mean(label_v[m] > GO_SPEED)),
-                                 "model_go": float(np.mean(model_v[m] > GO_SPEED))})
+                                 "expert_go": float(np.mean(outs["label_plan"][m] > GO_SPEED)),
+                                 "model_go": float(np.mean(outs["plan"][m] > GO_SPEED))})
     return rows
 
 
-def head_rows(model, ds, batch: int = 256) -> list[dict]:
-    """The light head's red-ahead predictions on `ds` (a model with `light_head`, a dataset with
-    light labels): per ego stopped / moving / all, frames, share of positives, accuracy at 0.5 and
-    the area under the ROC curve (the Mann-Whitney statistic)."""
-    import torch
+def head_rows(outs: dict, ds) -> list[dict]:
+    """The light head's red-ahead predictions (`outputs` of a model with `light_head`) against
+    the labels of `ds`: per ego stopped / moving / all, frames, share of positives, accuracy at
+    0.5 and the area under the ROC curve (the Mann-Whitney statistic)."""
     from scipy.stats import mannwhitneyu
-
-    from ablate.sim.scene import YELLOW
-    probs, labels, speeds = [], [], []
-    model.eval()
-    with torch.inference_mode():
-        for i in range(0, len(ds), batch):
-            b = ds[list(range(i, min(i + batch, len(ds))))]
-            probs.append(torch.sigmoid(model.forward_train(b)[1]).numpy())
-            labels.append((b["light"] >= YELLOW).numpy())
-            speeds.append(b["speed"].numpy())
-    p, y, v = np.concatenate(probs), np.concatenate(labels), np.concatenate(speeds)
+    p, y, v = outs["head"], red_ahead(ds.column("light")), ds.column("speed")
     rows = []
     groups = (("stopped", v < STOPPED_SPEED), ("moving", v >= STOPPED_SPEED), ("all", np.ones(len(v), bool)))
     for name, m in groups:

@@ -29,10 +29,11 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints, light_label
+from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
 from ablate.dataset import load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_key, short_hash
+from ablate.lights import light_label
 
 ONPOLICY_VERSION = 1
 

@@ -105,8 +105,9 @@ def light_loss(logit, light):
     """Binary cross-entropy of the red-ahead logit [B] against `light` [B] (-1 none, GREEN,
     YELLOW, RED): the target is a red or yellow next stop line within 30 m."""
     import torch
-    from ablate.sim.scene import YELLOW
-    return torch.nn.functional.binary_cross_entropy_with_logits(logit, (light >= YELLOW).float())
+
+    from ablate.lights import red_ahead
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit, red_ahead(light).float())
 
 
 def waypoint_loss(pred, gt):

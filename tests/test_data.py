@@ -240,6 +240,6 @@ def test_light_labels_are_the_next_lights_state_and_change_nothing_else(tmp_path
         got, want = ds.raw(i), base.raw(i)
         assert all(np.array_equal(got[k], want[k]) for k in dataset.ARRAYS)   # the same frames
         d, state = tags[int(got["route"])].get(int(round(float(got["t"]) * hz)), (np.inf, -1))
-        assert int(got["light"]) == (state if d < data.LIGHT_LABEL_M else -1)
+        assert int(got["light"]) == (state if d < lights.LIGHT_LABEL_M else -1)
     labels = {int(ds.raw(i)["light"]) for i in range(len(ds))}
     assert {-1, 2} <= labels                     # these routes meet red lights, and frames with none

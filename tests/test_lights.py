@@ -50,10 +50,10 @@ def test_head_rows_score_a_perfect_and_an_inverted_head(tmp_path):
             return self
 
         def forward_train(self, b):
-            return None, self.sign * ((b["light"] >= YELLOW).float() * 2 - 1) * 5.0
+            return b["waypoints"], self.sign * ((b["light"] >= YELLOW).float() * 2 - 1) * 5.0
 
     for sign, want in ((1.0, 1.0), (-1.0, 0.0)):
-        rows = {r["ego"]: r for r in lights.head_rows(Oracle(sign), ds, batch=16)}
+        rows = {r["ego"]: r for r in lights.head_rows(lights.outputs(Oracle(sign), ds, batch=16), ds)}
         assert rows["all"]["frames"] == len(ds) == rows["stopped"]["frames"] + rows["moving"]["frames"]
         assert rows["all"]["auc"] == want and rows["all"]["accuracy"] == want
     labels = np.array([int(ds.raw(i)["light"]) >= YELLOW for i in range(len(ds))])
