@@ -24,7 +24,8 @@ def test_tags_follow_the_route_and_do_not_depend_on_rendering():
     assert {tags[k][1] for k in steps} <= {GREEN, YELLOW, RED}
     assert (dist > -1.0).all() and dist.max() <= route.length_m
     # approaching one stop line the distance only shrinks (or stays, while stopped)
-    first = [d for d in dist[: int(np.argmax(np.diff(dist) > 1.0)) or len(dist)]]
+    jumps = np.flatnonzero(np.diff(dist) > 1.0)        # passing a line: the next one is farther
+    first = dist[: jumps[0] + 1] if len(jumps) else dist
     assert np.all(np.diff(first) <= 1e-9)
 
 
