@@ -64,8 +64,10 @@ class PIDController:
         self.speed_pid.reset()
         self.moving_angle = 0.0
 
-    def control(self, waypoints, speed: float, target_point=None, desired_speed: float | None = None):
-        """Returns (action [2] float32 in [-1,1], info dict)."""
+    def control(self, waypoints, speed: float, target_point=None, desired_speed: float | None = None,
+                path=None):
+        """Returns (action [2] float32 in [-1,1], info dict). With a predicted `path` [K,2] the
+        steering aims along the path, the speed still follows the waypoints."""
         a = self.cfg
         wp = np.asarray(waypoints, np.float64).reshape(-1, 2)
         speed = float(speed)
@@ -73,7 +75,11 @@ class PIDController:
         desired_speed = min(plan_speed if desired_speed is None else desired_speed, float(a.max_speed))
         brake = desired_speed < a.brake_speed or (speed / max(desired_speed, 1e-6)) > a.brake_ratio
 
-        aim = (wp[1] + wp[0]) / 2.0 if len(wp) > 1 else wp[0]
+        if path is None:
+            aim = aim_point(wp, a.aim_m)
+        else:
+            aim = point_at_range(np.asarray(path, np.float64).reshape(-1, 2),
+                                 max(a.path_lookahead_m, PATH_LOOKAHEAD_S * speed))
         # bearing of the aim point, left positive, normalised by 90 degrees (TransFuser's angle)
         angle = math.degrees(math.atan2(aim[1], max(aim[0], 1e-3))) / 90.0
         if a.stop_steer == "hold" and plan_speed < a.brake_speed:
@@ -100,6 +106,37 @@ class PIDController:
         action = np.array([acc_cmd, STEER_SIGN * steer], np.float32)
         return action, {"desired_speed": desired_speed, "brake": bool(brake), "steer": steer,
                         "angle": angle, "aim": aim.tolist()}
+
+
+#: With a path head the lookahead is this many seconds of travel (at least agent.path_lookahead_m):
+#: TransFuser's aim point, the midpoint of the 0.5 s and 1.0 s waypoints, lies 0.75 s ahead.
+PATH_LOOKAHEAD_S = 0.75
+
+
+def aim_point(wp, aim_m: float = 0.0) -> np.ndarray:
+    """The point the turn PID steers at: the midpoint of the first two waypoints (TransFuser), or
+    the plan's point `aim_m` metres from the ego when the midpoint lies nearer."""
+    mid = (wp[1] + wp[0]) / 2.0 if len(wp) > 1 else wp[0]
+    if aim_m <= 0 or float(np.linalg.norm(mid)) >= aim_m:
+        return mid
+    return point_at_range(wp, aim_m)
+
+
+def point_at_range(points, r: float) -> np.ndarray:
+    """Where the polyline ego -> points[0] -> points[1] ... first gets `r` metres from the ego
+    (interpolated on that segment); its last point if it never does. Points [K,2]."""
+    pts = np.vstack([np.zeros((1, 2)), points])                  # [K+1,2], from the ego
+    dist = np.linalg.norm(pts, axis=1)                           # [K+1]
+    far = np.flatnonzero(dist >= r)
+    if len(far) == 0:
+        return np.asarray(points[-1], np.float64)
+    i = int(far[0])                                              # >= 1: dist[0] = 0 < r
+    a, b = pts[i - 1], pts[i]
+    # the t in [0, 1] with |a + t (b - a)| = r
+    d = b - a
+    qa, qb, qc = d @ d, 2 * a @ d, a @ a - r * r
+    t = (-qb + math.sqrt(max(qb * qb - 4 * qa * qc, 0.0))) / (2 * qa) if qa > 0 else 1.0
+    return a + min(max(t, 0.0), 1.0) * d
 
 
 def planned_speed(wp, rule: str = "first") -> float:
@@ -134,7 +171,7 @@ class ModelAgent:
     def reset(self, env=None) -> None:
         self.controller.reset()
         self.steps = 0
-        self.wp = None
+        self.wp = self.path = None
         self.stopped_s = 0.0
         self.creep_left_s = 0.0
         self.last = {}
@@ -156,24 +193,27 @@ class ModelAgent:
         """Whether the next act() needs a fresh network output (a batched driver gathers these)."""
         return self.steps % self.every == 0 or self.wp is None
 
-    def act(self, obs, waypoints=None):
-        """One control step. `waypoints` [T,2]: this step's network output computed elsewhere
-        (a batched forward; only when due()); without it a due step runs the network here."""
+    def act(self, obs, plan=None):
+        """One control step. `plan`: this step's network output computed elsewhere (a batched
+        forward, as `predict` returns it; only when due()); without it a due step runs the
+        network here."""
         speed = float(np.asarray(obs["speed"]).reshape(()))
         if self.due():
-            self.wp = self.predict(obs) if waypoints is None else np.asarray(waypoints, np.float32)
+            plan = self.predict(obs) if plan is None else plan
+            self.wp, self.path = plan["waypoints"], plan.get("path")
         else:
             # between network runs: the last prediction moved into the current ego frame
             # (straight-line approximation of the ego motion over one control step)
-            self.wp = self.wp - np.array([speed / self.sim_hz, 0.0], np.float32)
+            moved = np.array([speed / self.sim_hz, 0.0], np.float32)
+            self.wp = self.wp - moved
+            self.path = None if self.path is None else self.path - moved
         self.steps += 1
         return self._control(obs, speed, self.wp)
 
-    def predict(self, obs) -> np.ndarray:
-        """The network's waypoints [T,2] for one observation (batch of 1)."""
-        import torch
-        with torch.inference_mode():
-            return self.model(self._batch(obs))[0].float().cpu().numpy()
+    def predict(self, obs) -> dict:
+        """The network's plan for one observation (batch of 1): `waypoints` [T,2] (and `path`
+        [K,2] from a path head)."""
+        return predict_batch(self.model, [obs], self.device)[0]
 
     def _control(self, obs, speed: float, wp):
         """Waypoints -> action through this agent's PID controller and its creep rule."""
@@ -186,7 +226,8 @@ class ModelAgent:
                 self.creep_left_s -= 1.0 / self.sim_hz
                 if not self._obstacle_ahead(obs):
                     desired = float(self.cfg.creep_speed)
-        action, info = self.controller.control(wp, speed, obs.get("target_point"), desired_speed=desired)
+        action, info = self.controller.control(wp, speed, obs.get("target_point"), desired_speed=desired,
+                                               path=self.path)
         self.last = dict(info, waypoints=wp)
         return action
 
@@ -204,14 +245,20 @@ def observation_batch(obs, device="cpu") -> dict:
     }
 
 
-def predict_batch(model, observations: list, device="cpu") -> np.ndarray:
-    """The network's waypoints for several observations in one forward: [B,T,2] float32.
-    Each row equals the batch-1 output up to float rounding (batched kernels sum in another order)."""
+#: The heads a plan carries to the controller (a light head's logit only trains).
+PLAN_KEYS = ("waypoints", "path")
+
+
+def predict_batch(model, observations: list, device="cpu") -> list[dict]:
+    """The network's plans for several observations in one forward, one dict per observation:
+    `waypoints` [T,2] float32 (and `path` [K,2]). Each equals the batch-1 output up to float
+    rounding (batched kernels sum in another order)."""
     import torch
     singles = [observation_batch(o, device) for o in observations]
     batch = {k: torch.cat([s[k] for s in singles], 0) for k in singles[0]}   # each [B,...]
     with torch.inference_mode():
-        return model(batch).float().cpu().numpy()
+        out = {k: v.float().cpu().numpy() for k, v in model.outputs(batch).items() if k in PLAN_KEYS}
+    return [{k: v[i] for k, v in out.items()} for i in range(len(observations))]
 
 
 def safety_box_mask(sensor_cfg) -> np.ndarray:

@@ -99,11 +99,11 @@ class LockstepDriver:
 
     # ------------------------------------------------------------------ one control step
     def _step_all(self) -> None:
-        waypoints = self._forward([s for s in self.live if s.agent.due()])
+        plans = self._forward([s for s in self.live if s.agent.due()])
         still = []
         for slot in self.live:
             try:
-                rec = self._step(slot, waypoints.get(id(slot)))
+                rec = self._step(slot, plans.get(id(slot)))
             except Exception as e:   # noqa: BLE001 - a crashing route is recorded, the rest continue
                 self._fail(slot, e)
                 continue
@@ -114,23 +114,23 @@ class LockstepDriver:
         self.live = still
 
     def _forward(self, due: list) -> dict:
-        """id(slot) -> waypoints [T,2] for the due slots, from one forward of batch len(due).
+        """id(slot) -> plan (`predict_batch`) for the due slots, from one forward of batch len(due).
         If the batched forward raises, each route runs its own (so the error lands on the
         route that causes it, as in the one-route path)."""
         if not due:
             return {}
         try:
             seen = [getattr(s.agent, "observe", lambda o: o)(s.obs) for s in due]   # corrupted, if so
-            wps = predict_batch(self.model, seen, self.device)                     # [B,T,2]
-            by_slot = {id(s): w for s, w in zip(due, wps, strict=True)}
+            plans = predict_batch(self.model, seen, self.device)                   # B plans
+            by_slot = {id(s): p for s, p in zip(due, plans, strict=True)}
         except Exception:   # noqa: BLE001 - resolved per route in act()
             return {}
         self.forward_sizes.append(len(due))
         return by_slot
 
-    def _step(self, slot: Slot, waypoints):
+    def _step(self, slot: Slot, plan):
         """Act and step one route; its RouteRecord when the route ends, else None."""
-        action = slot.agent.act(slot.obs, waypoints)
+        action = slot.agent.act(slot.obs, plan)
         slot.env.set_sensors(slot.agent.needs_sensors_next())
         slot.obs, _, terminated, truncated, info = slot.env.step(action)
         slot.steps += 1

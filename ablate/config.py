@@ -133,6 +133,11 @@ class ModelConfig:
     dropout: float = opt(0.0, "dropout in attention blocks (0 keeps the CPU fast path)", ge=0.0, le=0.9)
     n_waypoints: int = opt(4, "waypoints T predicted by the GRU decoder", stage="collect", ge=2)
     use_speed: bool = opt(False, "feed the ego speed to the waypoint decoder")
+    path_points: int = opt(0, "a second GRU head predicts the expert's path: K points 1, 2, ... K m "
+                              "along it (labels recorded with the data); the agent then steers by the "
+                              "path and sets its speed by the waypoints, so a slow plan no longer means "
+                              "a short lookahead; 0 = no path head (TransFuser)", stage="collect", ge=0,
+                           legacy=0)
     aux_light: float = opt(0.0, "weight of an auxiliary loss: a linear head on the fused vector predicts "
                                 "whether the next signalised stop line within 30 m shows red or yellow "
                                 "(binary cross-entropy; needs data.light_labels); 0 = the paper's waypoint "
@@ -286,6 +291,13 @@ class AgentConfig:
                                  "bearing of a plan that moved: a stop plan's waypoints collapse onto "
                                  "the ego and their bearing is noise", choices=("aim", "hold"),
                           legacy="aim")
+    aim_m: float = opt(0.0, "steer at the point this far along the plan (arc length from the ego, m) when "
+                            "it lies beyond the midpoint of the first two waypoints; 0 = that midpoint "
+                            "always (TransFuser): at a crawl it is ~1 m ahead and its bearing is small "
+                            "in any turn", ge=0.0, legacy=0.0)
+    path_lookahead_m: float = opt(3.0, "with a path head (model.path_points): steer at the path point "
+                                       "max(this, 0.75 s x speed) metres from the ego; 0.75 s is where "
+                                       "TransFuser's aim point lies at a steady speed", gt=0.0, legacy=3.0)
 
 
 @dataclass

@@ -281,7 +281,7 @@ class Corruptor:
 
 
 class CorruptedAgent:
-    """`agent` seeing corrupted observations. `act(obs[, waypoints])` corrupts the observation
+    """`agent` seeing corrupted observations. `act(obs[, plan])` corrupts the observation
     on the steps the agent runs its network (`due()`; every step for an agent without one) and
     hands it on; between network runs the observation passes unchanged (the env renders no
     sensors then). `observe(obs)` is the corrupted observation of a step, computed once
@@ -323,6 +323,6 @@ class CorruptedAgent:
         self.last_observation = self.corruptor(obs) if self._due() else obs
         return self.last_observation
 
-    def act(self, obs, waypoints=None):
+    def act(self, obs, plan=None):
         seen = self.observe(obs)
-        return self.agent.act(seen) if waypoints is None else self.agent.act(seen, waypoints)
+        return self.agent.act(seen) if plan is None else self.agent.act(seen, plan)

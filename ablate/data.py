@@ -3,7 +3,8 @@
 Dataset layout (one directory per data config, so every fusion trains on the same data)::
 
     <data_dir>/<key>/                 key = dataset_key(cfg): hash of (sensors, world, the
-                                      content fields of data, model.n_waypoints, DATA_VERSION)
+                                      content fields of data, model.n_waypoints and
+                                      model.path_points, DATA_VERSION)
         dataset.json                  the config subset the key was computed from
         manifest.json                 written last: routes, shards, sha256 of every shard file
         routes/r0007.json             per-route completion marker (its shards and their sha256)
@@ -17,6 +18,9 @@ Dataset layout (one directory per data config, so every fusion trains on the sam
             pose.npy        float32 [N,3]         world x, y, heading (debugging / plots)
             t.npy           float32 [N]           simulated time of the frame, s
             route.npy       int32   [N]           training-route index (val split is by route)
+            light.npy       int8    [N]           with data.light_labels: next stop line's state
+            path.npy        float32 [N,K,2]       with model.path_points: the expert's path at
+                                                  1, 2, ... K m along it, ego frame
 
 Writes are atomic (a shard is written to a temporary directory, then renamed; markers and the
 manifest are written to a temp file then `os.replace`d), so an interrupted collection resumes:
@@ -57,6 +61,26 @@ def future_waypoints(poses: np.ndarray, k: int, step: int, n: int) -> np.ndarray
         return None
     x, y, h = poses[k]
     return world_to_ego(poses[idx, :2], (x, y), h).astype(np.float32)
+
+
+PATH_SPACING_M = 1.0     # metres between the path points of model.path_points
+
+
+def future_path(poses: np.ndarray, k: int, n: int) -> np.ndarray:
+    """[n,2] float32: the points PATH_SPACING_M, 2 x PATH_SPACING_M, ... along the path driven from
+    pose k, in its ego frame. Beyond the last pose the path goes straight on along its heading
+    (the end of a route)."""
+    from ablate.sim.frames import world_to_ego
+    x, y, h = poses[k]
+    xe, ye, he = poses[-1]
+    ahead = n * PATH_SPACING_M + 1.0
+    world = np.vstack([poses[k:, :2], [xe + ahead * np.cos(he), ye + ahead * np.sin(he)]])
+    pts = world_to_ego(world, (x, y), h)                               # [M+1,2], pts[0] = origin
+    d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])   # [M+1]
+    keep = np.concatenate([[True], np.diff(d) > 1e-6])                 # standing adds no length
+    pts, d = pts[keep], d[keep]
+    s = PATH_SPACING_M * np.arange(1, n + 1)
+    return np.stack([np.interp(s, d, pts[:, 0]), np.interp(s, d, pts[:, 1])], -1).astype(np.float32)
 
 
 def _pose(info) -> tuple[float, float, float]:
@@ -186,7 +210,9 @@ class RouteFrames:
         self.root, self.rid, self.perturb = root, rid, perturb
         self.wp_step = max(1, int(round(WAYPOINT_DT * float(cfg.world.sim_hz))))
         self.T, self.shard_frames = int(cfg.model.n_waypoints), int(cfg.data.shard_frames)
+        self.K = int(cfg.model.path_points)                # path points (0: no path labels)
         self.poses: list = []
+        self.odometer: list[float] = []                    # metres driven up to each pose
         self.progress: list[float] = []
         self.pending: list[tuple[int, dict]] = []
         self.labelled: list[tuple[int, dict]] = []
@@ -200,6 +226,8 @@ class RouteFrames:
     def move(self, info) -> None:
         """The ego's pose and route progress after a step; labels and writes what it can."""
         self.poses.append(_pose(info))
+        step = np.hypot(*np.subtract(self.poses[-1][:2], self.poses[-2][:2])) if len(self.poses) > 1 else 0.0
+        self.odometer.append((self.odometer[-1] if self.odometer else 0.0) + float(step))
         self.progress.append(float(info.get("progress_m", self.progress[-1] if self.progress else 0.0)))
         if len(self.poses) > 1:
             self._label()
@@ -216,8 +244,14 @@ class RouteFrames:
             fr["waypoints"] = future_waypoints(P, k, self.wp_step, self.T)
             self.labelled.append((k, fr))
         # progress made after a frame: it is not part of a terminal standstill
-        while self.labelled and self.progress[-1] - self.progress[self.labelled[0][0]] >= 1.0:
-            self.buf.append(self.labelled.pop(0)[1])
+        while self.labelled and self.progress[-1] - self.progress[self.labelled[0][0]] >= 1.0 and \
+                self.odometer[-1] - self.odometer[self.labelled[0][0]] >= self.K * PATH_SPACING_M:
+            self.buf.append(self._with_path(P, *self.labelled.pop(0)))
+
+    def _with_path(self, P: np.ndarray, k: int, frame: dict) -> dict:
+        if self.K:
+            frame["path"] = future_path(P, k, self.K)
+        return frame
 
     def _flush(self, final: bool) -> None:
         while len(self.buf) >= self.shard_frames or (final and self.buf):
@@ -230,11 +264,12 @@ class RouteFrames:
         P = np.asarray(self.progress)
         moved = np.nonzero(np.diff(P) > 1e-3)[0]
         last_move = (moved[-1] + 1) if len(moved) else 0
+        poses = np.asarray(self.poses, np.float64)
         for k, fr in self.labelled:
             if blocked and k > last_move + margin_steps:
                 self.n_dropped += 1
                 continue
-            self.buf.append(fr)
+            self.buf.append(self._with_path(poses, k, fr))
         self._flush(final=True)
 
 

@@ -21,9 +21,10 @@ from ablate.sim.sensors import BEV_CLIP
 
 ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
 BATCH_KEYS = ("camera", "lidar", "target_point", "speed", "waypoints", "route")    # what training reads
-#: Arrays a dataset holds only when collected with them (`data.light_labels`): written, checked
-#: and read like the others where the shard's manifest entry lists them.
-OPTIONAL_ARRAYS = ("light",)
+#: Arrays a dataset holds only when collected with them (`data.light_labels`, `model.path_points`):
+#: written, checked and read like the others where the shard's manifest entry lists them.
+OPTIONAL_ARRAYS = ("light", "path")
+POINT_ARRAYS = ("target_point", "waypoints", "path")       # ego-frame points: the yaw rotates them
 
 
 class DataError(RuntimeError):
@@ -91,13 +92,23 @@ def write_manifest(root: Path, cfg, markers: list[dict]) -> Path:
     return p
 
 
+def arc_points(curv: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """[n,K,2] float32 points at arc lengths s [n,K] along circles of curvature curv [n] from the
+    ego origin, heading along x."""
+    k, bent = curv[:, None], np.abs(curv[:, None]) > 1e-6
+    safe = np.where(bent, k, 1.0)
+    return np.stack([np.where(bent, np.sin(k * s) / safe, s), np.where(bent, (1 - np.cos(k * s)) / safe, 0)],
+                    -1).astype(np.float32)
+
+
 def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1,
-                      standstill: float = 0.0, light: bool = False) -> Path:
+                      standstill: float = 0.0, light: bool = False, path: int = 0) -> Path:
     """A dataset in the collected format with random sensors and smooth random-curvature
     labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
     frames (the same `frames` distinct frames, `repeat` times); a `standstill` fraction of the
     frames stands still (speed 0, waypoints at the origin); `light` adds random light labels
-    (-1..2, as data.light_labels records). Returns root."""
+    (-1..2, as data.light_labels records), `path` > 0 that many path points along each frame's
+    arc (as model.path_points records). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -110,10 +121,7 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
         n = frames
         speed = rng.uniform(2.0, 10.0, n).astype(np.float32)
         curv = rng.uniform(-0.05, 0.05, n)
-        s = speed[:, None] * WAYPOINT_DT * np.arange(1, T + 1)[None]          # arc length [n,T]
-        k, bent = curv[:, None], np.abs(curv[:, None]) > 1e-6
-        wp = np.stack([np.where(bent, np.sin(k * s) / k, s), np.where(bent, (1 - np.cos(k * s)) / k, 0)],
-                      -1).astype(np.float32)
+        wp = arc_points(curv, speed[:, None] * WAYPOINT_DT * np.arange(1, T + 1)[None])   # [n,T,2]
         if standstill > 0:                   # its own stream: the other arrays stay as without it
             still = np.random.default_rng([seed, r, 99]).random(n) < standstill
             speed[still], wp[still] = 0.0, 0.0
@@ -126,6 +134,8 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
             "route": np.full(n, r, np.int32)}
         if light:                            # its own stream: the other arrays stay as without it
             arrays["light"] = np.random.default_rng([seed, r, 98]).integers(-1, 3, n).astype(np.int8)
+        if path:
+            arrays["path"] = arc_points(curv, np.broadcast_to(np.arange(1.0, path + 1), (n, path)))
         if repeat > 1:
             arrays = {k: np.concatenate([v] * repeat) for k, v in arrays.items()}
         shard = write_shard(root, f"r{r:04d}_000", arrays)
@@ -224,8 +234,9 @@ class YawAugment:
         out = dict(sample)
         out["camera"] = self.camera(sample["camera"], theta)
         out["lidar"] = self.lidar(sample["lidar"], theta)
-        out["target_point"] = rotate_xy(sample["target_point"], theta)
-        out["waypoints"] = rotate_xy(sample["waypoints"], theta)
+        for k in POINT_ARRAYS:
+            if k in sample:
+                out[k] = rotate_xy(sample[k], theta)
         return out
 
     # --- the same warp on a whole batch in torch (what training runs; the per-sample methods
@@ -237,13 +248,15 @@ class YawAugment:
 
     def batch(self, b: dict, thetas: np.ndarray) -> dict:
         """`b`: torch `camera` uint8 [B,3,H,W], `lidar` uint8 [B,2,Hb,Wb], `target_point` [B,2],
-        `waypoints` [B,T,2]; each frame warped by its yaw, bit-identical to `__call__`."""
+        `waypoints` [B,T,2] (and `path` [B,K,2]); each frame warped by its yaw, bit-identical to `__call__`."""
         cos, sin = cos_sin(thetas)                                            # [B,1] each
         out = dict(b)
         out["camera"] = self.camera_batch(b["camera"], thetas)
         out["lidar"] = self.lidar_batch(b["lidar"], thetas)
-        out["target_point"] = rotate_xy_batch(b["target_point"][:, None], cos, sin)[:, 0]
-        out["waypoints"] = rotate_xy_batch(b["waypoints"], cos, sin)
+        for k in POINT_ARRAYS:
+            if k in b:
+                pts = b[k][:, None] if b[k].dim() == 2 else b[k]              # [B,K,2]
+                out[k] = rotate_xy_batch(pts, cos, sin).reshape(b[k].shape)
         return out
 
     def lidar_source(self, thetas: np.ndarray):
@@ -378,6 +391,7 @@ class ShardDataset:
             "waypoints": torch.from_numpy(np.asarray(s["waypoints"], np.float32)),
             "route": int(s["route"]),
             **({"light": int(s["light"])} if "light" in s else {}),
+            **({"path": torch.from_numpy(np.asarray(s["path"], np.float32))} if "path" in s else {}),
         }
 
     def raw_batch(self, indices) -> dict:
@@ -406,8 +420,9 @@ class ShardDataset:
         if self.augment is not None:
             b = self.augment.batch(b, self.augment.thetas(self.seed, self.epoch, indices))
         b["lidar"] = b["lidar"].float() / BEV_CLIP                             # [B,2,Hb,Wb] counts / 5
-        for k in ("target_point", "speed", "waypoints"):
-            b[k] = b[k].float()
+        for k in ("target_point", "speed", "waypoints", "path"):
+            if k in b:
+                b[k] = b[k].float()
         b["route"] = b["route"].long()
         if "light" in b:
             b["light"] = b["light"].long()                                    # [B] -1 none, GREEN..RED

@@ -85,7 +85,8 @@ def dataset_spec(cfg) -> dict:
             "sensors": C.to_dict(cfg.sensors),
             "world": _section(cfg, "world", C.changes_dataset),
             "data": _section(cfg, "data", C.changes_dataset),
-            "n_waypoints": int(cfg.model.n_waypoints)}
+            "n_waypoints": int(cfg.model.n_waypoints),
+            **({"path_points": int(cfg.model.path_points)} if cfg.model.path_points else {})}
 
 
 def dataset_key(cfg) -> str:

@@ -83,11 +83,11 @@ def outputs(model, ds, batch: int = 256) -> dict:
     with torch.inference_mode():
         for i in range(0, len(ds), batch):
             b = ds[list(range(i, min(i + batch, len(ds))))]
-            wps, logit = model.forward_train(b)
-            plan += [planned_speed(w) for w in wps.float().numpy()]
+            out = model.outputs(b)
+            plan += [planned_speed(w) for w in out["waypoints"].float().numpy()]
             label += [planned_speed(w) for w in b["waypoints"].numpy()]
-            if logit is not None:
-                head.append(torch.sigmoid(logit).numpy())
+            if "light" in out:
+                head.append(torch.sigmoid(out["light"]).numpy())
     return {"plan": np.array(plan), "label_plan": np.array(label),
             "head": np.concatenate(head) if head else None}
 

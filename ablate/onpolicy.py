@@ -30,7 +30,7 @@ from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
 from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
-from ablate.dataset import load_manifest, run_split, write_manifest, write_route_shard
+from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import dataset_dir, dataset_key, short_hash
 from ablate.lights import light_label
@@ -116,6 +116,10 @@ def collect_onpolicy(cfg, run: Path, progress: bool = True, max_steps: int | Non
     from tqdm import tqdm
     from ablate.sim.suites import get_suite
 
+    if cfg.model.path_points:
+        # an expert rollout of T x 0.5 s need not cover K metres (standing at a light)
+        raise DataError("on-policy data has no path labels yet: model.path_points must be 0 for "
+                        "`ablate collect --from-run`")
     ckpt = kept_checkpoint(run, cfg.train.keep)
     wanted = set(training_routes(cfg))
     spec = onpolicy_spec(cfg, ckpt, sorted(wanted))

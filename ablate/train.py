@@ -277,10 +277,12 @@ class TrainStep:
         for group in self.opt.param_groups:
             group["lr"] = lr
         with autocast_ctx(self.cfg, self.device, self.bf16):
-            pred, light = self.model.forward_train(b)
-        loss = waypoint_loss(pred, b["waypoints"])
-        if light is not None:
-            loss = loss + float(self.cfg.model.aux_light) * light_loss(light, b["light"])
+            out = self.model.outputs(b)
+        loss = waypoint_loss(out["waypoints"], b["waypoints"])
+        if "path" in out:
+            loss = loss + waypoint_loss(out["path"], b["path"])      # the same L1, on the path points
+        if "light" in out:
+            loss = loss + float(self.cfg.model.aux_light) * light_loss(out["light"], b["light"])
         if not torch.isfinite(loss):
             return loss
         self.opt.zero_grad(set_to_none=True)
@@ -327,6 +329,9 @@ class Trainer:
         if cfg.model.aux_light > 0 and "light" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no light labels, which "
                             "model.aux_light needs; collect them with data.light_labels=true")
+        if cfg.model.path_points and "path" not in self.train_ds.optional:
+            raise DataError(f"the training frames of {root} (and data.extra) carry no path labels, which "
+                            "model.path_points needs; collect them with the same model.path_points")
         self.speeds = self.train_ds.speeds() if cfg.data.standstill_keep < 1.0 else None
         n, bs = len(self.frames(0)), int(cfg.train.batch_size)
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)

@@ -8,6 +8,8 @@ an NHWC map are contiguous without a copy.
     lidar  float [B,2,Hb,Wb] (or the coordinate image) --stem--stage0..3--+-- exchange(s) after
                                                                              each stage s
     join(cam, lidar) -> [B,512] -> head(., target_point, speed) -> waypoints [B,T,2] (ego, m)
+                              (-> path_head(., target_point) -> path [B,K,2], with model.path_points)
+                              (-> light_head -> red-ahead logit [B], with model.aux_light)
 
 `build_model(model_cfg, calibration, fusion_name)` reads an `ablate.config.ModelConfig`
 (duck-typed; `fusions` never imports `ablate`) and takes image / BEV sizes from the Calibration.
@@ -34,11 +36,13 @@ def coordinate_image(hw) -> torch.Tensor:
 
 
 class DrivingModel(nn.Module):
-    def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw, light_head=None):
+    def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw, light_head=None,
+                 path_head=None):
         super().__init__()
         self.cam_backbone, self.lidar_backbone = cam_backbone, lidar_backbone
         self.fusion, self.head = fusion, head
         self.light_head = light_head            # [B,512] -> [B,1] red-ahead logit (model.aux_light), or None
+        self.path_head = path_head              # a WaypointHead of K path points (model.path_points), or None
         self.image_hw, self.bev_hw = tuple(image_hw), tuple(bev_hw)
         self.lidar_input = fusion.lidar_input
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN) * 255, persistent=False)   # [3]
@@ -91,12 +95,16 @@ class DrivingModel(nn.Module):
         """batch: camera, lidar, target_point [B,2], speed [B] -> waypoints [B,T,2] float32."""
         return self._waypoints(self.features(batch), batch)
 
-    def forward_train(self, batch):
-        """(waypoints [B,T,2], red-ahead logit [B] or None without a light head): what the
-        training losses read, from one pass."""
+    def outputs(self, batch) -> dict:
+        """Every head's output from one pass: `waypoints` [B,T,2], and `path` [B,K,2] / `light`
+        (red-ahead logit [B]) when the model has those heads. What the losses and the agent read."""
         fused = self.features(batch)                             # [B,512]
-        light = None if self.light_head is None else self.light_head(fused)[:, 0].float()
-        return self._waypoints(fused, batch), light
+        out = {"waypoints": self._waypoints(fused, batch)}
+        if self.path_head is not None:
+            out["path"] = self.path_head(fused, batch["target_point"].float()).float()
+        if self.light_head is not None:
+            out["light"] = self.light_head(fused)[:, 0].float()
+        return out
 
     def _waypoints(self, fused, batch) -> torch.Tensor:
         return self.head(fused, batch["target_point"].float(), batch.get("speed")).float()
@@ -134,7 +142,10 @@ def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
         dropout=model_cfg.dropout, out_dim=512)
     head = WaypointHead(512, model_cfg.n_waypoints, model_cfg.use_speed)
     light_head = nn.Linear(512, 1) if getattr(model_cfg, "aux_light", 0.0) > 0 else None
-    model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw, light_head)
+    k = int(getattr(model_cfg, "path_points", 0))
+    path_head = WaypointHead(512, k) if k else None
+    model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw, light_head,
+                         path_head)
     return model.to(memory_format=torch.channels_last)     # oneDNN convs and BN are fastest NHWC
 
 

@@ -120,9 +120,9 @@ class _ConstModel:
     def eval(self):
         return self
 
-    def __call__(self, batch):
+    def outputs(self, batch):
         import torch
-        return torch.as_tensor(self.wp, dtype=torch.float32)[None]
+        return {"waypoints": torch.as_tensor(self.wp, dtype=torch.float32)[None]}
 
 
 def _obs(cfg, speed=0.0):
@@ -195,3 +195,30 @@ def test_a_stop_plan_steers_by_its_bearing_or_holds_the_last_moving_one(agent_cf
     ctl.reset()
     _, first = ctl.control(stop_pointing_right, speed=3.0)        # "hold" with no moving plan yet: straight
     assert (first["angle"] == 0.0) == (rule == "hold")
+
+
+def test_the_aim_point_lies_aim_m_from_the_ego_unless_the_midpoint_is_farther():
+    from ablate.agent import aim_point, point_at_range
+    crawl = np.array([[1.0, 0.0], [2.0, 0.1], [3.0, 0.4], [4.0, 0.9]])        # a slow left turn
+    assert np.allclose(aim_point(crawl), [1.5, 0.05])                            # TransFuser's midpoint
+    along = aim_point(crawl, 3.0)
+    assert np.linalg.norm(along) == pytest.approx(3.0)                           # 3 m from the ego,
+    assert 2.0 < along[0] < 3.0 and 0.1 < along[1] < 0.4                         # between wp1 and wp2
+    assert np.allclose(aim_point(crawl, 50.0), crawl[-1])                        # past the plan: its end
+    fast = crawl * 5                                                              # midpoint 7.5 m ahead
+    assert np.allclose(aim_point(fast, 3.0), aim_point(fast))
+    behind = np.array([[-0.5, 0.0], [0.5, 0.2], [2.0, 0.5]])                     # a path shifted past the ego
+    assert np.linalg.norm(point_at_range(behind, 1.0)) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("speed", [1.0, 8.0])
+def test_a_path_steers_at_its_point_of_the_lookahead_and_the_waypoints_set_the_speed(agent_cfg, speed):
+    ctl = PIDController(agent_cfg)
+    straight_slow = np.array([[0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]])  # 1 m/s, no turn
+    path = np.array([[k, 0.02 * k * k] for k in range(1, 11)], float)          # a left curve
+    _, info = ctl.control(straight_slow, speed=speed, path=path)
+    look = max(agent_cfg.path_lookahead_m, 0.75 * speed)
+    assert np.linalg.norm(info["aim"]) == pytest.approx(look, rel=1e-6) and info["aim"][1] > 0
+    assert info["desired_speed"] == pytest.approx(1.0)                          # from the waypoints
+    _, without = PIDController(agent_cfg).control(straight_slow, speed=speed)
+    assert without["aim"][1] == 0.0

@@ -22,7 +22,7 @@ def cal():
 
 def frame_with_an_object(cal, xy=(20.0, 3.0)):
     """One frame [numpy, as stored] with a 3x3 LiDAR blob at ego `xy`, a bright camera column
-    where `xy` (1 m up) projects, and `xy` as target point and first waypoint."""
+    where `xy` (1 m up) projects, `xy` as target point and first waypoint, and a path through it."""
     p = np.array([xy], np.float32)
     bev = np.zeros((2, *cal.bev_hw), np.uint8)
     r, c = cal.ego_to_bev(p)[0]
@@ -31,7 +31,8 @@ def frame_with_an_object(cal, xy=(20.0, 3.0)):
     u = int(round(cal.project(np.array([[*xy, 1.0]]))[0][0, 0]))
     img[:, :, u] = 255
     wp = np.repeat(p, 4, 0) * np.arange(1, 5, dtype=np.float32)[:, None]      # [T,2]
-    return {"camera": img, "lidar": bev, "target_point": p[0], "waypoints": wp}
+    path = p * np.linspace(0.1, 1.0, 10, dtype=np.float32)[:, None]            # [K,2]
+    return {"camera": img, "lidar": bev, "target_point": p[0], "waypoints": wp, "path": path}
 
 
 def as_batch(frames: list[dict]) -> dict:
@@ -58,6 +59,7 @@ def test_the_object_moves_with_its_labels(cal):
     q = dataset.rotate_xy(f["target_point"], theta)
     np.testing.assert_allclose(out["target_point"], q, atol=1e-5)
     np.testing.assert_allclose(out["waypoints"], dataset.rotate_xy(f["waypoints"], theta), atol=1e-5)
+    np.testing.assert_allclose(out["path"], dataset.rotate_xy(f["path"], theta), atol=1e-5)
     rr, cc = np.argwhere(out["lidar"][1] == 5).mean(0)
     r2, c2 = cal.ego_to_bev(q[None])[0]
     assert abs(rr - r2) <= 1 and abs(cc - c2) <= 1, "BEV blob not where the rotated label is"
@@ -67,15 +69,16 @@ def test_the_object_moves_with_its_labels(cal):
     assert q[1] > f["target_point"][1] and col[0] < np.argwhere(f["camera"][0].max(0) == 255)[0, 0]
 
 
-def test_a_dataset_batch_is_the_stacked_frames(tmp_path, cal):
+@pytest.mark.parametrize("path", [0, 5])
+def test_a_dataset_batch_is_the_stacked_frames(tmp_path, cal, path):
     cfg = C.preset("tiny")
-    root = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12)
+    root = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12, path=path)
     tiny = Calibration.from_sensor_config(cfg.sensors)
     ds = dataset.ShardDataset(root, augment=dataset.YawAugment(tiny, 5.0, 0.9), seed=7)
     ds.set_epoch(3)
     idx = list(np.random.default_rng(1).permutation(len(ds))[:20])          # across the shards
     ref, got = default_collate([ds[i] for i in idx]), ds[idx]
-    assert set(ref) == set(got)
+    assert set(ref) == set(got) and ("path" in got) == bool(path)
     for k in ref:
         assert ref[k].dtype == got[k].dtype and torch.equal(ref[k], got[k]), k
 

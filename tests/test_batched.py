@@ -41,6 +41,9 @@ class FollowTarget(torch.nn.Module):
         unit = tp / tp.norm(dim=1, keepdim=True).clamp_min(1e-3)               # [B,2]
         return unit[:, None, :] * (2.5 * self.steps)[None, :, None]            # [B,T,2]
 
+    def outputs(self, batch):                                                  # what the agent reads
+        return {"waypoints": self(batch)}
+
 
 class FailsOnRoute(ModelAgent):
     """An agent whose control step raises on one route after a few steps."""
@@ -113,8 +116,8 @@ def test_batched_forward_matches_batch_one(fusion, one_torch_thread):
     torch.manual_seed(0)
     agent = ModelAgent(build_model(cfg), cfg)
     obs = _observations(cfg, 5)
-    together = predict_batch(agent.model, obs)                                 # [5,T,2]
-    alone = np.stack([agent.predict(o) for o in obs])                          # [5,T,2]
+    together = np.stack([p["waypoints"] for p in predict_batch(agent.model, obs)])   # [5,T,2]
+    alone = np.stack([agent.predict(o)["waypoints"] for o in obs])                  # [5,T,2]
     assert together.shape == alone.shape == (5, cfg.model.n_waypoints, 2)
     assert np.abs(together - alone).max() < 1e-4
 

@@ -243,3 +243,45 @@ def test_light_labels_are_the_next_lights_state_and_change_nothing_else(tmp_path
         assert int(got["light"]) == (state if d < lights.LIGHT_LABEL_M else -1)
     labels = {int(ds.raw(i)["light"]) for i in range(len(ds))}
     assert {-1, 2} <= labels                     # these routes meet red lights, and frames with none
+
+
+def test_a_path_label_is_the_driven_path_at_one_metre_steps():
+    r = 10.0                                             # a left circle of 10 m radius, 0.2 m a step,
+    a = np.concatenate([np.zeros(5), np.arange(1, 60) * 0.02])    # standing for the first 5 poses
+    poses = np.stack([r * np.sin(a), r * (1 - np.cos(a)), a], 1)
+    path = data.future_path(poses, 0, 8)                 # [8,2]
+    s = np.arange(1, 9) * data.PATH_SPACING_M
+    want = np.stack([r * np.sin(s / r), r * (1 - np.cos(s / r))], 1)
+    np.testing.assert_allclose(np.abs(path), want, atol=0.01)      # chords of 0.2 m on the arc
+    left = world_to_ego(poses[-1:, :2], poses[0, :2], poses[0, 2])[0, 1]
+    assert np.sign(path[-1, 1]) == np.sign(left)                  # on the side the ego went
+    end = data.future_path(poses, len(poses) - 3, 4)     # 0.4 m of path left: then straight on
+    gap = np.diff(np.vstack([[0, 0], end]), axis=0)
+    np.testing.assert_allclose(np.linalg.norm(gap, axis=1), 1.0, atol=0.01)
+    x, y, h = poses[-1]
+    on = world_to_ego(np.array([[x + np.cos(h), y + np.sin(h)]]), poses[-3, :2], poses[-3, 2])[0]
+    last = world_to_ego(poses[-1:, :2], poses[-3, :2], poses[-3, 2])[0]
+    np.testing.assert_allclose(gap[-1], on - last, atol=1e-6)     # straight on along the last heading
+
+
+def test_path_labels_follow_the_waypoints_and_change_nothing_else(tmp_path, collected):
+    base_cfg, base_root = collected
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(small_cfg(tmp_path)), {"model": {"path_points": 6}}))
+    assert identity.dataset_key(cfg) != identity.dataset_key(base_cfg)   # collected apart
+    ds, base = dataset.ShardDataset(data.collect(cfg, progress=False)), dataset.ShardDataset(base_root)
+    assert ds.optional == ("path",) and len(ds) == len(base)
+    near = 0
+    for i in range(len(ds)):
+        got = ds.raw(i)
+        assert all(np.array_equal(got[k], base.raw(i)[k]) for k in dataset.ARRAYS)   # the same frames
+        assert got["path"].shape == (6, 2)
+        steps = np.linalg.norm(np.diff(np.vstack([[0, 0], got["path"]]), axis=0), axis=1)
+        assert np.all(steps <= 1.0 + 1e-3) and steps.sum() > 4.0     # chords of 1 m along the path
+        for w in got["waypoints"]:                        # the waypoints it reaches lie on the path
+            if 1.0 < np.linalg.norm(w) < 5.5:
+                poly = np.vstack([[0, 0], got["path"]])
+                seg = np.diff(poly, axis=0)
+                t = np.clip(((w - poly[:-1]) * seg).sum(1) / (seg * seg).sum(1), 0, 1)
+                assert np.min(np.linalg.norm(poly[:-1] + t[:, None] * seg - w, axis=1)) < 0.1
+                near += 1
+    assert near > 20

@@ -252,7 +252,8 @@ def test_the_light_loss_adds_a_head_and_its_cross_entropy(tmp_path):
     step = train.TrainStep(cfg, train.build_model(cfg), torch.device("cpu"))
     assert step.model.light_head is not None
     with torch.no_grad():
-        wps, logit = step.model.forward_train(b)
+        out = step.model.outputs(b)
+        wps, logit = out["waypoints"], out["light"]
         assert logit.shape == (8,) and torch.equal(wps, step.model(b))     # the head leaves the plan alone
         want = train.waypoint_loss(wps, b["waypoints"]) + 0.5 * train.light_loss(logit, b["light"])
     assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)    # lr 0: nothing moves first
@@ -268,3 +269,20 @@ def test_the_light_loss_needs_labelled_frames(tmp_path):
     with pytest.raises(dataset.DataError, match="carry no light labels"):
         train.Trainer(cfg, synth(cfg, tmp_path), tmp_path / "run", progress=False)
     assert train.build_model(tiny_cfg(tmp_path)).light_head is None          # off: the paper's model
+
+
+def test_the_path_head_adds_its_l1_and_needs_path_labels(tmp_path):
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), {"model": {"path_points": 5}}))
+    with pytest.raises(dataset.DataError, match="carry no path labels"):
+        train.Trainer(cfg, synth(cfg, tmp_path), tmp_path / "run0", progress=False)
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds_path", frames=16, path=5))
+    b = ds[list(range(8))]
+    torch.manual_seed(0)
+    step = train.TrainStep(cfg, train.build_model(cfg), torch.device("cpu"))
+    with torch.no_grad():
+        out = step.model.outputs(b)
+        assert out["path"].shape == (8, 5, 2) and torch.equal(out["waypoints"], step.model(b))
+        want = train.waypoint_loss(out["waypoints"], b["waypoints"]) + train.waypoint_loss(out["path"], b["path"])
+    assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)
+    assert train.train(cfg, ds.root, tmp_path / "run", progress=False).exists()
+    assert train.build_model(tiny_cfg(tmp_path)).path_head is None           # off: the paper's model

@@ -7,7 +7,7 @@ the config's model with its initial weights saved to a temporary directory: the 
 does not depend on what the weights learnt, but how long a route lasts does) on one torch
 thread, the evaluation's own setting. Rounds alternate the order of the paths; figures are
 medians over rounds. Time is split into env (DrivingEnv construction, reset and step, less the
-sensors), sensors (SensorRig.observe: camera, LiDAR and BEV) and model (DrivingModel.forward);
+sensors), sensors (SensorRig.observe: camera, LiDAR and BEV) and model (DrivingModel.outputs);
 the rest is the agent (tensors in, PID controller out) and the loop. The split comes from
 timers patched onto those classes for the bench only: evaluation itself carries none.
 Target at quick: batched >= 2x the routes per minute of batch 1.
@@ -98,14 +98,14 @@ class Split:
 
 @contextlib.contextmanager
 def instrumented():
-    """Yields a Split while DrivingEnv, SensorRig.observe and DrivingModel.forward are timed."""
+    """Yields a Split while DrivingEnv, SensorRig.observe and DrivingModel.outputs are timed."""
     from ablate.sim.env import DrivingEnv
     from ablate.sim.sensors import SensorRig
     from fusions.model import DrivingModel
     split = Split()
     patches = [(DrivingEnv, "__init__", "env_s", False), (DrivingEnv, "reset", "env_s", False),
                (DrivingEnv, "step", "env_s", True), (SensorRig, "observe", "sensors_s", False),
-               (DrivingModel, "forward", "model_s", False)]
+               (DrivingModel, "outputs", "model_s", False)]
     saved = [(cls, name, cls.__dict__[name]) for cls, name, _, _ in patches]
     try:
         for cls, name, field, count in patches:
