@@ -40,6 +40,9 @@ def add_arguments(parser) -> None:
                         help="seed model of the test: independent (default), label = seed s of both methods "
                              "paired (same evaluation traffic), auto = label when the labels match")
     parser.add_argument("--json", action="store_true", help="print JSON")
+    parser.add_argument("--allow-mixed", action="store_true",
+                        help="pool the seeds of a method even when their runs were made from different code "
+                             "or data (listed as a warning); refused by default")
 
 
 def _finite(x):
@@ -161,10 +164,13 @@ def print_report(r: dict, file=None) -> None:
 
 
 def main(args) -> int:
+    from ablate.report import warn
     from ablate.results import load_sources
 
     try:
-        routes = load_sources(args.sources).routes
+        res = load_sources(args.sources, allow_mixed=args.allow_mixed)
+        warn("power", res.warnings)
+        routes = res.routes
         if routes.empty:
             raise ValueError(f"no runs with per-route records in {', '.join(map(str, args.sources))}")
         suites = args.suite or list(dict.fromkeys(routes["suite"]))

@@ -70,3 +70,13 @@ def test_errors(sweep, tmp_path, capsys):
     assert "available: longest6" in capsys.readouterr().err
     assert power.main(parse(str(sweep), "--reference", "geometric")) == 2
     assert "reference 'geometric'" in capsys.readouterr().err
+
+
+def test_runs_of_two_revisions_are_refused_unless_allowed(tmp_path, capsys):
+    for seed in range(2):
+        write_run(tmp_path, "spatial", seed, 0.8, suites=(("longest6", 8),), code_hash=f"rev{seed}")
+    assert power.main(parse(str(tmp_path))) == 2
+    assert "--allow-mixed" in capsys.readouterr().err                 # the way out it names exists
+    assert power.main(parse(str(tmp_path), "--allow-mixed")) == 0
+    out = capsys.readouterr()
+    assert "warning: pooled" in out.err and "longest6: DS, paired against spatial" in out.out
