@@ -291,8 +291,8 @@ class AgentConfig:
                                  "bearing of a plan that moved: a stop plan's waypoints collapse onto "
                                  "the ego and their bearing is noise", choices=("aim", "hold"),
                           legacy="aim")
-    aim_m: float = opt(0.0, "steer at the point this far along the plan (arc length from the ego, m) when "
-                            "it lies beyond the midpoint of the first two waypoints; 0 = that midpoint "
+    aim_m: float = opt(0.0, "steer at the plan's point this far from the ego (straight-line distance, m) "
+                            "when the midpoint of the first two waypoints lies nearer; 0 = that midpoint "
                             "always (TransFuser): at a crawl it is ~1 m ahead and its bearing is small "
                             "in any turn", ge=0.0, legacy=0.0)
     path_lookahead_m: float = opt(3.0, "with a path head (model.path_points): steer at the path point "

@@ -248,7 +248,8 @@ class YawAugment:
 
     def batch(self, b: dict, thetas: np.ndarray) -> dict:
         """`b`: torch `camera` uint8 [B,3,H,W], `lidar` uint8 [B,2,Hb,Wb], `target_point` [B,2],
-        `waypoints` [B,T,2] (and `path` [B,K,2]); each frame warped by its yaw, bit-identical to `__call__`."""
+        `waypoints` [B,T,2] (and `path` [B,K,2]); each frame warped by its yaw, bit-identical to
+        `__call__`."""
         cos, sin = cos_sin(thetas)                                            # [B,1] each
         out = dict(b)
         out["camera"] = self.camera_batch(b["camera"], thetas)

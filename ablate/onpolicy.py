@@ -140,7 +140,6 @@ def collect_onpolicy(cfg, run: Path, progress: bool = True, max_steps: int | Non
 
 def main(args) -> int:
     """`ablate collect --from-run RUN` (the run's own config, with --set overrides)."""
-    from ablate.dataset import DataError
     from ablate.identity import run_config
     run = Path(args.from_run)
     base = run_config(run)

@@ -51,7 +51,8 @@ def test_head_rows_score_a_perfect_and_an_inverted_head(tmp_path):
             return self
 
         def outputs(self, b):
-            return {"waypoints": b["waypoints"], "light": self.sign * ((b["light"] >= YELLOW).float() * 2 - 1) * 5.0}
+            logit = self.sign * ((b["light"] >= YELLOW).float() * 2 - 1) * 5.0
+            return {"waypoints": b["waypoints"], "light": logit}
 
     for sign, want in ((1.0, 1.0), (-1.0, 0.0)):
         rows = {r["ego"]: r for r in lights.head_rows(lights.outputs(Oracle(sign), ds, batch=16), ds)}

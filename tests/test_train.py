@@ -282,7 +282,8 @@ def test_the_path_head_adds_its_l1_and_needs_path_labels(tmp_path):
     with torch.no_grad():
         out = step.model.outputs(b)
         assert out["path"].shape == (8, 5, 2) and torch.equal(out["waypoints"], step.model(b))
-        want = train.waypoint_loss(out["waypoints"], b["waypoints"]) + train.waypoint_loss(out["path"], b["path"])
+        want = (train.waypoint_loss(out["waypoints"], b["waypoints"])
+                + train.waypoint_loss(out["path"], b["path"]))
     assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)
     assert train.train(cfg, ds.root, tmp_path / "run", progress=False).exists()
     assert train.build_model(tiny_cfg(tmp_path)).path_head is None           # off: the paper's model
