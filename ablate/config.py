@@ -216,6 +216,10 @@ class DataConfig:
     standstill_keep: float = opt(1.0, "fraction of the training frames with ego speed < 0.1 m/s kept, "
                                       "drawn per epoch from the seed (validation keeps all); 1.0 = all",
                                  stage="train", legacy=1.0, **FRACTION)
+    turn_weight: float = opt(1.0, "sampling weight of a turning training frame (its label's last waypoint "
+                                  "more than 15 deg off the heading, >= 1 m away) against 1 for the rest: "
+                                  "each epoch then draws as many frames as it has, with replacement, from "
+                                  "the seed; 1.0 = every frame once", stage="train", legacy=1.0, ge=1.0)
     extra: list = opt([], "extra datasets (names under data_dir, e.g. onpolicy-<key> from `ablate collect "
                           "--from-run`) whose frames of the training routes join the training split",
                       stage="train", legacy=[])
@@ -238,6 +242,10 @@ class TrainConfig:
                             "loss; the last without validation) | last", stage="evaluate",
                     choices=("best", "last"))
     bf16: bool = opt(True, "bf16 autocast (CPU with AMX, or CUDA)")
+    compile: bool = opt(False, "torch.compile the training step's forward and backward (inductor) for the "
+                               "run's full batches: the same model to float rounding, as the thread count; "
+                               "the first compile of a model and batch size takes minutes, later runs load "
+                               "it from torch's on-disk cache (docs/models.md)", stage=None)
     device: str = opt("cpu", "cpu | cuda", stage=None, choices=("cpu", "cuda"))
     threads: int = opt(0, "torch intra-op threads, fixed for a whole run and recorded; 0 = torch's default "
                           "(the machine's cores, or the CPUs a sweep gives the run)", stage=None,

@@ -458,6 +458,28 @@ def run_split(manifest: dict, train_cfg) -> tuple[list[int], list[int]]:
 STANDSTILL_MPS = 0.1       # a frame slower than this stands still (standstill_keep)
 
 
+TURN_DEG = 15.0            # a label whose last waypoint lies farther off the heading is a turn (turn_weight)
+TURN_MIN_M = 1.0           # ... and at least this far away (a standing label's bearing is noise)
+
+
+def turning(waypoints: np.ndarray) -> np.ndarray:
+    """[N] bool: labels [N,T,2] whose last waypoint lies more than TURN_DEG off the heading."""
+    last = np.asarray(waypoints, np.float64)[:, -1]
+    far = np.hypot(last[:, 0], last[:, 1]) >= TURN_MIN_M
+    return far & (np.degrees(np.abs(np.arctan2(last[:, 1], last[:, 0]))) > TURN_DEG)
+
+
+def weighted_draw(frames: np.ndarray, turns: np.ndarray, weight: float, seed: int, epoch: int) -> np.ndarray:
+    """len(frames) indices drawn with replacement from `frames`, a turning one (`turns`, indexed
+    by frame) `weight` times as likely as any other, from (seed, epoch). Sharp turns are ~1% of
+    the expert's moving frames (bearing > 30 deg), too few for an L1 fit to follow them."""
+    if weight == 1.0:
+        return frames
+    w = np.where(turns[frames], float(weight), 1.0)
+    rng = np.random.default_rng([int(seed), int(epoch), 7373])
+    return np.sort(rng.choice(frames, size=len(frames), replace=True, p=w / w.sum()))
+
+
 def standstill_subsample(speeds: np.ndarray, keep: float, seed: int, epoch: int) -> np.ndarray:
     """Indices of the frames an epoch trains on: every moving frame and round(keep x n) of the n
     standing still (speed < STANDSTILL_MPS), drawn from (seed, epoch), in frame order. Nearly half

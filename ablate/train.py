@@ -28,7 +28,7 @@ from ablate import config as C
 from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
                                read_sidecar, save_checkpoint)
 from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, run_split,
-                            standstill_subsample)
+                            standstill_subsample, turning, weighted_draw)
 from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.schedules import lr_factor
@@ -270,6 +270,20 @@ class TrainStep:
             self.model.to(memory_format=torch.channels_last)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = make_optimizer(self.params, cfg.train.lr, cfg.train.weight_decay, device)
+        # static shapes: a short last batch or the other precision would each cost a new compile
+        self.compiled = torch.compile(self.model.outputs, dynamic=False) if cfg.train.compile else None
+        self.announced = False
+
+    def forward(self, b: dict) -> dict:
+        """`DrivingModel.outputs`, compiled for batches of `train.batch_size` at `train.bf16`."""
+        own = len(b["speed"]) == int(self.cfg.train.batch_size) and self.bf16 == bool(self.cfg.train.bf16)
+        if self.compiled is None or not own:
+            return self.model.outputs(b)
+        if not self.announced:
+            self.announced = True
+            print("ablate train: compiling the training step (train.compile; minutes the first time for "
+                  "this model and batch size, seconds once torch has cached it)", file=sys.stderr, flush=True)
+        return self.compiled(b)
 
     def __call__(self, b: dict, lr: float):
         """Returns the loss tensor []; a non-finite loss is returned before any update."""
@@ -277,7 +291,7 @@ class TrainStep:
         for group in self.opt.param_groups:
             group["lr"] = lr
         with autocast_ctx(self.cfg, self.device, self.bf16):
-            out = self.model.outputs(b)
+            out = self.forward(b)
         loss = waypoint_loss(out["waypoints"], b["waypoints"])
         if "path" in out:
             loss = loss + waypoint_loss(out["path"], b["path"])      # the same L1, on the path points
@@ -333,16 +347,21 @@ class Trainer:
             raise DataError(f"the training frames of {root} (and data.extra) carry no path labels, which "
                             "model.path_points needs; collect them with the same model.path_points")
         self.speeds = self.train_ds.speeds() if cfg.data.standstill_keep < 1.0 else None
+        self.turns = turning(self.train_ds.column("waypoints")) if cfg.data.turn_weight != 1.0 else None
         n, bs = len(self.frames(0)), int(cfg.train.batch_size)
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)
         self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
 
     def frames(self, epoch: int) -> np.ndarray:
         """The training frames of an epoch: all, or with standstill frames subsampled
-        (`data.standstill_keep`, training split only); the same count every epoch."""
-        if self.speeds is None:
-            return np.arange(len(self.train_ds))
-        return standstill_subsample(self.speeds, self.cfg.data.standstill_keep, int(self.cfg.seed), epoch)
+        (`data.standstill_keep`), then turns drawn more often (`data.turn_weight`); training split
+        only, the same count every epoch."""
+        data, seed = self.cfg.data, int(self.cfg.seed)
+        frames = (np.arange(len(self.train_ds)) if self.speeds is None
+                  else standstill_subsample(self.speeds, data.standstill_keep, seed, epoch))
+        if self.turns is None:
+            return frames
+        return weighted_draw(frames, self.turns, data.turn_weight, seed, epoch)
 
     def _loader(self, ds, order=None, drop_last: bool = False):
         """Whole batches of `order` (default: the dataset's order) from `ShardDataset.batch`,

@@ -47,6 +47,35 @@ def test_the_trainer_subsamples_standstill_in_the_training_split_only(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
+# turn weighting
+# ---------------------------------------------------------------------------------------------
+def test_a_turn_is_a_label_ending_more_than_15_degrees_off_the_heading():
+    ends = np.array([[10.0, 0.5], [10.0, 3.0], [3.0, -3.0], [0.5, 0.4], [0.0, 0.0]])
+    wps = np.repeat(ends[:, None], 4, axis=1)
+    assert dataset.turning(wps).tolist() == [False, True, True, False, False]   # 3 deg, 17, 45, < 1 m, still
+
+
+def test_turn_weighting_draws_turns_more_often_and_keeps_the_epoch_length():
+    frames, turns = np.arange(1000), np.arange(1000) < 100          # 10% turns
+    assert np.array_equal(dataset.weighted_draw(frames, turns, 1.0, 0, 0), frames)
+    a = dataset.weighted_draw(frames, turns, 4.0, 0, 0)
+    assert len(a) == 1000 and np.array_equal(a, dataset.weighted_draw(frames, turns, 4.0, 0, 0))
+    assert 0.25 < turns[a].mean() < 0.38                             # expected 400 / 1300 = 0.31
+    assert not np.array_equal(a, dataset.weighted_draw(frames, turns, 4.0, 0, 1))    # per epoch
+
+
+def test_the_trainer_weights_turns_of_the_training_split(tmp_path):
+    cfg = tiny_cfg(tmp_path, data_over={"turn_weight": 5.0})
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=32)
+    t = train.Trainer(cfg, ds, tmp_path / "run", progress=False)
+    turns = dataset.turning(t.train_ds.column("waypoints"))
+    assert 0 < turns.sum() < len(turns)
+    assert len(t.frames(0)) == len(t.train_ds) and turns[t.frames(0)].mean() > turns.mean()
+    assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path))
+    assert train.train(cfg, ds, tmp_path / "run", progress=False).exists()
+
+
+# ---------------------------------------------------------------------------------------------
 # validation split
 # ---------------------------------------------------------------------------------------------
 def _manifest(n):

@@ -287,3 +287,24 @@ def test_the_path_head_adds_its_l1_and_needs_path_labels(tmp_path):
     assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)
     assert train.train(cfg, ds.root, tmp_path / "run", progress=False).exists()
     assert train.build_model(tiny_cfg(tmp_path)).path_head is None           # off: the paper's model
+
+
+def test_the_compiled_step_trains_the_same_model_to_float_rounding(tmp_path):
+    # lidar_only: the smallest graph, the shortest first compile
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), {"fusion": "lidar_only"}))
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds", frames=16))
+    full, short = ds[list(range(cfg.train.batch_size))], ds[list(range(6))]     # even: see one_thread_if
+    steps = []
+    for on in (False, True):
+        c = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"train": {"compile": on}}))
+        torch.manual_seed(0)
+        steps.append(train.TrainStep(c, train.build_model(c), torch.device("cpu")))
+    eager, compiled = steps
+    assert eager.compiled is None and compiled.compiled is not None
+    for b in (full, full, short):                  # the short batch runs eager: no second compile
+        assert compiled(b, 1e-3).item() == pytest.approx(eager(b, 1e-3).item(), rel=1e-4)
+    # AdamW moves a weight whose gradient is ~0 by up to lr per step whatever its rounding
+    pairs = zip(eager.model.parameters(), compiled.model.parameters())
+    drift = max((a - b).abs().max().item() for a, b in pairs)
+    assert drift <= 3 * 1e-3
+    assert C.field_meta()["train.compile"]["stage"] is None      # so it leaves run names alone

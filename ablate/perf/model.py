@@ -6,9 +6,10 @@ Fusions are measured round-robin (every round times each fusion once), so load f
 hits them alike; figures are medians over rounds. Training = the trainer's own step
 (`ablate.train.TrainStep`: channels_last model, autocast forward, eq. 2 loss, backward, gradient
 clip, fused AdamW, the learning-rate schedule) on a synthetic batch of the preset's sizes.
-Targets (quick preset, 2 cores), on the preset's default precision (`train.bf16`): training
->= 300 samples/s for every fusion, token fusions (`fusions.blocks.TokenFusion` subclasses)
->= 50% of late's, batch-1 latency <= 15 ms.
+With `train.compile` the step at the default precision is the compiled one, the other precision
+runs eager (`TrainStep.forward`). Targets (quick preset, 2 cores), on the preset's default
+precision (`train.bf16`): training >= 300 samples/s for every fusion, token fusions
+(`fusions.blocks.TokenFusion` subclasses) >= 50% of late's, batch-1 latency <= 15 ms.
 
 `--vary KEY=V1,V2` measures every fusion under each value of one config field in the same
 round-robin, so a change (e.g. `--vary model.stem=regnet,patch4`) is compared side by side;
@@ -117,6 +118,8 @@ def run(cfgs, fusions, batch_size, rounds, steps, progress=print):
     from fusions.calibration import Calibration
     cands = []
     for label, cfg in cfgs.items():
+        over = {"train": {"batch_size": batch_size}}      # the batch a compiled step is built for
+        cfg = config.from_dict(config.RunConfig, config.merge(config.to_dict(cfg), over))
         calib = Calibration.from_sensor_config(cfg.sensors)
         batch = synthetic_batch(calib, batch_size, cfg.model.n_waypoints)
         cands += [Candidate(f, cfg, calib, batch, label) for f in fusions]
