@@ -431,7 +431,7 @@ def offline_report(cfg, ckpt) -> str:
     b = validation_breakdown(model, ds)
     lines = [f"{ckpt}: validation L1 on {len(val)} routes of {root} (x: along the ego's heading, y: lateral)",
              f"{'speed m/s':<14}{'frames':>8}{'L1':>8}{'x':>8}{'y':>8}"]
-    for row in [*b["bands"], dict(b, speed="all")]:
+    for row in [*b["bands"], *b["shapes"], dict(b, speed="all")]:
         lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
     return "\n".join(lines + ["", light_report(cfg, model, ds, val)])
 

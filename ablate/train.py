@@ -160,17 +160,19 @@ SPEED_BANDS = (0.0, 0.1, 3.0, 8.0, math.inf)   # m/s: standing, creeping, town, 
 
 def validation_breakdown(model, ds, batch: int = 256) -> dict:
     """Where a model's validation L1 (eq. 2) comes from: its longitudinal (x) and lateral (y)
-    parts, over all frames of `ds` and per ego-speed band. One frame shows little of the ego's
+    parts, over all frames of `ds`, per ego-speed band and for turning labels
+    (`dataset.turning`) apart from the rest. One frame shows little of the ego's
     speed, so a model without speed input loses most in x at speed (docs/training.md)."""
     import torch
-    errs, speeds = [], []
+    errs, speeds, turns = [], [], []
     model.eval()
     with torch.inference_mode():
         for i in range(0, len(ds), batch):
             b = ds[list(range(i, min(i + batch, len(ds))))]
             errs.append((model(b).float() - b["waypoints"].float()).abs().numpy())   # [B,T,2]
             speeds.append(b["speed"].numpy())
-    err, speed = np.concatenate(errs), np.concatenate(speeds)
+            turns.append(turning(b["waypoints"].numpy()))
+    err, speed, turn = np.concatenate(errs), np.concatenate(speeds), np.concatenate(turns)
     per_frame = {"L1": err.sum((1, 2)), "x": err[..., 0].sum(1), "y": err[..., 1].sum(1)}   # [N] each
 
     def part(mask) -> dict:
@@ -179,7 +181,8 @@ def validation_breakdown(model, ds, batch: int = 256) -> dict:
 
     bands = [dict(part((speed >= lo) & (speed < hi)), speed=f"[{lo:g}, {hi:g})")
              for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:])]
-    return dict(part(np.ones(len(err), bool)), bands=bands)
+    shapes = [dict(part(turn), speed="turning"), dict(part(~turn), speed="not turning")]
+    return dict(part(np.ones(len(err), bool)), bands=bands, shapes=shapes)
 
 
 def evaluate_loss(model, loader, cfg, device) -> float:

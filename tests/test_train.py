@@ -240,6 +240,9 @@ def test_the_validation_breakdown_splits_the_loss_the_trainer_reports(tmp_path):
     assert sum(band["frames"] for band in b["bands"]) == b["frames"] == len(ds)
     filled = [band for band in b["bands"] if band["frames"]]
     assert sum(band["L1"] * band["frames"] for band in filled) == pytest.approx(b["L1"] * len(ds), rel=1e-5)
+    turn, rest = b["shapes"]
+    assert turn["frames"] + rest["frames"] == len(ds)
+    assert turn["frames"] == int(dataset.turning(ds[list(range(len(ds)))]["waypoints"].numpy()).sum())
 
 
 def test_the_light_loss_adds_a_head_and_its_cross_entropy(tmp_path):
