@@ -185,6 +185,12 @@ class WorldConfig:
     suite_version: str = opt("v2", "benchmark version: v2 = leaderboard scoring, contact physics and the "
                              "scenarios that need each sensor; v1 = the first benchmark (docs/benchmark.md)",
                              named=True, choices=_suite_versions)
+    target_point: str = opt("route_points", "the target point the models get: route_points = the next "
+                                            "point of the leaderboard's sparse route (every junction entry "
+                                            "and exit, lane change and 50 m) beyond 4 m, as CARLA agents "
+                                            "get it; ahead = the dense route's point 20 m ahead (before "
+                                            "the field existed)", choices=("route_points", "ahead"),
+                            legacy="ahead")
 
 
 @dataclass

@@ -7,7 +7,9 @@ from gymnasium.utils.env_checker import check_env
 
 from ablate import config as C
 from ablate.sim import env as E
+from ablate.sim import route_points
 from ablate.sim.actors import Pedestrian, StaticObstacle
+from ablate.sim.expert import Expert
 from ablate.sim.frames import world_to_ego
 from ablate.sim.scene import RED, Scene
 from ablate.sim.suites import get_route, get_suite
@@ -49,8 +51,11 @@ def test_registered_ids_and_errors():
         E.DrivingEnv("longest6", CFG, sensors=False)
 
 
+AHEAD = C.preset("tiny", {"world": {"suite_version": "v1", "target_point": "ahead"}})
+
+
 def test_target_point_is_ahead_in_ego_frame():
-    env = make(2)
+    env = E.DrivingEnv(get_route("longest6", 2, AHEAD.world), AHEAD, sensors=False)
     obs, _ = env.reset()
     tp = obs["target_point"]
     assert tp.dtype == np.float32 and tp.shape == (2,)
@@ -229,7 +234,7 @@ def test_same_seed_same_rollout():
 
 
 def test_world_to_ego_of_target_matches_obs():
-    env = make(1)
+    env = E.DrivingEnv(get_route("longest6", 1, AHEAD.world), AHEAD, sensors=False)
     obs, _ = env.reset()
     s = min(env.progress + E.TARGET_AHEAD_M, env.route.length)
     r = env.route
@@ -266,3 +271,29 @@ def test_actor_population_is_bounded_around_the_ego():
         assert len(env.actors.vehicles) <= env.actors.MAX_VEHICLES + 4
         far = [v for v in env.actors.vehicles if np.hypot(*(v.position - env.ego.position)) > 130.0]
         assert not far
+
+
+def test_the_route_points_target_is_the_next_sparse_point_beyond_4_m():
+    env = make(1)
+    obs, _ = env.reset()
+    r, expert = env.route, Expert(env)
+    opts = route_points.road_options(env.world, r)
+    ids = route_points.downsample(opts, r.s)
+    assert ids[0] == 0 and ids[-1] == len(r.s) - 1
+    assert np.diff(r.s[ids]).max() <= route_points.SAMPLE_M + 2.0       # a point every 50 m at most
+    for i in range(1, len(opts)):                                         # and at every road-option change
+        if opts[i] != opts[i - 1] and opts[i - 1] not in route_points.CHANGES:
+            assert i in ids
+    assert {"L", "R", "S"} & set(opts)                                   # the route meets a junction
+    s_of = {tuple(np.round(r.xy[i], 3)): float(r.s[i]) for i in ids}
+    seen = []
+    for _ in range(600):
+        target = env.planner.target()
+        assert np.hypot(*(target - env.ego.position)) > route_points.PASS_M or len(env.planner.points) <= 2
+        want = world_to_ego(target[None], env.ego.position, env.ego.heading)[0]
+        assert np.allclose(obs["target_point"], want, atol=1e-3)
+        seen.append(s_of[tuple(np.round(target, 3))])                     # always a kept point
+        obs, _, term, _, _ = env.step(expert.act(obs))
+        if term:
+            break
+    assert len(set(seen)) >= 3 and seen == sorted(seen)                  # walked in route order

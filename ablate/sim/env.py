@@ -9,9 +9,11 @@ Action: Box[-1, 1]^2 = (acceleration, steering). Acceleration +1 = +4 m/s^2, -1 
 with negative y needs positive steering). No reversing. NaN or out-of-range actions end the
 route with status "Failed - Agent error".
 
-Observation (Dict): ``target_point`` float32 [2] (the route point TARGET_AHEAD_M ahead of the
-ego's progress, ego frame), ``speed`` float32 [] (m/s); with sensors also ``camera`` uint8
-[3,H,W] and ``lidar`` float32 [2,Hb,Wb] from sensors.SensorRig.
+Observation (Dict): ``target_point`` float32 [2] (ego frame: with ``world.target_point =
+route_points`` the next point of the leaderboard's sparse route, `route_points.RoutePlanner`; with
+``ahead`` the route point TARGET_AHEAD_M ahead of the ego's progress), ``speed`` float32 []
+(m/s); with sensors also ``camera`` uint8 [3,H,W] and ``lidar`` float32 [2,Hb,Wb] from
+sensors.SensorRig.
 
 info: ``ego_pose`` (world x, y, heading), ``t``, ``progress_m``, ``new_events`` and, at the end,
 ``record`` (a scoring.RouteRecord, with the outcome of every scenario instance). Reward: metres
@@ -33,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ablate.sim import route_points
 from ablate.sim.actors import ActorManager, EgoVehicle, Pedestrian, StaticObstacle, TrafficVehicle
 from ablate.sim.frames import world_to_ego, world_yaw_to_ego
 from ablate.sim.scenarios import attach_scenarios
@@ -234,7 +237,12 @@ class DrivingEnv(gym.Env):
 
     def restart_trackers(self) -> None:
         """Restart what follows the ego from step to step (Block timer, line crossings, route
-        criteria) at its current pose: after reset, or after a test moves the ego."""
+        criteria, the target's route planner) at its current pose: after reset, or after a test
+        moves the ego."""
+        self.planner = None
+        if self.cfg.world.target_point == "route_points":
+            self.planner = route_points.RoutePlanner.for_route(self.world, self.route, self.progress)
+            self.planner.advance(self.ego.position)
         self.block.restart(self.t, self.progress)
         self._front_prev = self._front()
         self._tail_prev = self._tail()[1]
@@ -253,6 +261,8 @@ class DrivingEnv(gym.Env):
         self.ego.act({"acceleration": float(acc), "steering": float(a[1] * EgoVehicle.MAX_STEER)})
         self.actors.step(self.ego, self.t, self.ego_speed if self.rules.solid_contacts else None)
         hits = self._move_ego()
+        if self.planner is not None:
+            self.planner.advance(self.ego.position)
         self.t += self.dt
         self._check_events(hits)
         prev = self.progress
@@ -473,9 +483,12 @@ class DrivingEnv(gym.Env):
 
     # ------------------------------------------------------------------ observation
     def target_point(self) -> np.ndarray:
-        r = self.route
-        s = min(self.progress + TARGET_AHEAD_M, r.length)
-        p = np.array([[np.interp(s, r.s, r.xy[:, 0]), np.interp(s, r.s, r.xy[:, 1])]])
+        if self.planner is not None:
+            p = self.planner.target()[None]
+        else:
+            r = self.route
+            s = min(self.progress + TARGET_AHEAD_M, r.length)
+            p = np.array([[np.interp(s, r.s, r.xy[:, 0]), np.interp(s, r.s, r.xy[:, 1])]])
         return world_to_ego(p, self.ego.position, self.ego.heading)[0].astype(np.float32)
 
     def _obs(self) -> dict:
