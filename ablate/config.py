@@ -608,6 +608,11 @@ def as_written_then(raw: dict) -> dict:
         raw = merge(raw, {"eval": {"seed": raw.get("seed", 0), "batch": 1}})
     if "suite_version" not in raw.get("world", {}):
         raw = merge(raw, {"world": {"suite_version": LEGACY_SUITE_VERSION}})
+    return with_legacy_fields(raw)
+
+
+def with_legacy_fields(raw: dict) -> dict:
+    """A config dict with each missing field that declares a `legacy` value set to it."""
     for key, value in legacy_values().items():
         section, name = key.split(".")
         if name not in raw.get(section, {}):

@@ -146,6 +146,13 @@ def differing_fields(cfg) -> dict:
     return _differing(cfg, lambda m: m["stage"] in ("collect", "train") and not m["named"])
 
 
+def model_differences(a, b) -> dict:
+    """{field: (value in a, value in b)} of the collect- and train-stage fields that differ."""
+    fa, fb = _flat(C.to_dict(resolve_encodings(a))), _flat(C.to_dict(resolve_encodings(b)))
+    keys = C.keys_where(lambda m: m["stage"] in ("collect", "train"))
+    return {k: (fa.get(k), fb.get(k)) for k in keys if fa.get(k) != fb.get(k)}
+
+
 def run_name(cfg) -> str:
     """Readable run name, e.g. `spatial-pe_sinusoidal-se_off-quick-v2-s0` (+ `-<hash>` if other
     result-relevant fields differ from the preset)."""

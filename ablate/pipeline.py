@@ -25,8 +25,9 @@ from ablate import checkpoint as ck
 from ablate import config as C
 from ablate import data, dataset, evaluate as ev, train as tr
 from ablate.files import FileError, ensure_dir, read_json, sweep_temp_files, write_json_atomic
-from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage, read_stages,
-                             resolve_encodings, run_name, train_hash)
+from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage,
+                             model_differences, read_stages, resolve_encodings, run_config, run_name,
+                             train_hash)
 
 
 def inapplicable_flags(fusion: str, sensor_enc_given: bool) -> list[str]:
@@ -107,6 +108,18 @@ def kept_record(run_dir: Path, cfg) -> dict:
                                 "epochs": side.get("epochs"), "val_loss": side.get("val_loss")}}
 
 
+def refuse_another_model(run_dir: Path, cfg) -> None:
+    """Stop before any stage writes when `run_dir` holds a run of another model under the same
+    name (a default changed since it was made): its markers and checkpoint stay as they are."""
+    old = run_config(run_dir)
+    if old is None or train_hash(old) == train_hash(cfg):
+        return
+    fields = [f"{k} (there {x!r}, here {y!r})" for k, (x, y) in model_differences(old, cfg).items()]
+    raise C.ConfigError(f"{run_dir} holds a run of another model with this name: "
+                        f"{'; '.join(fields) or 'its dataset revision'} differ. Nothing was written; "
+                        "use another --set results_dir=DIR, or set those fields to the run's values")
+
+
 def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -> Path:
     """collect -> train -> evaluate one run; returns its run directory. Idempotent."""
     log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
@@ -121,6 +134,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         sweep_temp_files(d)                              # left by a killed writer
     if not (run_dir / "config.json").exists():          # the run's own settings, written once
         write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
+    refuse_another_model(run_dir, cfg)
     stages = read_stages(run_dir)
     t_all = time.time()
     collect_s = _collect(cfg, run_dir, stages, progress, log)

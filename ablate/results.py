@@ -433,11 +433,12 @@ def read_run_dir(d: Path) -> RunDir:
 
 
 def _with_defaults(config: dict) -> dict:
-    """A run's config with the fields added since it was written at their defaults, so a field
-    that did not exist yet does not read as a difference between runs; a config this version
-    cannot read (a removed or plugin field) is compared as written."""
+    """A run's config with the fields added since it was written at their legacy value if they
+    declare one (the value that reproduces the run), else at their default: a field that did
+    not exist yet reads as a difference only where the run really was made otherwise. A config
+    this version cannot read (a removed or plugin field) is compared as written."""
     try:
-        return C.to_dict(C.from_dict(C.RunConfig, config))
+        return C.to_dict(C.from_dict(C.RunConfig, C.with_legacy_fields(config)))
     except C.ConfigError:
         return config
 
@@ -534,11 +535,12 @@ def _run_rows(run: RunDir, mid: str) -> tuple[list, list]:
 # --------------------------------------------------------------------------- pooling checks
 def refuse_duplicate_runs(runs: list[RunDir], mids: list[str]) -> None:
     """Two directories of one run (a copy, or a rerun of the same method and seed) would count
-    as two seeds: refuse them, naming both."""
+    as two seeds: refuse them, naming both. One name with two methods is two runs: a default
+    that changed gives a new run the name an older one has."""
     seen: dict = {}
     for run, mid in zip(runs, mids):
         seed = _run_identity(run)[3]
-        for key, what in ((("run", run.name, run.evaluation), f"run {run.name}"),
+        for key, what in ((("run", run.name, mid, run.evaluation), f"run {run.name}"),
                           (("seed", mid, seed), f"method {method_label(mid)}, seed {seed}")):
             if key in seen:
                 same = seen[key].metrics.get("checkpoint_sha256") == run.metrics.get("checkpoint_sha256")

@@ -80,6 +80,19 @@ def test_run_name_is_readable_and_hashes_only_result_fields():
     assert identity.run_name(other) != identity.run_name(cfg)
 
 
+def test_a_run_directory_of_another_model_under_the_same_name_is_left_untouched(tmp_path):
+    from ablate import pipeline
+    cfg = C.preset("tiny", {"results_dir": str(tmp_path), "data": {"data_dir": str(tmp_path / "data")}})
+    run_dir = tmp_path / identity.run_name(cfg)
+    run_dir.mkdir()
+    made = C.to_dict(cfg)
+    del made["world"]["target_point"]                     # made before the field: its legacy value
+    (run_dir / "config.json").write_text(json.dumps(made))
+    with pytest.raises(C.ConfigError, match=r"world.target_point \(there 'ahead', here 'route_points'\)"):
+        pipeline.run(cfg, progress=False)
+    assert [p.name for p in run_dir.iterdir()] == ["config.json"]          # no marker written
+
+
 def test_the_suite_version_keys_an_evaluation_and_v1_keys_stay_as_made():
     v1 = C.preset("quick", {"world": {"suite_version": "v1"}})
     v2 = C.preset("quick")
