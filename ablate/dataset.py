@@ -265,12 +265,16 @@ class YawAugment:
         the float32 rotation and float64 flooring of `lidar` so the cells match it exactly."""
         import torch
         cos, sin = cos_sin(-thetas)                                           # [B,1] each
-        src = rotate_xy_batch(torch.from_numpy(self.centres)[None], cos, sin).double()   # [B,N,2]
+        cx, cy = (torch.from_numpy(np.ascontiguousarray(self.centres[:, i]))[None] for i in (0, 1))   # [1,N]
         (hb, wb), (rx, ry) = self.cal.bev_hw, self.cal.bev_res
-        row = torch.floor((self.cal.bev_x_range[1] - src[..., 0]) / rx).long()
-        col = torch.floor((self.cal.bev_y_range[1] - src[..., 1]) / ry).long()
+        # rotate_xy_batch's float32 products, each axis apart and in place (the stack and the
+        # temporaries were most of a batch's augmentation time)
+        x = (cos * cx).sub_(sin * cy).double()                                # [B,N]
+        y = (sin * cx).add_(cos * cy).double()
+        row = x.neg_().add_(self.cal.bev_x_range[1]).div_(rx).floor_().long()
+        col = y.neg_().add_(self.cal.bev_y_range[1]).div_(ry).floor_().long()
         ok = (row >= 0) & (row < hb) & (col >= 0) & (col < wb)
-        return torch.where(ok, row * wb + col, 0), ok
+        return row.mul_(wb).add_(col).mul_(ok), ok
 
     def lidar_batch(self, bev, thetas: np.ndarray):
         """[B,C,Hb,Wb] -> the same shape, out(p) = in(R(-theta) p), zero outside the grid."""
