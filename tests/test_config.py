@@ -90,7 +90,7 @@ def test_sensor_enc_is_a_bool_in_code_and_on_off_in_the_file():
 def test_stage_tags_give_the_lists_of_fields_that_change_nothing():
     assert set(config.keys_where(config.never_changes_results)) == {
         "results_dir", "data.workers", "data.data_dir", "train.device", "train.threads",
-        "train.loader_workers", "eval.suites", "eval.workers"}
+        "train.loader_workers", "train.compile", "eval.suites", "eval.workers"}
     assert set(config.keys_where(lambda m: m["named"])) == {
         "fusion", "preset", "seed", "model.pos_enc", "model.sensor_enc", "world.suite_version"}
 

@@ -208,8 +208,9 @@ def test_offline_evaluation_splits_the_validation_loss_of_a_run(smoke):
     run = next((tmp / "results").iterdir())
     r = ablate("evaluate", "--run", str(run), "--offline", "--set", f"data.data_dir={tmp / 'data'}")
     assert r.returncode == 0, r.stderr[-2000:]
-    rows = {line.split()[0]: line.split()[1:] for line in r.stdout.splitlines()[2:7]}
-    assert len(rows) == 5 and "all" in rows           # four speed bands and the total
+    rows = {line[:14].strip(): line[14:].split() for line in r.stdout.splitlines()[2:9]}
+    assert len(rows) == 7 and {"turning", "not turning", "all"} <= set(rows)   # 4 speed bands, turns, total
+    assert float(rows["turning"][0]) + float(rows["not turning"][0]) == float(rows["all"][0])
     lights = r.stdout.split("plans near the next signalised stop line")[1].splitlines()[2:]
     for line in lights:                                 # the second table: shares in [0, 1]
         *_, frames, expert_go, model_go = line.split()
