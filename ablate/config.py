@@ -361,7 +361,8 @@ class RunConfig:
 _PRESET_OVERRIDES = {
     "quick": {
         "model": {"stem": "patch4"},
-        "train": {"epochs": 4, "bf16": False},      # fp32 trains faster at this size (docs/models.md)
+        # fp32 trains faster at this size; the compiled step 1.44x the old trainer (docs/models.md)
+        "train": {"epochs": 4, "bf16": False, "compile": True},
     },
     "tiny": {
         "model": {"camera_tokens": [1, 4], "lidar_tokens": [2, 2], "n_layers": 1, "width_mult": 0.25,

@@ -284,8 +284,17 @@ class TrainStep:
             return self.model.outputs(b)
         if not self.announced:
             self.announced = True
-            print("ablate train: compiling the training step (train.compile; minutes the first time for "
-                  "this model and batch size, seconds once torch has cached it)", file=sys.stderr, flush=True)
+            print("ablate train: compiling the training step (train.compile; a minute or more the first "
+                  "time for this model and batch size, seconds once torch has cached it)",
+                  file=sys.stderr, flush=True)
+            try:
+                return self.compiled(b)
+            except Exception as e:   # noqa: BLE001 - inductor needs a C++ compiler (CPU) or Triton (CUDA)
+                self.compiled = None
+                print(f"ablate train: warning: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                      "training eagerly, the same model; --set train.compile=false skips the attempt",
+                      file=sys.stderr, flush=True)
+                return self.model.outputs(b)
         return self.compiled(b)
 
     def __call__(self, b: dict, lr: float):

@@ -311,3 +311,20 @@ def test_the_compiled_step_trains_the_same_model_to_float_rounding(tmp_path):
     drift = max((a - b).abs().max().item() for a, b in pairs)
     assert drift <= 3 * 1e-3
     assert C.field_meta()["train.compile"]["stage"] is None      # so it leaves run names alone
+
+
+def test_a_failed_compile_warns_and_trains_eagerly(tmp_path, monkeypatch, capsys):
+    cfg = C.from_dict(C.RunConfig, C.merge(C.to_dict(tiny_cfg(tmp_path)), {"train": {"compile": True}}))
+
+    def no_compiler(fn, **kw):
+        def fail(*a, **k):
+            raise RuntimeError("no C++ compiler found")
+        return fail
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "ds", frames=16))
+    step = train.TrainStep(cfg, train.build_model(cfg), torch.device("cpu"))
+    b = ds[list(range(cfg.train.batch_size))]
+    assert torch.isfinite(step(b, 1e-3)) and step.compiled is None
+    assert "torch.compile failed (RuntimeError: no C++ compiler found)" in capsys.readouterr().err
+    assert torch.isfinite(step(b, 1e-3))                                  # and goes on eagerly
+    assert C.preset("quick").train.compile and not C.preset("tiny").train.compile
