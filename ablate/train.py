@@ -282,20 +282,22 @@ class TrainStep:
         own = len(b["speed"]) == int(self.cfg.train.batch_size) and self.bf16 == bool(self.cfg.train.bf16)
         if self.compiled is None or not own:
             return self.model.outputs(b)
-        if not self.announced:
-            self.announced = True
-            print("ablate train: compiling the training step (train.compile; a minute or more the first "
-                  "time for this model and batch size, seconds once torch has cached it)",
+        return self.compiled(b) if self.announced else self._first_compiled(b)
+
+    def _first_compiled(self, b: dict) -> dict:
+        """The call that compiles: says so, and trains eagerly if torch cannot compile here."""
+        self.announced = True
+        print("ablate train: compiling the training step (train.compile; a minute or more the first "
+              "time for this model and batch size, seconds once torch has cached it)",
+              file=sys.stderr, flush=True)
+        try:
+            return self.compiled(b)
+        except Exception as e:   # noqa: BLE001 - inductor needs a C++ compiler (CPU) or Triton (CUDA)
+            self.compiled = None
+            print(f"ablate train: warning: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
+                  "training eagerly, the same model; --set train.compile=false skips the attempt",
                   file=sys.stderr, flush=True)
-            try:
-                return self.compiled(b)
-            except Exception as e:   # noqa: BLE001 - inductor needs a C++ compiler (CPU) or Triton (CUDA)
-                self.compiled = None
-                print(f"ablate train: warning: torch.compile failed ({type(e).__name__}: {str(e)[:200]}); "
-                      "training eagerly, the same model; --set train.compile=false skips the attempt",
-                      file=sys.stderr, flush=True)
-                return self.model.outputs(b)
-        return self.compiled(b)
+            return self.model.outputs(b)
 
     def __call__(self, b: dict, lr: float):
         """Returns the loss tensor []; a non-finite loss is returned before any update."""
