@@ -204,6 +204,7 @@ class YawAugment:
         self.max_yaw = math.radians(min(float(max_yaw_deg), lim))
         self.f = f
         self.centres = calibration.bev_cell_centres().reshape(-1, 2).astype(np.float32)
+        self.centres_by_axis = np.ascontiguousarray(self.centres.T)            # [2,N]: x row, y row
 
     def sample(self, rng: np.random.Generator) -> float:
         if self.max_yaw <= 0 or rng.random() >= self.prob:
@@ -265,7 +266,7 @@ class YawAugment:
         the float32 rotation and float64 flooring of `lidar` so the cells match it exactly."""
         import torch
         cos, sin = cos_sin(-thetas)                                           # [B,1] each
-        cx, cy = (torch.from_numpy(np.ascontiguousarray(self.centres[:, i]))[None] for i in (0, 1))   # [1,N]
+        cx, cy = torch.from_numpy(self.centres_by_axis)[:, None]              # [1,N] each
         (hb, wb), (rx, ry) = self.cal.bev_hw, self.cal.bev_res
         # rotate_xy_batch's float32 products, each axis apart and in place (the stack and the
         # temporaries were most of a batch's augmentation time)

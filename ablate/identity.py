@@ -148,9 +148,10 @@ def differing_fields(cfg) -> dict:
 
 def model_differences(a, b) -> dict:
     """{field: (value in a, value in b)} of the collect- and train-stage fields that differ."""
-    fa, fb = _flat(C.to_dict(resolve_encodings(a))), _flat(C.to_dict(resolve_encodings(b)))
-    keys = C.keys_where(lambda m: m["stage"] in ("collect", "train"))
-    return {k: (fa.get(k), fb.get(k)) for k in keys if fa.get(k) != fb.get(k)}
+    a, b = resolve_encodings(a), resolve_encodings(b)
+    was = _flat(C.to_dict(a))
+    now = _differing(b, lambda m: m["stage"] in ("collect", "train"), base=a)
+    return {k: (was.get(k), v) for k, v in now.items()}
 
 
 def run_name(cfg) -> str:

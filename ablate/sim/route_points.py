@@ -24,9 +24,9 @@ def road_options(world, route) -> list[str]:
     turn ("S", "L", "R") inside a junction, a lane change where the route moves to a neighbour."""
     options, prev = [], None
     for li in route.lane.tolist():
-        lane = world.lanes[li]
-        if prev is not None and li != prev and li in (world.lanes[prev].left, world.lanes[prev].right):
-            options.append(CHANGES[0] if li == world.lanes[prev].left else CHANGES[1])
+        lane, before = world.lanes[li], world.lanes[prev] if prev is not None else None
+        if before is not None and li != prev and li in (before.left, before.right):
+            options.append(CHANGES[0] if li == before.left else CHANGES[1])
         else:
             options.append(lane.turn if lane.kind == "connector" else "follow")
         prev = li
