@@ -38,8 +38,8 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
-from ablate.files import ensure_dir, write_text_atomic
-from ablate.identity import REFERENCE_RESULTS, dataset_key, is_finished, run_dir
+from ablate.files import ensure_dir, read_json, write_json_atomic, write_text_atomic
+from ablate.identity import REFERENCE_RESULTS, dataset_key, evaluation_name, is_finished, run_dir
 from fusions import registry
 
 #: Default unit of work and dataset collector; tests and labs may replace them.
@@ -114,14 +114,71 @@ def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("defa
     return cfgs
 
 
-def reference_sweep(base) -> list:
-    """The committed reference sweep: the baselines and ours x 3 seeds; ours without sensor
-    encoding and without positional encoding x 3 seeds; the single-sensor controls x 1 seed."""
+#: The reference study's design (results/README.md, "Design"): every trained row with these
+#: training seeds and one evaluation of each suite (repeats would buy less than seeds: the
+#: training-seed variance dominates a paired difference, and a repeat costs more than a training).
+REFERENCE_SEEDS = tuple(range(20))
+#: The expert's reference rows: complete, and acting on one sensor (`eval.blind` names the one it
+#: goes without); repeated, as they have no training seeds.
+REFERENCE_EXPERTS = ("none", "camera", "lidar")
+EXPERT_REPEATS = 3
+
+
+def reference_rows(base, seed: int) -> list:
+    """Every trained row of the study for one seed: the paper's fusions, ours without sensor
+    encoding and without positional encoding, the single-sensor controls."""
     ours = registry.list_fusions("ours", table=True)
-    return (expand(base, registry.paper_fusions(), seeds=(0, 1, 2))
-            + expand(base, ours, sensor_encs=("off",), seeds=(0, 1, 2))
-            + expand(base, ours, pos_encs=("none",), seeds=(0, 1, 2))
-            + expand(base, registry.list_fusions("control"), seeds=(0,)))
+    return (expand(base, registry.paper_fusions(), seeds=(seed,))
+            + expand(base, ours, sensor_encs=("off",), seeds=(seed,))
+            + expand(base, ours, pos_encs=("none",), seeds=(seed,))
+            + expand(base, registry.list_fusions("control"), seeds=(seed,)))
+
+
+def reference_sweep(base, seeds=REFERENCE_SEEDS) -> list:
+    """The reference study's runs, seed by seed: a study stopped part-way holds whole seeds of
+    every row, so its rows always compare at the same seeds."""
+    return [cfg for seed in seeds for cfg in reference_rows(base, seed)]
+
+
+def reference_experts(base) -> list:
+    """The configs of the expert's reference evaluations (`ablate evaluate --agent expert`)."""
+    tree = C.to_dict(base)
+    return [C.from_dict(C.RunConfig, C.merge(tree, {"eval": {"blind": b, "repeats": EXPERT_REPEATS}}))
+            for b in REFERENCE_EXPERTS]
+
+
+def expert_dir(cfg, complete) -> Path:
+    """Where an expert evaluation goes: `<results>/expert-<preset>/` for the complete expert's
+    settings, `.../eval/<settings>/` for a blinded one (as `ablate evaluate --agent expert` writes)."""
+    name = evaluation_name(cfg, complete)
+    root = Path(complete.results_dir) / f"expert-{complete.preset}"
+    return root if name is None else root / "eval" / name
+
+
+def evaluate_experts(cfgs, log) -> list[dict]:
+    """Evaluate each expert config (the first is the complete expert) on its suites, skipping a
+    suite whose metrics.json already holds this evaluation (its key); an interrupted suite
+    resumes its finished routes. Never raises."""
+    from ablate.evaluate import EXPERT, eval_key, evaluate
+    rows = []
+    for cfg in cfgs:
+        out, t0 = ensure_dir(expert_dir(cfg, cfgs[0])), time.time()
+        name = f"expert blind={cfg.eval.blind}"
+        try:
+            if not (out / "config.json").exists():
+                write_json_atomic(out / "config.json", C.to_dict(cfg))
+            done = read_json(out / "metrics.json", "run metrics") if (out / "metrics.json").exists() else {}
+            todo = [s for s in cfg.eval.suites
+                    if (done.get("evaluations") or {}).get(s, {}).get("key") != eval_key(cfg, EXPERT, s)]
+            for suite in todo:
+                evaluate(cfg, EXPERT, suite, out, progress=False)
+            status, err = ("done" if todo else "skipped"), ""
+        except Exception as e:  # noqa: BLE001 - recorded, the others go on
+            status, err = "failed", f"{type(e).__name__}: {e}".splitlines()[0][:300]
+        log(f"sweep: {name} {status} ({(time.time() - t0) / 60:.1f} min){': ' + err if err else ''}")
+        rows.append({"run": name, "run_dir": str(out), "status": status, "seconds": time.time() - t0,
+                     "error": err, "fusion": "expert", "seed": 0, "suites": _suite_ds(out)})
+    return rows
 
 
 # --------------------------------------------------------------------------- one run
@@ -387,14 +444,18 @@ def add_arguments(parser) -> None:
                         help="comma-separated positional encodings: default,sinusoidal,learned,none")
     parser.add_argument("--sensor-enc", default="default",
                         help="comma-separated sensor encodings: default,on,off")
-    parser.add_argument("--seeds", default="0", help="seeds, e.g. 0,1,2 or 0-2 (default: 0)")
+    parser.add_argument("--seeds", default=None,
+                        help="seeds, e.g. 0,1,2 or 0-2 (default: 0; with --reference: the study's "
+                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]}, or a part of them)")
     parser.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
                         help="an extra grid axis over any config field, e.g. --grid train.lr=1e-3,3e-4 "
                              "(repeatable)")
     parser.add_argument("--reference", action="store_true",
-                        help="the reference sweep: 5 fusions x 3 seeds, spatial w/o sensor enc. and "
-                             "w/o pos. enc. x 3 seeds, camera_only and lidar_only x 1 seed "
-                             "(ignores the axes above)")
+                        help=f"the reference study: the paper's fusions, spatial w/o sensor enc. and w/o "
+                             f"pos. enc., camera_only and lidar_only, each with seeds "
+                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]} (run seed by seed), then the "
+                             f"expert complete and blinded to each sensor ({EXPERT_REPEATS} repeats); "
+                             "ignores the axes above except --seeds")
     parser.add_argument("--results-dir", default=None,
                         help="root of the run directories "
                              f"(default: runs; with --reference: {REFERENCE_RESULTS})")
@@ -417,25 +478,30 @@ def build_configs(args) -> list:
     where = args.results_dir or (REFERENCE_RESULTS if args.reference else None)
     base = C.from_args(args, **({"results_dir": where} if where else {}))
     if args.reference:
-        return reference_sweep(base)
+        return reference_sweep(base, REFERENCE_SEEDS if args.seeds is None else parse_seeds(args.seeds))
     return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc),
-                  parse_seeds(args.seeds), parse_grid(args.grid))
+                  parse_seeds(args.seeds or "0"), parse_grid(args.grid))
 
 
 def main(args) -> int:
     cfgs = build_configs(args)
+    experts = reference_experts(cfgs[0]) if args.reference and cfgs else []
     if args.dry_run:
         for cfg in cfgs:
             rd = run_dir(cfg)
             state = "finished" if is_finished(cfg, rd) else ("partial" if rd.exists() else "new")
             print(f"{state:8s} {rd}")
-        print(f"{len(cfgs)} runs", file=sys.stderr)
+        for cfg in experts:
+            print(f"{'expert':8s} {expert_dir(cfg, experts[0])}")
+        print(f"{len(cfgs)} runs" + (f" and {len(experts)} expert evaluations" if experts else ""),
+              file=sys.stderr)
         return 0
     cpus = args.cpus_per_run
     if cpus is not None and args.backend == "local":
         cpus = int(cpus)
     rows = sweep(cfgs, backend=args.backend, workers=args.workers, collect=not args.no_collect,
                  address=args.address, cpus_per_run=cpus, gpus_per_run=args.gpus_per_run)
+    rows += evaluate_experts(experts, lambda msg: print(msg, file=sys.stderr, flush=True))
     print(format_summary(rows))
     if args.summary:
         write_summary(rows, args.summary)

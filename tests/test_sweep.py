@@ -63,8 +63,45 @@ def test_expand_grid_and_strictness(tmp_path):
         S.expand(base(tmp_path), ["late"], grid={"train.nope": [1]})
     assert S.parse_seeds("0-2,5") == [0, 1, 2, 5]
     assert C.parse_values("[[2,8],[5,22]]") == [[2, 8], [5, 22]]
+
+
+def test_reference_study_runs_seed_by_seed_with_every_row_at_the_same_seeds(tmp_path):
     ref = S.reference_sweep(base(tmp_path))
-    assert len(ref) == 5 * 3 + 3 + 3 + 2
+    rows = 5 + 2 + 2                                   # paper fusions, two ablations, two controls
+    assert len(ref) == rows * len(S.REFERENCE_SEEDS)
+    assert [c.seed for c in ref[:rows]] == [S.REFERENCE_SEEDS[0]] * rows     # whole seeds first
+    by_row: dict = {}
+    for c in ref:
+        by_row.setdefault((c.fusion, c.model.pos_enc, c.model.sensor_enc), []).append(c.seed)
+    assert len(by_row) == rows and all(v == list(S.REFERENCE_SEEDS) for v in by_row.values())
+    assert {c.eval.repeats for c in ref} == {1}
+    part = S.reference_sweep(base(tmp_path), seeds=[3, 4])
+    assert [c.seed for c in part] == [3] * rows + [4] * rows
+
+
+def test_reference_experts_go_where_evaluate_writes_them(tmp_path):
+    experts = S.reference_experts(base(tmp_path))
+    assert [c.eval.blind for c in experts] == list(S.REFERENCE_EXPERTS)
+    assert {c.eval.repeats for c in experts} == {S.EXPERT_REPEATS}
+    root = tmp_path / "results" / "expert-tiny"
+    assert S.expert_dir(experts[0], experts[0]) == root
+    names = [S.expert_dir(c, experts[0]) for c in experts[1:]]
+    assert [d.parent for d in names] == [root / "eval"] * 2
+    assert [d.name.split("-")[0] for d in names] == ["blind=camera", "blind=lidar"]
+
+
+def test_reference_experts_evaluate_once_and_skip_when_done(tmp_path):
+    small = C.preset("tiny", {"results_dir": str(tmp_path / "results"), "eval": {"suites": ["longest6"]},
+                              "world": {"longest6_routes": 1, "route_length_m": 40.0}})
+    experts = [C.from_dict(C.RunConfig, C.merge(C.to_dict(c), {"eval": {"repeats": 1}}))
+               for c in S.reference_experts(small)][:2]
+    messages = []
+    rows = S.evaluate_experts(experts, messages.append)
+    assert [r["status"] for r in rows] == ["done", "done"], messages
+    for r in rows:
+        metrics = json.loads((Path(r["run_dir"]) / "metrics.json").read_text())
+        assert metrics["agent"] == "expert" and metrics["suites"]["longest6"]["n_routes"] == 1
+    assert [r["status"] for r in S.evaluate_experts(experts, messages.append)] == ["skipped", "skipped"]
 
 
 def test_failure_isolation_resume_and_skip(tmp_path):
@@ -117,6 +154,14 @@ def test_cli_dry_run_and_summary(tmp_path, capsys):
     assert rc == 0
     out = capsys.readouterr().out
     assert out.count("new") == 8
+    assert main(["sweep", "--reference", "--preset", "tiny", "--results-dir", f"{tmp_path}/r", "--seeds", "2",
+                 "--dry-run"]) == 0
+    out, err = capsys.readouterr()
+    lines = out.splitlines()
+    assert all(f"{tmp_path}/r/" in x for x in lines)
+    assert sum(x.startswith("new") and x.endswith("-s2") for x in lines) == 9
+    assert sum(x.startswith("expert") for x in lines) == 3
+    assert "9 runs and 3 expert evaluations" in err
 
 
 try:
