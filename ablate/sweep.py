@@ -117,7 +117,7 @@ def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("defa
 #: The reference study's design (results/README.md, "Design"): every trained row with these
 #: training seeds and one evaluation of each suite (repeats would buy less than seeds: the
 #: training-seed variance dominates a paired difference, and a repeat costs more than a training).
-REFERENCE_SEEDS = tuple(range(20))
+REFERENCE_SEEDS = tuple(range(25))
 #: The expert's reference rows: complete, and acting on one sensor (`eval.blind` names the one it
 #: goes without); repeated, as they have no training seeds.
 REFERENCE_EXPERTS = ("none", "camera", "lidar")
