@@ -155,10 +155,10 @@ def expert_dir(cfg, complete) -> Path:
     return root if name is None else root / "eval" / name
 
 
-def evaluate_experts(cfgs, log) -> list[dict]:
+def evaluate_experts(cfgs, log, workers: int | None = None) -> list[dict]:
     """Evaluate each expert config (the first is the complete expert) on its suites, skipping a
     suite whose metrics.json already holds this evaluation (its key); an interrupted suite
-    resumes its finished routes. Never raises."""
+    resumes its finished routes; `workers` route processes (default: eval.workers). Never raises."""
     from ablate.evaluate import EXPERT, eval_key, evaluate
     rows = []
     for cfg in cfgs:
@@ -171,7 +171,7 @@ def evaluate_experts(cfgs, log) -> list[dict]:
             todo = [s for s in cfg.eval.suites
                     if (done.get("evaluations") or {}).get(s, {}).get("key") != eval_key(cfg, EXPERT, s)]
             for suite in todo:
-                evaluate(cfg, EXPERT, suite, out, progress=False)
+                evaluate(cfg, EXPERT, suite, out, workers=workers, progress=False)
             status, err = ("done" if todo else "skipped"), ""
         except Exception as e:  # noqa: BLE001 - recorded, the others go on
             status, err = "failed", f"{type(e).__name__}: {e}".splitlines()[0][:300]
@@ -453,7 +453,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reference", action="store_true",
                         help=f"the reference study: the paper's fusions, spatial w/o sensor enc. and w/o "
                              f"pos. enc., camera_only and lidar_only, each with seeds "
-                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]} (run seed by seed), then the "
+                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]} (run seed by seed), after the "
                              f"expert complete and blinded to each sensor ({EXPERT_REPEATS} repeats); "
                              "ignores the axes above except --seeds")
     parser.add_argument("--results-dir", default=None,
@@ -499,9 +499,10 @@ def main(args) -> int:
     cpus = args.cpus_per_run
     if cpus is not None and args.backend == "local":
         cpus = int(cpus)
-    rows = sweep(cfgs, backend=args.backend, workers=args.workers, collect=not args.no_collect,
-                 address=args.address, cpus_per_run=cpus, gpus_per_run=args.gpus_per_run)
-    rows += evaluate_experts(experts, lambda msg: print(msg, file=sys.stderr, flush=True))
+    # the expert rows first: they are cheap, and a study stopped part-way has its references
+    rows = evaluate_experts(experts, lambda msg: print(msg, file=sys.stderr, flush=True), os.cpu_count())
+    rows += sweep(cfgs, backend=args.backend, workers=args.workers, collect=not args.no_collect,
+                  address=args.address, cpus_per_run=cpus, gpus_per_run=args.gpus_per_run)
     print(format_summary(rows))
     if args.summary:
         write_summary(rows, args.summary)
