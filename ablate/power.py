@@ -17,7 +17,7 @@ import numpy as np
 
 from ablate import stats as S
 
-GRID_SEEDS = (2, 3, 5, 8, 10, 20)
+GRID_SEEDS = (2, 3, 5, 8, 10, 20, 25)   # 25: the reference study (ablate.sweep.REFERENCE_SEEDS)
 
 
 def add_arguments(parser) -> None:

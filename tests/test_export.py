@@ -13,7 +13,7 @@ from ablate import export as X
 from ablate.results import load_carla_json
 from ablate.sim.scoring import KINDS, Event, RouteRecord, aggregate
 
-RUN = Path(__file__).resolve().parents[1] / "results" / "late-pe_none-se_off-quick-s0"
+RUN = Path(__file__).resolve().parent / "fixtures" / "v1" / "late-pe_none-se_off-quick-s0"   # a v1 study run
 SUITE = "longest6"
 
 # What the leaderboard 1.0 writes (leaderboard/utils/checkpoint_tools.py create_default_json_msg,
