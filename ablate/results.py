@@ -113,13 +113,13 @@ def split_evaluation(mid: str) -> tuple[str, str]:
 def method_label(mid: str, labels: dict | None = None) -> str:
     """Readable row label: user labels first, then the fusions' paper labels, e.g.
     ``spatial,sensor_enc=off`` -> "Ours w/o sensor enc."; an evaluation with other settings
-    keeps what differs: "Late Fusion [route_seed=7]"."""
+    keeps what differs: "Late Fusion [route_seed=7]", "Expert [w/o camera]"."""
     labels = labels or {}
     if mid in labels:
         return labels[mid]
     standard, evaluation = split_evaluation(mid)
-    if evaluation:
-        return f"{method_label(standard, labels)} {evaluation}"
+    if evaluation:   # eval.blind names the sensor the agent goes without
+        return f"{method_label(standard, labels)} {evaluation.replace('blind=', 'w/o ')}"
     base, *parts = mid.split(",")
     if base == EXPERT and not parts:
         return labels.get(base, "Expert")

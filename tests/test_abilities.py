@@ -126,7 +126,7 @@ def test_table_abilities_markdown_and_latex(sweep, capsys):
                  "--n-resamples", "100"]) == 0
     md = capsys.readouterr().out
     assert "| Method | Traffic signs | Give way | Emergency brake | Merging | Pedestrians | Night/fog " in md
-    assert "| Expert [blind=camera] |" in md and "(n=" in md and "Transfuser" not in md
+    assert "| Expert [w/o camera] |" in md and "(n=" in md and "Transfuser" not in md
     assert main(["table", str(root), "--abilities", "--no-header", "--n-resamples", "100"]) == 0
     tex = capsys.readouterr().out
     assert "\\label{tab:abilities}" in tex and "$n$=" in tex and "Expert &" in tex

@@ -107,7 +107,8 @@ def test_a_missing_or_truncated_config_file_is_named(tmp_path):
 def test_a_config_from_the_committed_study_writes_runs_apart_unless_asked():
     import argparse
     from pathlib import Path
-    committed = Path(__file__).resolve().parent / "fixtures" / "v1" / "late-pe_none-se_off-quick-s0" / "config.json"
+    run = Path(__file__).resolve().parent / "fixtures" / "v1" / "late-pe_none-se_off-quick-s0"
+    committed = run / "config.json"
     assert json.loads(committed.read_text())["results_dir"] == "results"
     p = argparse.ArgumentParser()
     config.add_config_arguments(p)
