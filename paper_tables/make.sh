@@ -1,10 +1,14 @@
 #!/usr/bin/env bash
-# Regenerate every file in paper_tables/ from the run directories in results/.
+# Regenerate every file in paper_tables/ from the reference study in results/: its run
+# directories and the expert's reference rows (results/expert-quick and its blinded evaluations).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python -m ablate table results -o paper_tables/table1_longest6.tex
-python -m ablate table results --format markdown -o paper_tables/table1_longest6.md
-python -m ablate table results --suite town05long -o paper_tables/table2_town05long.tex
+SOURCES=(results results/expert-quick/eval)
+python -m ablate table "${SOURCES[@]}" -o paper_tables/table1_longest6.tex
+python -m ablate table "${SOURCES[@]}" --format markdown -o paper_tables/table1_longest6.md
+python -m ablate table "${SOURCES[@]}" --suite town05long -o paper_tables/table2_town05long.tex
+python -m ablate table "${SOURCES[@]}" --suite town05long --format markdown -o paper_tables/table2_town05long.md
+python -m ablate table "${SOURCES[@]}" --abilities --format markdown -o paper_tables/abilities_longest6.md
 # plots go next to the results they read unless told otherwise: the paper's copies are asked for here
-python -m ablate plot results --out-dir paper_tables
-python -m ablate plot results --suite town05long --kind scores --out-dir paper_tables
+python -m ablate plot "${SOURCES[@]}" --out-dir paper_tables
+python -m ablate plot "${SOURCES[@]}" --suite town05long --kind scores --out-dir paper_tables

@@ -276,22 +276,38 @@ def test_seeds_trained_on_different_datasets_are_refused(tmp_path):
     refused("dataset d2", R.load_runs, tmp_path)
 
 
-def test_the_committed_reference_runs_load_without_complaint():
-    res = R.load_sources([REPO / "results"])
-    assert res.warnings == [] and len(set(res.runs["run"])) == 23
+def test_the_committed_reference_study_has_every_trained_row_at_the_same_seeds():
+    res = R.load_sources([REPO / "results", REPO / "results" / "expert-quick" / "eval"])
+    assert res.warnings == []
+    runs = res.runs
+    trained = runs[runs["method"].map(lambda m: R.split_evaluation(m)[0]) != R.EXPERT]
+    seeds = {(m, s): set(g["seed"]) for (m, s), g in trained.groupby(["method", "suite"])}
+    assert {s for _, s in seeds} == {"longest6", "town05long"}
+    assert len({m for m, _ in seeds}) == 9
+    assert len({frozenset(v) for v in seeds.values()}) == 1, seeds          # the same seeds everywhere
+    experts = set(runs["method"]) - set(trained["method"])
+    assert experts == {"expert", "expert [blind=camera]", "expert [blind=lidar]"}
 
 
 def test_each_committed_run_is_finished_under_its_own_config():
+    from ablate import identity
+    runs = [d for d in sorted((REPO / "results").iterdir())
+            if (d / "config.json").exists() and not d.name.startswith("expert")]
+    assert len(runs) >= 9
+    for rd in runs:
+        assert identity.is_finished(identity.run_config(rd), rd), rd.name
+
+
+def test_a_v1_study_run_is_finished_under_its_own_config():
     # fields added since (train.val_min_routes, data.standstill_keep, ...) read as their legacy
     # value and stay out of the training hash there: `ablate run --config <run>/config.json`
     # finds the run finished instead of retraining it
     from ablate import identity
-    runs = [d for d in sorted((REPO / "results").iterdir()) if (d / "config.json").exists()]
-    assert len(runs) == 23
-    for rd in runs:
-        cfg = identity.run_config(rd)
-        assert cfg.train.val_min_routes == 0 and cfg.world.suite_version == "v1", rd.name
-        assert identity.is_finished(cfg, rd), rd.name
+    rd = Path(__file__).resolve().parent / "fixtures" / "v1" / "late-pe_none-se_off-quick-s0"
+    assert R.load_sources([rd]).warnings == []
+    cfg = identity.run_config(rd)
+    assert cfg.train.val_min_routes == 0 and cfg.world.suite_version == "v1"
+    assert identity.is_finished(cfg, rd)
 
 
 # --------------------------------------------------------------------------- evaluations with other settings
