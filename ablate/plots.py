@@ -67,6 +67,32 @@ def _colors(n):
     return [cmap(i % 10) for i in range(n)]
 
 
+#: The expert references: white bars told apart by their hatch, so no method's colour is theirs.
+REFERENCE_HATCHES = ("//", "xx", "..")
+
+
+def _row_colors(rows) -> list:
+    """tab10 for the methods in order, white for the expert references (hatched by
+    `_mark_references`)."""
+    methods = [m for m in rows if not _is_reference(m)]
+    cmap = plt.get_cmap("tab10")
+    return ["white" if _is_reference(m) else cmap(methods.index(m) % 10) for m in rows]
+
+
+def _reference_hatch(m, rows) -> str | None:
+    refs = [r for r in dict.fromkeys(rows) if _is_reference(r)]
+    return REFERENCE_HATCHES[refs.index(m) % len(REFERENCE_HATCHES)] if m in refs else None
+
+
+def _mark_references(bars, rows, order=None) -> None:
+    """Hatch the bars of the expert references (their hatch by their place among `order`'s)."""
+    for b, m in zip(bars, rows, strict=True):
+        hatch = _reference_hatch(m, order or rows)
+        if hatch:
+            b.set_hatch(hatch)
+            b.set_edgecolor("black")
+
+
 def _stats(res: R.Results, suite, methods, metrics):
     summ = R.summarize(res.runs, suite, metrics)
     mean = {m: {} for m in methods}
@@ -120,18 +146,19 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
     methods = list(methods or res.methods(suite))
     mean, std = _stats(res, suite, methods, R.RATES)
     single = one_seed_methods(res, suite, methods, R.RATES)
-    colors = _colors(len(methods))
+    colors = _row_colors(methods)
     fig, (ax, ax_or) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [7, 1.4]})
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(EVENT_RATES))
     for i, m in enumerate(methods):
         off = (i - (len(methods) - 1) / 2) * width
         err = None if m in single else [std[m].get(k, np.nan) for k in EVENT_RATES]
-        ax.bar(x + off, [mean[m].get(k, np.nan) for k in EVENT_RATES], width, yerr=err, capsize=2,
-               color=colors[i], label=_label(m, labels, single, methods), error_kw={"elinewidth": 0.8})
+        bars = ax.bar(x + off, [mean[m].get(k, np.nan) for k in EVENT_RATES], width, yerr=err, capsize=2,
+                      color=colors[i], label=_label(m, labels, single, methods), error_kw={"elinewidth": 0.8})
         err_or = None if m in single else std[m].get("OR", np.nan)
-        ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=err_or, capsize=2, color=colors[i],
-                  error_kw={"elinewidth": 0.8})
+        bars_or = ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=err_or, capsize=2, color=colors[i],
+                            error_kw={"elinewidth": 0.8})
+        _mark_references([*bars, *bars_or], [m] * (len(bars) + len(bars_or)), methods)
     _bar_axis(ax, x, [NAMES[k] for k in EVENT_RATES], "infractions per km driven")
     _bar_axis(ax_or, [0], [NAMES["OR"]], "% of km driven off-route")
     handles, names = ax.get_legend_handles_labels()
@@ -166,7 +193,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     methods = list(methods or res.methods(suite))
     mean, _ = _stats(res, suite, methods, R.SCORES)
     single = one_seed_methods(res, suite, methods, R.SCORES)
-    colors = _colors(len(methods))
+    colors = _row_colors(methods)
     fig, axes = plt.subplots(1, 3, figsize=(11, 0.45 * len(methods) + 1.6), sharey=True)
     y = np.arange(len(methods))[::-1]
     for ax, k in zip(axes, R.SCORES, strict=True):
@@ -176,12 +203,13 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
             lo, hi = _intervals(res, suite, m, k, confidence, n_resamples)
             if not (np.isnan(lo) or np.isnan(hi)):
                 err[:, i] = [max(vals[i] - lo, 0), max(hi - vals[i], 0)]
-        ax.barh(y, vals, xerr=err, color=colors, capsize=3, error_kw={"elinewidth": 0.9})
+        _mark_references(ax.barh(y, vals, xerr=err, color=colors, capsize=3, error_kw={"elinewidth": 0.9}),
+                         methods)
         xmax = 1.0 if k == "IS" else 100.0
-        for yi, v in zip(y, vals, strict=True):
+        for yi, v, c in zip(y, vals, colors, strict=True):
             if not np.isnan(v):
                 ax.text(0.015 * xmax, yi, f"{v:.2f}" if k == "IS" else f"{v:.1f}", fontsize=8, va="center",
-                        ha="left", color="white", fontweight="bold")
+                        ha="left", color="black" if c == "white" else "white", fontweight="bold")
         ax.set_title({"DS": "Driving score ↑", "RC": "Route completion (%) ↑", "IS": "Infraction score ↑"}[k],
                      fontsize=10)
         ax.set_xlim(0, 1.0 if k == "IS" else 100.0)
@@ -292,7 +320,7 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
     from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
     frame = S.ability_frame(res, suite, methods, n_resamples=n_resamples)
     rows = list(frame.index)
-    colors = _colors(len(rows))
+    colors = _row_colors(rows)
     fig, axes = plt.subplots(1, len(ABILITIES), figsize=(2.1 * len(ABILITIES) + 1, 3.6), sharey=True)
     x = np.arange(len(rows))
     for ax, a in zip(axes, ABILITIES, strict=True):
@@ -301,10 +329,8 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
                                       frame[f"{a}_hi"].to_numpy(float) - vals]).clip(min=0))
         bars = ax.bar(x, np.nan_to_num(vals), 0.8, yerr=err, capsize=2, color=colors,
                       error_kw={"elinewidth": 0.8})
-        for b, m, n in zip(bars, rows, frame[f"{a}_n"], strict=True):
-            if _is_reference(m):
-                b.set_hatch("//")
-                b.set_edgecolor("black")
+        _mark_references(bars, rows)
+        for b, n in zip(bars, frame[f"{a}_n"], strict=True):
             ax.text(b.get_x() + b.get_width() / 2, 1.5, f"n={int(n)}" if n else "–", ha="center", fontsize=6,
                     rotation=90, va="bottom")
         ax.set_title(ABILITY_NAMES[a], fontsize=9)
@@ -313,7 +339,7 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
         ax.grid(axis="y", alpha=0.3)
         ax.set_axisbelow(True)
     axes[0].set_ylabel("scenario success rate (%)")
-    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, hatch="//" if _is_reference(m) else None,
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, hatch=_reference_hatch(m, rows),
                              ec="black" if _is_reference(m) else c)
                for m, c in zip(rows, colors, strict=True)]
     fig.legend(handles, [R.method_label(m, labels) for m in rows], fontsize=8, ncol=min(len(rows), 5),

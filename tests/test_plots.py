@@ -58,3 +58,12 @@ def test_datasize_plot_draws_the_methods_run_at_several_sizes(tmp_path):
     written = sorted(p.name for p in (tmp_path / "cli").iterdir())
     assert written == ["datasize_longest6.pdf", "datasize_longest6.png"]
     assert main(["plot", str(FIX / "seeds.csv"), "--kind", "datasize", "--out-dir", str(tmp_path)]) == 2
+
+
+def test_expert_references_are_white_and_hatched_apart_from_every_method_colour():
+    from ablate import plots as P
+    rows = [f"m{i}" for i in range(10)] + ["expert", "expert [blind=camera]", "expert [blind=lidar]"]
+    colors = P._row_colors(rows)
+    assert len({c for c in colors[:10]}) == 10 and colors[10:] == ["white"] * 3
+    hatches = [P._reference_hatch(m, rows) for m in rows]
+    assert hatches[:10] == [None] * 10 and len(set(hatches[10:])) == 3
