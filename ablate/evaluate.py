@@ -335,6 +335,17 @@ def eval_key(cfg, agent_spec, suite: str) -> str:
     return evaluation_key(cfg, who, suite)
 
 
+def evaluated(out_dir, cfg, agent_spec, suite: str) -> bool:
+    """out_dir already holds this suite's evaluation with cfg's settings: its metrics.json
+    records the suite under the same key, and its routes file exists."""
+    out_dir = Path(out_dir)
+    if not (out_dir / "metrics.json").exists():
+        return False
+    m = read_json(out_dir / "metrics.json", "run metrics")
+    return ((m.get("evaluations") or {}).get(suite, {}).get("key") == eval_key(cfg, agent_spec, suite)
+            and suite in (m.get("suites") or {}) and (out_dir / "routes" / f"{suite}.jsonl").exists())
+
+
 def merge_metrics(out_dir, update: dict, current: dict | None = None) -> dict:
     """Merge `update` into out_dir/metrics.json (its `suites`, `evaluations` and `timings` maps
     key-wise). `current` is the file as read before a long evaluation: it was validated then, so
@@ -490,7 +501,7 @@ def _target(args):
         return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \
             Path(args.checkpoint).parent
     cfg = C.from_args(args, **flags)
-    return cfg, EXPERT, Path(cfg.results_dir) / f"expert-{cfg.preset}"
+    return cfg, EXPERT, Path(cfg.results_dir) / f"expert-{cfg.preset}"   # identity.expert_dir's root
 
 
 def main(args) -> int:

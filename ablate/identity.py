@@ -214,6 +214,15 @@ def evaluation_dir(run: Path, cfg) -> Path:
     return Path(run) if name is None else Path(run) / "eval" / name
 
 
+def expert_dir(cfg, complete=None) -> Path:
+    """Where `ablate evaluate --agent expert` writes an evaluation with cfg's settings:
+    `<results>/expert-<preset>/` for the settings of its config.json (or, before there is one,
+    those of `complete`, else cfg's own), `.../eval/<settings>/` for any other."""
+    root = Path(cfg.results_dir) / f"expert-{cfg.preset}"
+    name = evaluation_name(cfg, run_config(root) or complete or cfg)
+    return root if name is None else root / "eval" / name
+
+
 def evaluation_key(cfg, agent: str, suite: str) -> str:
     """The stage key of one suite's evaluation: the agent (checkpoint sha256 or "expert"), the
     suite and every evaluation setting. Settings at their field's default are left out of the

@@ -292,13 +292,14 @@ def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_
     fig, ax = plt.subplots(figsize=(1.6 * len(columns) + 3, 4.2))
     width = 0.8 / max(len(frame.index), 1)
     x = np.arange(len(columns))
-    for i, (m, color) in enumerate(zip(frame.index, _colors(len(frame.index)), strict=True)):
+    for i, (m, color) in enumerate(zip(frame.index, _row_colors(frame.index), strict=True)):
         vals = np.array([frame.at[m, c] for c in columns], float)
         lo = np.array([frame.at[m, f"{c}_lo"] for c in columns], float)
         hi = np.array([frame.at[m, f"{c}_hi"] for c in columns], float)
         err = np.nan_to_num(np.stack([vals - lo, hi - vals]).clip(min=0))
-        ax.bar(x + (i - (len(frame.index) - 1) / 2) * width, vals, width, yerr=err, capsize=2, color=color,
-               label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
+        bars = ax.bar(x + (i - (len(frame.index) - 1) / 2) * width, vals, width, yerr=err, capsize=2,
+                      color=color, label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
+        _mark_references(bars, [m] * len(bars), list(frame.index))
     _bar_axis(ax, x, [c.replace(":", "\n", 1).replace(" + ", "\n+ ") for c in columns], "driving score")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=8, ncol=min(len(frame.index), 4))

@@ -110,6 +110,12 @@ def split_evaluation(mid: str) -> tuple[str, str]:
     return (base, "[" + rest) if sep and mid.endswith("]") else (mid, "")
 
 
+def _setting_label(setting: str) -> str:
+    """"blind=camera" -> "w/o camera" (eval.blind names the sensor the agent goes without)."""
+    key, _, value = setting.partition("=")
+    return f"w/o {value}" if key == "blind" else setting
+
+
 def method_label(mid: str, labels: dict | None = None) -> str:
     """Readable row label: user labels first, then the fusions' paper labels, e.g.
     ``spatial,sensor_enc=off`` -> "Ours w/o sensor enc."; an evaluation with other settings
@@ -118,8 +124,8 @@ def method_label(mid: str, labels: dict | None = None) -> str:
     if mid in labels:
         return labels[mid]
     standard, evaluation = split_evaluation(mid)
-    if evaluation:   # eval.blind names the sensor the agent goes without
-        return f"{method_label(standard, labels)} {evaluation.replace('blind=', 'w/o ')}"
+    if evaluation:
+        return f"{method_label(standard, labels)} [{' '.join(map(_setting_label, evaluation[1:-1].split()))}]"
     base, *parts = mid.split(",")
     if base == EXPERT and not parts:
         return labels.get(base, "Expert")

@@ -38,8 +38,8 @@ from multiprocessing.connection import wait
 from pathlib import Path
 
 from ablate import config as C
-from ablate.files import ensure_dir, read_json, write_json_atomic, write_text_atomic
-from ablate.identity import REFERENCE_RESULTS, dataset_key, evaluation_name, is_finished, run_dir
+from ablate.files import ensure_dir, write_json_atomic, write_text_atomic
+from ablate.identity import REFERENCE_RESULTS, dataset_key, expert_dir, is_finished, run_dir
 from fusions import registry
 
 #: Default unit of work and dataset collector; tests and labs may replace them.
@@ -141,43 +141,39 @@ def reference_sweep(base, seeds=REFERENCE_SEEDS) -> list:
 
 
 def reference_experts(base) -> list:
-    """The configs of the expert's reference evaluations (`ablate evaluate --agent expert`)."""
+    """The configs of the expert's reference evaluations (`ablate evaluate --agent expert`), the
+    complete expert first."""
     tree = C.to_dict(base)
     return [C.from_dict(C.RunConfig, C.merge(tree, {"eval": {"blind": b, "repeats": EXPERT_REPEATS}}))
             for b in REFERENCE_EXPERTS]
 
 
-def expert_dir(cfg, complete) -> Path:
-    """Where an expert evaluation goes: `<results>/expert-<preset>/` for the complete expert's
-    settings, `.../eval/<settings>/` for a blinded one (as `ablate evaluate --agent expert` writes)."""
-    name = evaluation_name(cfg, complete)
-    root = Path(complete.results_dir) / f"expert-{complete.preset}"
-    return root if name is None else root / "eval" / name
-
-
 def evaluate_experts(cfgs, log, workers: int | None = None) -> list[dict]:
-    """Evaluate each expert config (the first is the complete expert) on its suites, skipping a
-    suite whose metrics.json already holds this evaluation (its key); an interrupted suite
-    resumes its finished routes; `workers` route processes (default: eval.workers). Never raises."""
-    from ablate.evaluate import EXPERT, eval_key, evaluate
+    """Evaluate each expert config (the first is the complete expert) on its suites into the
+    directory `ablate evaluate --agent expert` uses (`identity.expert_dir`), skipping a suite
+    already evaluated with the same settings; an interrupted suite resumes its finished routes.
+    `workers` route processes (default: eval.workers). A failure is recorded (error.txt), not
+    raised."""
+    from ablate.evaluate import EXPERT, evaluate, evaluated
     rows = []
     for cfg in cfgs:
-        out, t0 = ensure_dir(expert_dir(cfg, cfgs[0])), time.time()
-        name = f"expert blind={cfg.eval.blind}"
+        out, t0 = expert_dir(cfg, cfgs[0]), time.time()
         try:
             if not (out / "config.json").exists():
-                write_json_atomic(out / "config.json", C.to_dict(cfg))
-            done = read_json(out / "metrics.json", "run metrics") if (out / "metrics.json").exists() else {}
-            todo = [s for s in cfg.eval.suites
-                    if (done.get("evaluations") or {}).get(s, {}).get("key") != eval_key(cfg, EXPERT, s)]
+                write_json_atomic(ensure_dir(out) / "config.json", C.to_dict(cfg))
+            todo = [s for s in cfg.eval.suites if not evaluated(out, cfg, EXPERT, s)]
             for suite in todo:
                 evaluate(cfg, EXPERT, suite, out, workers=workers, progress=False)
             status, err = ("done" if todo else "skipped"), ""
+            (out / ERROR_FILE).unlink(missing_ok=True)
         except Exception as e:  # noqa: BLE001 - recorded, the others go on
             status, err = "failed", f"{type(e).__name__}: {e}".splitlines()[0][:300]
+            _write_error(out, f"expert evaluation {out} failed\n{traceback.format_exc()}")
+        name = str(out.relative_to(Path(cfg.results_dir)))
         log(f"sweep: {name} {status} ({(time.time() - t0) / 60:.1f} min){': ' + err if err else ''}")
-        rows.append({"run": name, "run_dir": str(out), "status": status, "seconds": time.time() - t0,
-                     "error": err, "fusion": "expert", "seed": 0, "suites": _suite_ds(out)})
+        rows.append({"run": name, "run_dir": str(out), "status": status, "resumed": False,
+                     "seconds": time.time() - t0, "error": err, "fusion": EXPERT, "seed": None,
+                     "suites": _suite_ds(out)})
     return rows
 
 
@@ -474,25 +470,44 @@ def add_arguments(parser) -> None:
     parser.add_argument("--summary", default=None, help="also write the summary to this .csv or .json file")
 
 
-def build_configs(args) -> list:
+def base_config(args):
     where = args.results_dir or (REFERENCE_RESULTS if args.reference else None)
-    base = C.from_args(args, **({"results_dir": where} if where else {}))
+    return C.from_args(args, **({"results_dir": where} if where else {}))
+
+
+def reference_seeds(text) -> list[int]:
+    """--seeds of the reference study: a part of REFERENCE_SEEDS (all of them by default)."""
+    if text is None:
+        return list(REFERENCE_SEEDS)
+    seeds = parse_seeds(text)
+    outside = sorted(set(seeds) - set(REFERENCE_SEEDS))
+    if not seeds or outside:
+        raise C.ConfigError(f"--seeds with --reference: a part of the study's seeds "
+                            f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]}, got '{text}'")
+    return seeds
+
+
+def build_configs(args) -> list:
+    base = base_config(args)
     if args.reference:
-        return reference_sweep(base, REFERENCE_SEEDS if args.seeds is None else parse_seeds(args.seeds))
+        return reference_sweep(base, reference_seeds(args.seeds))
     return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc),
-                  parse_seeds(args.seeds or "0"), parse_grid(args.grid))
+                  parse_seeds("0" if args.seeds is None else args.seeds), parse_grid(args.grid))
 
 
 def main(args) -> int:
     cfgs = build_configs(args)
-    experts = reference_experts(cfgs[0]) if args.reference and cfgs else []
+    experts = reference_experts(base_config(args)) if args.reference else []
     if args.dry_run:
         for cfg in cfgs:
             rd = run_dir(cfg)
             state = "finished" if is_finished(cfg, rd) else ("partial" if rd.exists() else "new")
             print(f"{state:8s} {rd}")
+        from ablate.evaluate import EXPERT, evaluated
         for cfg in experts:
-            print(f"{'expert':8s} {expert_dir(cfg, experts[0])}")
+            out = expert_dir(cfg, experts[0])
+            done = all(evaluated(out, cfg, EXPERT, s) for s in cfg.eval.suites)
+            print(f"{'finished' if done else 'expert':8s} {out}")
         print(f"{len(cfgs)} runs" + (f" and {len(experts)} expert evaluations" if experts else ""),
               file=sys.stderr)
         return 0

@@ -9,7 +9,7 @@ import pytest
 
 from ablate import config as C
 from ablate import sweep as S
-from ablate.identity import train_hash
+from ablate.identity import evaluation_dir, train_hash
 
 
 def fake_runner(cfg):
@@ -80,14 +80,30 @@ def test_reference_study_runs_seed_by_seed_with_every_row_at_the_same_seeds(tmp_
 
 
 def test_reference_experts_go_where_evaluate_writes_them(tmp_path):
+    from ablate import evaluate as ev
+    from ablate.cli import build_parser
     experts = S.reference_experts(base(tmp_path))
     assert [c.eval.blind for c in experts] == list(S.REFERENCE_EXPERTS)
     assert {c.eval.repeats for c in experts} == {S.EXPERT_REPEATS}
     root = tmp_path / "results" / "expert-tiny"
+
+    def evaluate_would_write(cfg):     # what `ablate evaluate --agent expert` resolves for cfg
+        argv = ["evaluate", "--agent", "expert", "--preset", "tiny"]
+        argv += ["--set", f"results_dir={tmp_path}/results", "--repeats", str(cfg.eval.repeats)]
+        argv += ["--blind", cfg.eval.blind]
+        got, _, where = ev._target(build_parser(argv).parse_args(argv))
+        return evaluation_dir(where, got)
+
     assert S.expert_dir(experts[0], experts[0]) == root
-    names = [S.expert_dir(c, experts[0]) for c in experts[1:]]
-    assert [d.parent for d in names] == [root / "eval"] * 2
-    assert [d.name.split("-")[0] for d in names] == ["blind=camera", "blind=lidar"]
+    blinded = [S.expert_dir(c, experts[0]) for c in experts[1:]]
+    assert [d.parent for d in blinded] == [root / "eval"] * 2
+    assert [d.name.split("-")[0] for d in blinded] == ["blind=camera", "blind=lidar"]
+    # once the root holds a config (here: an earlier single-repeat evaluation of the expert),
+    # both follow it, as `ablate evaluate` does
+    root.mkdir(parents=True)
+    (root / "config.json").write_text(json.dumps(C.to_dict(base(tmp_path))))
+    for cfg in experts:
+        assert S.expert_dir(cfg, experts[0]) == evaluate_would_write(cfg) != root
 
 
 def test_reference_experts_evaluate_once_and_skip_when_done(tmp_path):
@@ -102,6 +118,15 @@ def test_reference_experts_evaluate_once_and_skip_when_done(tmp_path):
         metrics = json.loads((Path(r["run_dir"]) / "metrics.json").read_text())
         assert metrics["agent"] == "expert" and metrics["suites"]["longest6"]["n_routes"] == 1
     assert [r["status"] for r in S.evaluate_experts(experts, messages.append)] == ["skipped", "skipped"]
+    S.write_summary(rows, tmp_path / "summary.csv")          # expert rows fit the summary
+    assert "expert-tiny" in (tmp_path / "summary.csv").read_text()
+
+
+def test_reference_seeds_must_be_a_part_of_the_study():
+    assert S.reference_seeds(None) == list(S.REFERENCE_SEEDS) and S.reference_seeds("3-4") == [3, 4]
+    for bad in ("", "99", "0,30"):
+        with pytest.raises(C.ConfigError, match="a part of the study's seeds"):
+            S.reference_seeds(bad)
 
 
 def test_failure_isolation_resume_and_skip(tmp_path):
