@@ -30,7 +30,8 @@ from ablate.checkpoint import (CheckpointError, kept_checkpoint, load_checkpoint
                                read_sidecar)
 from ablate.files import (atomic_write, ensure_dir, read_json, sweep_temp_files, write_json_atomic,
                           write_text_atomic)
-from ablate.identity import evaluation_dir, evaluation_key, evaluation_settings, mark_stage, run_config
+from ablate.identity import (evaluation_dir, evaluation_key, evaluation_settings, expert_root, mark_stage,
+                             run_config)
 
 EXPERT = "expert"
 
@@ -501,7 +502,7 @@ def _target(args):
         return C.from_dict(C.RunConfig, C.merge(state["config"], over)), Path(args.checkpoint), \
             Path(args.checkpoint).parent
     cfg = C.from_args(args, **flags)
-    return cfg, EXPERT, Path(cfg.results_dir) / f"expert-{cfg.preset}"   # identity.expert_dir's root
+    return cfg, EXPERT, expert_root(cfg)
 
 
 def main(args) -> int:

@@ -214,11 +214,16 @@ def evaluation_dir(run: Path, cfg) -> Path:
     return Path(run) if name is None else Path(run) / "eval" / name
 
 
+def expert_root(cfg) -> Path:
+    """`<results>/expert-<preset>/`: the expert's directory, as a run directory is a model's."""
+    return Path(cfg.results_dir) / f"expert-{cfg.preset}"
+
+
 def expert_dir(cfg, complete=None) -> Path:
     """Where `ablate evaluate --agent expert` writes an evaluation with cfg's settings:
-    `<results>/expert-<preset>/` for the settings of its config.json (or, before there is one,
-    those of `complete`, else cfg's own), `.../eval/<settings>/` for any other."""
-    root = Path(cfg.results_dir) / f"expert-{cfg.preset}"
+    `expert_root` for the settings of its config.json (or, before there is one, those of
+    `complete`, else cfg's own), `.../eval/<settings>/` for any other."""
+    root = expert_root(cfg)
     name = evaluation_name(cfg, run_config(root) or complete or cfg)
     return root if name is None else root / "eval" / name
 

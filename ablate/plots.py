@@ -72,24 +72,24 @@ REFERENCE_HATCHES = ("//", "xx", "..")
 
 
 def _row_colors(rows) -> list:
-    """tab10 for the methods in order, white for the expert references (hatched by
-    `_mark_references`)."""
+    """tab10 for the methods in order, white for the expert references (told apart by
+    `_row_hatches`)."""
     methods = [m for m in rows if not _is_reference(m)]
     cmap = plt.get_cmap("tab10")
     return ["white" if _is_reference(m) else cmap(methods.index(m) % 10) for m in rows]
 
 
-def _reference_hatch(m, rows) -> str | None:
-    refs = [r for r in dict.fromkeys(rows) if _is_reference(r)]
-    return REFERENCE_HATCHES[refs.index(m) % len(REFERENCE_HATCHES)] if m in refs else None
+def _row_hatches(rows) -> list:
+    """A hatch of REFERENCE_HATCHES for each expert reference among `rows`, None for a method."""
+    refs = [m for m in dict.fromkeys(rows) if _is_reference(m)]
+    return [REFERENCE_HATCHES[refs.index(m) % len(REFERENCE_HATCHES)] if m in refs else None for m in rows]
 
 
-def _mark_references(bars, rows, order=None) -> None:
-    """Hatch the bars of the expert references (their hatch by their place among `order`'s)."""
-    for b, m in zip(bars, rows, strict=True):
-        hatch = _reference_hatch(m, order or rows)
-        if hatch:
-            b.set_hatch(hatch)
+def _hatch(bars, hatches) -> None:
+    """Hatch (and outline) the bars whose hatch is set."""
+    for b, h in zip(bars, hatches, strict=True):
+        if h:
+            b.set_hatch(h)
             b.set_edgecolor("black")
 
 
@@ -146,7 +146,7 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
     methods = list(methods or res.methods(suite))
     mean, std = _stats(res, suite, methods, R.RATES)
     single = one_seed_methods(res, suite, methods, R.RATES)
-    colors = _row_colors(methods)
+    colors, hatches = _row_colors(methods), _row_hatches(methods)
     fig, (ax, ax_or) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [7, 1.4]})
     width = 0.8 / max(len(methods), 1)
     x = np.arange(len(EVENT_RATES))
@@ -158,7 +158,7 @@ def plot_infractions(res: R.Results, suite: str, out_base, methods=None, labels=
         err_or = None if m in single else std[m].get("OR", np.nan)
         bars_or = ax_or.bar(off, mean[m].get("OR", np.nan), width, yerr=err_or, capsize=2, color=colors[i],
                             error_kw={"elinewidth": 0.8})
-        _mark_references([*bars, *bars_or], [m] * (len(bars) + len(bars_or)), methods)
+        _hatch([*bars, *bars_or], [hatches[i]] * (len(bars) + len(bars_or)))
     _bar_axis(ax, x, [NAMES[k] for k in EVENT_RATES], "infractions per km driven")
     _bar_axis(ax_or, [0], [NAMES["OR"]], "% of km driven off-route")
     handles, names = ax.get_legend_handles_labels()
@@ -193,7 +193,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
     methods = list(methods or res.methods(suite))
     mean, _ = _stats(res, suite, methods, R.SCORES)
     single = one_seed_methods(res, suite, methods, R.SCORES)
-    colors = _row_colors(methods)
+    colors, hatches = _row_colors(methods), _row_hatches(methods)
     fig, axes = plt.subplots(1, 3, figsize=(11, 0.45 * len(methods) + 1.6), sharey=True)
     y = np.arange(len(methods))[::-1]
     for ax, k in zip(axes, R.SCORES, strict=True):
@@ -203,8 +203,7 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
             lo, hi = _intervals(res, suite, m, k, confidence, n_resamples)
             if not (np.isnan(lo) or np.isnan(hi)):
                 err[:, i] = [max(vals[i] - lo, 0), max(hi - vals[i], 0)]
-        _mark_references(ax.barh(y, vals, xerr=err, color=colors, capsize=3, error_kw={"elinewidth": 0.9}),
-                         methods)
+        _hatch(ax.barh(y, vals, xerr=err, color=colors, capsize=3, error_kw={"elinewidth": 0.9}), hatches)
         xmax = 1.0 if k == "IS" else 100.0
         for yi, v, c in zip(y, vals, colors, strict=True):
             if not np.isnan(v):
@@ -292,6 +291,7 @@ def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_
     fig, ax = plt.subplots(figsize=(1.6 * len(columns) + 3, 4.2))
     width = 0.8 / max(len(frame.index), 1)
     x = np.arange(len(columns))
+    hatches = _row_hatches(frame.index)
     for i, (m, color) in enumerate(zip(frame.index, _row_colors(frame.index), strict=True)):
         vals = np.array([frame.at[m, c] for c in columns], float)
         lo = np.array([frame.at[m, f"{c}_lo"] for c in columns], float)
@@ -299,7 +299,7 @@ def plot_robustness(sources, suite: str, out_base, methods=None, labels=None, n_
         err = np.nan_to_num(np.stack([vals - lo, hi - vals]).clip(min=0))
         bars = ax.bar(x + (i - (len(frame.index) - 1) / 2) * width, vals, width, yerr=err, capsize=2,
                       color=color, label=R.method_label(m, labels), error_kw={"elinewidth": 0.8})
-        _mark_references(bars, [m] * len(bars), list(frame.index))
+        _hatch(bars, [hatches[i]] * len(bars))
     _bar_axis(ax, x, [c.replace(":", "\n", 1).replace(" + ", "\n+ ") for c in columns], "driving score")
     ax.set_ylim(0, 100)
     ax.legend(fontsize=8, ncol=min(len(frame.index), 4))
@@ -321,7 +321,7 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
     from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
     frame = S.ability_frame(res, suite, methods, n_resamples=n_resamples)
     rows = list(frame.index)
-    colors = _row_colors(rows)
+    colors, hatches = _row_colors(rows), _row_hatches(rows)
     fig, axes = plt.subplots(1, len(ABILITIES), figsize=(2.1 * len(ABILITIES) + 1, 3.6), sharey=True)
     x = np.arange(len(rows))
     for ax, a in zip(axes, ABILITIES, strict=True):
@@ -330,7 +330,7 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
                                       frame[f"{a}_hi"].to_numpy(float) - vals]).clip(min=0))
         bars = ax.bar(x, np.nan_to_num(vals), 0.8, yerr=err, capsize=2, color=colors,
                       error_kw={"elinewidth": 0.8})
-        _mark_references(bars, rows)
+        _hatch(bars, hatches)
         for b, n in zip(bars, frame[f"{a}_n"], strict=True):
             ax.text(b.get_x() + b.get_width() / 2, 1.5, f"n={int(n)}" if n else "–", ha="center", fontsize=6,
                     rotation=90, va="bottom")
@@ -340,9 +340,8 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
         ax.grid(axis="y", alpha=0.3)
         ax.set_axisbelow(True)
     axes[0].set_ylabel("scenario success rate (%)")
-    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, hatch=_reference_hatch(m, rows),
-                             ec="black" if _is_reference(m) else c)
-               for m, c in zip(rows, colors, strict=True)]
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, hatch=h, ec="black" if h else c)
+               for c, h in zip(colors, hatches, strict=True)]
     fig.legend(handles, [R.method_label(m, labels) for m in rows], fontsize=8, ncol=min(len(rows), 5),
                loc="lower center", bbox_to_anchor=(0.5, -0.02), frameon=False)
     fig.suptitle(f"{suite}: ability profile, success rate pooled over seeds with seed-aware 95% intervals "

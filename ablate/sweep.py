@@ -487,8 +487,8 @@ def reference_seeds(text) -> list[int]:
     return seeds
 
 
-def build_configs(args) -> list:
-    base = base_config(args)
+def build_configs(args, base=None) -> list:
+    base = base or base_config(args)
     if args.reference:
         return reference_sweep(base, reference_seeds(args.seeds))
     return expand(base, _csv(args.fusions), _csv(args.pos_enc), _csv(args.sensor_enc),
@@ -496,8 +496,9 @@ def build_configs(args) -> list:
 
 
 def main(args) -> int:
-    cfgs = build_configs(args)
-    experts = reference_experts(base_config(args)) if args.reference else []
+    base = base_config(args)
+    cfgs = build_configs(args, base)
+    experts = reference_experts(base) if args.reference else []
     if args.dry_run:
         for cfg in cfgs:
             rd = run_dir(cfg)

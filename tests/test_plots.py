@@ -65,5 +65,5 @@ def test_expert_references_are_white_and_hatched_apart_from_every_method_colour(
     rows = [f"m{i}" for i in range(10)] + ["expert", "expert [blind=camera]", "expert [blind=lidar]"]
     colors = P._row_colors(rows)
     assert len({c for c in colors[:10]}) == 10 and colors[10:] == ["white"] * 3
-    hatches = [P._reference_hatch(m, rows) for m in rows]
+    hatches = P._row_hatches(rows)
     assert hatches[:10] == [None] * 10 and len(set(hatches[10:])) == 3
