@@ -56,7 +56,7 @@ from ablate import config as C
 from ablate.files import read_json, sha256_file
 from ablate.identity import LEGACY_SUITE_VERSION
 from ablate.sim.scoring import (ABILITIES, KINDS, MIN_KM, SUCCESS, RouteRecord, aggregate, off_route_m,
-                                score_route)
+                                route_ending, score_route)
 from fusions import registry
 
 SCORES = ("DS", "RC", "IS")
@@ -316,6 +316,7 @@ def route_row(rec: RouteRecord) -> dict:
     row.update({k: rec.count(k) for k in KINDS})
     row["off_route_m"] = off_route_m(rec)
     row["km_driven"] = rec.km_driven
+    row["ending"] = route_ending(rec)
     row.update(ability_counts(rec))
     return row
 
@@ -352,7 +353,7 @@ RUN_COLUMNS = ["run", "method", "fusion", "pos_enc", "sensor_enc", "seed", "suit
                *METRICS, "km_driven", "n_routes"]
 ROUTE_COLUMNS = ["run", "method", "seed", "suite", "route_id", "map_name", "weather", "daylight",
                  "length_m", "completion", "status", "duration_s", *SCORES, *KINDS, "off_route_m",
-                 "km_driven", *(f"{p}_{a}" for a in ABILITIES for p in ("n", "ok"))]
+                 "km_driven", "ending", *(f"{p}_{a}" for a in ABILITIES for p in ("n", "ok"))]
 
 
 def _frame(rows, columns) -> pd.DataFrame:

@@ -1,6 +1,6 @@
-"""The per-method numbers behind the robustness and ability tables and plots (`ablate table
---robustness / --abilities`, `ablate plot --kind robustness / abilities`): which evaluations
-are corrupted versions of which run, and the seed-aware cells of each frame."""
+"""The per-method numbers behind the robustness, ability and ending tables and plots (`ablate
+table --robustness / --abilities / --endings`, `ablate plot --kind robustness / abilities`):
+which evaluations are corrupted versions of which run, and the cells of each frame."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from ablate import results as R
-from ablate.sim.scoring import ABILITIES
+from ablate.sim.scoring import ABILITIES, ENDINGS
 
 # --------------------------------------------------------------------------- robustness
 CLEAN = "clean"
@@ -146,4 +146,22 @@ def ability_frame(res: R.Results, suite: str, rows=None, confidence=0.95, n_resa
             row.update({a: v["mean"], f"{a}_lo": v["lo"], f"{a}_hi": v["hi"], f"{a}_n": v["n"]})
             row["n_seeds"] = v["n_seeds"]
         out.append(row)
+    return pd.DataFrame(out).set_index("method")
+
+
+# --------------------------------------------------------------------------- endings
+def ending_frame(res: R.Results, suite: str, rows=None) -> pd.DataFrame:
+    """Rows = methods with route records (table order), columns = the % of their routes (pooled
+    over seeds and repeats) per ending of `ENDINGS`, `n_routes` and `n_seeds`."""
+    r = res.routes
+    g = r[(r["suite"] == suite) & r["ending"].notna()] if len(r) else r
+    methods = [m for m in (rows or res.methods(suite)) if (g["method"] == m).any()]
+    if not methods:
+        raise ValueError(f"no route records on {suite!r} to tell how the routes end")
+    out = []
+    for m in methods:
+        mine = g[g["method"] == m]
+        share = mine["ending"].value_counts(normalize=True) * 100.0
+        out.append({"method": m, **{e: float(share.get(e, 0.0)) for e in ENDINGS},
+                    "n_routes": len(mine), "n_seeds": int(mine["seed"].nunique())})
     return pd.DataFrame(out).set_index("method")

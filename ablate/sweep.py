@@ -471,7 +471,11 @@ def add_arguments(parser) -> None:
 
 
 def base_config(args):
-    where = args.results_dir or (REFERENCE_RESULTS if args.reference else None)
+    """The sweep's base config; the reference study writes to REFERENCE_RESULTS unless
+    --results-dir or --set results_dir=... says where."""
+    where = args.results_dir
+    if where is None and args.reference and "results_dir" not in C.parse_set(args.overrides):
+        where = REFERENCE_RESULTS
     return C.from_args(args, **({"results_dir": where} if where else {}))
 
 

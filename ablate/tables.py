@@ -18,6 +18,10 @@ docs/robustness.md); each cell is the mean over seeds with the seed-aware interv
 `--abilities`: per method, the success rate of the scenario instances of each ability (the
 families grouped as in docs/benchmark.md, "Abilities"), pooled over seeds (passed / attempted),
 with the same seed-aware interval and the number of attempted instances (`abilities_table`).
+
+`--endings`: per method, the % of its routes (pooled over seeds) by how they end: completed,
+deviated, stopped for good (time-out or Block) where a collision left the ego, by what it hit,
+stopped for good elsewhere (`ablate.sim.scoring.route_ending`; `endings_table`).
 """
 
 from __future__ import annotations
@@ -30,9 +34,9 @@ import pandas as pd
 
 from ablate import results as R
 from ablate.files import ensure_dir, write_text_atomic
-from ablate.summary import (CLEAN, ability_frame, robustness_frame, robustness_results)
+from ablate.summary import CLEAN, ability_frame, ending_frame, robustness_frame, robustness_results
 from ablate.report import add_source_arguments, default_sources, header_line, parse_labels, run_command, warn
-from ablate.sim.scoring import ABILITIES, ABILITY_NAMES
+from ablate.sim.scoring import ABILITIES, ABILITY_NAMES, ENDING_NAMES, ENDINGS, PINNED_M
 from fusions.registry import list_fusions
 
 CAPTIONS = {"longest6": "Longest6 Benchmark Results", "town05long": "Town05 Long Benchmark Results"}
@@ -331,6 +335,36 @@ def abilities_table(sources, suite="longest6", *, fmt="markdown", rows=None, lab
                             header_comment=header_comment)
 
 
+# --------------------------------------------------------------------------- endings
+def render_endings(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1, labels=None,
+                   header_comment=None) -> str:
+    """Markdown or LaTeX of the ending table (cells: % of the routes; the agent-error column
+    only when a route has one)."""
+    md = fmt == "markdown"
+    kinds = [e for e in ENDINGS if e != "error" or frame["error"].any()]
+    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
+            + [R.fmt(float(frame.at[m, e]), digits) for e in kinds]
+            + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
+    names = [ENDING_NAMES[e] for e in kinds] + ["routes (seeds)"]
+    note = (f"how the routes end on {suite}, % of each method's routes pooled over seeds; a time-out "
+            f"or Block within {PINNED_M:g} m of a collision ends at what the ego hit")
+    if md:
+        return _robust_markdown(names, body, note, False, header_comment, "Endings")
+    return _robust_latex(names, body, note, False, header_comment, "Endings", "tab:endings")
+
+
+def endings_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
+                  header_comment=None, allow_mixed=False, warnings=None) -> str:
+    """Load sources and render how each method's routes end (`ablate table --endings`)."""
+    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
+    if warnings is not None:
+        warnings += res.warnings
+    if res.runs.empty or suite not in set(res.runs["suite"]):
+        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    return render_endings(ending_frame(res, suite, rows), suite, fmt=fmt, digits=digits, labels=labels,
+                          header_comment=header_comment)
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv files, CARLA .json files")
     parser.add_argument("--suite", default="longest6", help="suite to tabulate (default: longest6)")
@@ -364,6 +398,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--abilities", action="store_true",
                         help="success rate per ability (scenario families) per method, with seed-aware "
                              "intervals and the number of instances (docs/benchmark.md, Abilities)")
+    parser.add_argument("--endings", action="store_true",
+                        help="%% of each method's routes by how they end: completed, deviated, stopped "
+                             "for good at what the ego hit, or elsewhere (needs per-route records)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
 
@@ -381,6 +418,10 @@ def _table_text(args, sources, warnings) -> str:
                                labels=parse_labels(args.label), digits=1 if args.digits == 2 else args.digits,
                                confidence=args.confidence, n_resamples=args.n_resamples,
                                header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
+    if getattr(args, "endings", False):
+        return endings_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+                             labels=parse_labels(args.label), digits=1 if args.digits == 2 else args.digits,
+                             header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "robustness", False):
         return robustness_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                                 labels=parse_labels(args.label), digits=args.digits,

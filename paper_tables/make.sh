@@ -9,6 +9,7 @@ python -m ablate table "${SOURCES[@]}" --format markdown -o paper_tables/table1_
 python -m ablate table "${SOURCES[@]}" --suite town05long -o paper_tables/table2_town05long.tex
 python -m ablate table "${SOURCES[@]}" --suite town05long --format markdown -o paper_tables/table2_town05long.md
 python -m ablate table "${SOURCES[@]}" --abilities --format markdown -o paper_tables/abilities_longest6.md
+python -m ablate table "${SOURCES[@]}" --endings --format markdown -o paper_tables/endings_longest6.md
 # plots go next to the results they read unless told otherwise: the paper's copies are asked for here
 python -m ablate plot "${SOURCES[@]}" --out-dir paper_tables
 python -m ablate plot "${SOURCES[@]}" --suite town05long --kind scores --out-dir paper_tables

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from ablate.sim.scoring import (KINDS, AgentBlockedTest, Event, EventLog, InRouteTest, LeaderboardEventLog,
-                                OutsideRouteLanesTest, ProgressBlockTest, RouteRecord, aggregate, score_route)
+from ablate.sim.scoring import (ENDING_NAMES, ENDINGS, KINDS, PINNED_M, AgentBlockedTest, Event, EventLog,
+                                InRouteTest, LeaderboardEventLog, OutsideRouteLanesTest, ProgressBlockTest,
+                                RouteRecord, aggregate, route_ending, score_route)
 
 
 def rec(completion=1.0, length_m=1000.0, events=(), off_route_m=0.0, status="Completed", rid=0):
@@ -273,3 +274,18 @@ def test_outside_route_lanes_counts_route_metres_passed_outside():
     assert test.wrong_m == pytest.approx(9.0) and test.total_m == pytest.approx(19.0)
     r = rec(completion=test.total_m / 1000.0, off_route_m=test.wrong_m)
     assert score_route(r)["IS"] == pytest.approx(1 - 9.0 / 19.0)    # statistics_manager: x (1 - %/100)
+
+
+def test_a_route_stopped_for_good_ends_at_what_the_ego_hit_there():
+    def ending(status, *events):
+        return route_ending(rec(0.3, events=events, status=status))
+
+    pole = Event("Stat", 10.0, 5.0, 5.0, None, label="pole")
+    assert ending("Completed") == "completed"
+    assert ending("Failed - Dev", pole, Event("Dev", 20.0, 50.0, 5.0)) == "deviated"
+    assert ending("Failed - Block", pole, Event("Block", 190.0, 5.5, 7.0)) == "at_static"
+    hit_car = Event("Veh", 50.0, 40.0, 5.0, 7)
+    assert ending("Failed - TO", pole, hit_car, Event("TO", 240.0, 41.0, 6.0)) == "at_vehicle"
+    assert ending("Failed - TO", pole, Event("TO", 240.0, 5.0 + PINNED_M + 0.1, 5.0)) == "no_contact"
+    assert ending("Failed - Agent error: ValueError: boom") == "error"
+    assert set(ENDING_NAMES) == set(ENDINGS)

@@ -129,6 +129,18 @@ def test_reference_seeds_must_be_a_part_of_the_study():
             S.reference_seeds(bad)
 
 
+def test_the_reference_study_writes_to_results_unless_told_where():
+    from ablate.cli import build_parser
+
+    def where(*extra):
+        argv = ["sweep", "--reference", "--preset", "tiny", *extra]
+        return S.base_config(build_parser(argv).parse_args(argv)).results_dir
+
+    assert where() == S.REFERENCE_RESULTS
+    assert where("--results-dir", "elsewhere") == "elsewhere"
+    assert where("--set", "results_dir=elsewhere") == "elsewhere"
+
+
 def test_failure_isolation_resume_and_skip(tmp_path):
     b = base(tmp_path)
     (tmp_path / "results").mkdir()
