@@ -350,6 +350,36 @@ def plot_abilities(res: R.Results, suite: str, out_base, methods=None, labels=No
     return save(fig, out_base, header)
 
 
+#: One colour per route ending (ablate.sim.scoring.ENDINGS): completed green, a deviation amber,
+#: the contacts in reds, standing elsewhere grey.
+ENDING_COLORS = {"completed": "#4daf4a", "deviated": "#ff9f1c", "at_static": "#8c1c13",
+                 "at_vehicle": "#d7301f", "at_pedestrian": "#fc8d59", "no_contact": "#bdbdbd",
+                 "error": "black"}
+
+
+def plot_endings(res: R.Results, suite: str, out_base, methods=None, labels=None, header=None) -> list[Path]:
+    """One stacked bar per method: the % of its routes by how they end (`ablate table --endings`)."""
+    from ablate import summary as S
+    from ablate.sim.scoring import ENDING_NAMES, ENDINGS
+    frame = S.ending_frame(res, suite, methods)
+    rows = list(frame.index)[::-1]                      # the first method on top
+    fig, ax = plt.subplots(figsize=(9, 0.38 * len(rows) + 1.6))
+    left = np.zeros(len(rows))
+    for e in ENDINGS:
+        share = frame.loc[rows, e].to_numpy(float)
+        if share.any():
+            ax.barh(np.arange(len(rows)), share, left=left, color=ENDING_COLORS[e], label=ENDING_NAMES[e])
+            left += share
+    ax.set_yticks(np.arange(len(rows)), [R.method_label(m, labels) for m in rows], fontsize=9)
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("% of routes (pooled over seeds)")
+    ax.legend(fontsize=8, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
+    fig.suptitle(f"{suite}: how the routes end (a time-out or Block within 3 m of a collision ends at what "
+                 "the ego hit)", fontsize=10, y=0.995)
+    fig.tight_layout()
+    return save(fig, out_base, header)
+
+
 def learning_runs(res: R.Results) -> dict:
     """method -> [(seed, run directory)] of the runs read that have a curves.csv."""
     out: dict = {}
@@ -460,10 +490,11 @@ def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv, CARLA .json")
     parser.add_argument("--kind", default="all",
                         choices=("all", "infractions", "scores", "weather", "robustness", "abilities",
-                                 "learning", "datasize"),
+                                 "endings", "learning", "datasize"),
                         help="robustness: DS per corruption from the runs' corrupted evaluations; "
                              "abilities: success rate per ability from the scenario outcomes of the route "
-                             "records (with all: each drawn when there are any); datasize: DS against "
+                             "records (with all: each drawn when there are any); endings: how the routes "
+                             "end, from the route records; datasize: DS against "
                              "world.train_routes, for methods run at two sizes or more")
     parser.add_argument("--suite", default="longest6")
     parser.add_argument("--method", default="spatial", help="method of the weather plot (default: spatial)")
@@ -503,6 +534,13 @@ def _plots(res, args, labels, header) -> list[Path]:
             if args.kind == "abilities":
                 raise
             print(f"ablate plot: skipping the abilities plot: {e}", file=sys.stderr)
+    if args.kind in ("all", "endings"):
+        try:
+            written += plot_endings(res, suite, out / f"endings_{suite}", methods, labels, header)
+        except ValueError as e:
+            if args.kind == "endings":
+                raise
+            print(f"ablate plot: skipping the endings plot: {e}", file=sys.stderr)
     if args.kind in ("all", "learning"):
         written += _learning(res, out, labels or {}, header)
     # with all, drawn only where runs differ in size: most sources have one size

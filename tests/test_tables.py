@@ -156,3 +156,10 @@ def test_table_endings_shares_every_route_once(tmp_path, capsys):
     assert rows and all(abs(sum(map(float, r[1:-1])) - 100.0) < 0.5 for r in rows)
     assert main(["table", str(root), "--endings", "--no-header"]) == 0
     assert "\\label{tab:endings}" in capsys.readouterr().out
+
+
+def test_plot_endings_stacks_every_route(tmp_path):
+    root = make_results(tmp_path)
+    assert main(["plot", str(root), "--kind", "endings", "--out-dir", str(tmp_path / "p")]) == 0
+    assert (tmp_path / "p" / "endings_longest6.png").stat().st_size > 5000
+    assert (tmp_path / "p" / "endings_longest6.pdf").is_file()
