@@ -191,6 +191,11 @@ class WorldConfig:
                                             "get it; ahead = the dense route's point 20 m ahead (before "
                                             "the field existed)", choices=("route_points", "ahead"),
                             legacy="ahead")
+    hit_pedestrians: str = opt("stand", "what a pedestrian the ego hits does under v2's solid contacts: "
+                                        "stand = stops walking and stays, drawn and solid; fall = lies "
+                                        "down, not drawn and not hit again, as a walker dies in CARLA "
+                                        "(v1 always); an evaluation setting, the data is driven with "
+                                        "stand", stage="evaluate", choices=("stand", "fall"))
 
 
 @dataclass

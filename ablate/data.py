@@ -42,7 +42,7 @@ from ablate import lights
 from ablate.config import WAYPOINT_DT
 from ablate.dataset import DataError, load_manifest, verify_shard, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
-from ablate.identity import dataset_dir, dataset_spec
+from ablate.identity import as_collected, dataset_dir, dataset_spec
 from ablate.sim.sensors import BEV_CLIP
 
 # ---------------------------------------------------------------------------------------------
@@ -113,7 +113,7 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     frame_every = max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
     perturb = Perturbations(cfg.data, seed, sim_hz)
     frames = RouteFrames(root, rid, cfg, perturb)
-    env = DrivingEnv(route, cfg, sensors=True, seed=seed)
+    env = DrivingEnv(route, as_collected(cfg), sensors=True, seed=seed)
     t0, n_steps, status = time.time(), 0, "Completed"
     try:
         obs, info = env.reset(seed=seed)

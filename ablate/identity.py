@@ -89,6 +89,15 @@ def dataset_spec(cfg) -> dict:
             **({"path_points": int(cfg.model.path_points)} if cfg.model.path_points else {})}
 
 
+def as_collected(cfg):
+    """cfg as a dataset is driven: the world's evaluation settings (e.g. `hit_pedestrians`),
+    which the dataset key leaves out, at their defaults."""
+    defaults = C.WorldConfig()
+    names = C.keys_where(lambda m: m["stage"] == "evaluate", "world")
+    world = dataclasses.replace(cfg.world, **{k: getattr(defaults, k) for k in names})
+    return dataclasses.replace(cfg, world=world)
+
+
 def dataset_key(cfg) -> str:
     return short_hash(dataset_spec(cfg), 10)
 

@@ -32,7 +32,7 @@ from ablate.config import WAYPOINT_DT
 from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
 from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
-from ablate.identity import dataset_dir, dataset_key, short_hash
+from ablate.identity import as_collected, dataset_dir, dataset_key, short_hash
 from ablate.lights import light_label
 
 ONPOLICY_VERSION = 1
@@ -76,7 +76,7 @@ def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None
     seed, frame_every = collection_seed(rid), max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
     wp_step, T = max(1, int(round(WAYPOINT_DT * sim_hz))), int(cfg.model.n_waypoints)
     agent, _ = make_agent(ckpt, cfg)
-    env = DrivingEnv(route, cfg, sensors=True, seed=seed)
+    env = DrivingEnv(route, as_collected(cfg), sensors=True, seed=seed)
     t0, n, status, frames, shards, unlabelled = time.time(), 0, "Completed", [], [], 0
     try:
         obs, info = env.reset(seed=seed)

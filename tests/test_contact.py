@@ -7,7 +7,7 @@ import pytest
 from ablate import config as C
 from ablate.sim import env as E
 from ablate.sim import suites
-from ablate.sim.actors import StaticObstacle, TrafficVehicle
+from ablate.sim.actors import Pedestrian, StaticObstacle, TrafficVehicle
 from ablate.sim.scene import GREEN, POLE, RED
 from ablate.sim.scoring import AgentBlockedTest
 
@@ -93,6 +93,32 @@ def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what):
     t_contact = rec.events[0].t                               # blocked 180 s after the contact stop
     assert t_contact - 0.2 < rec.duration_s - AgentBlockedTest.MAX_TIME < t_contact + 0.5
     assert front_gap(env, ob) > -1e-6
+
+
+def put_pedestrian(env, d=12.0):
+    """A pedestrian standing on the ego's path (a crossing that has not started)."""
+    at = ahead(env, d)
+    side = np.array([-np.sin(env.ego.heading), np.cos(env.ego.heading)])
+    ped = Pedestrian([at, at + 6.0 * side], 1.3, 777, env.rng, wait=1e9)
+    env.actors.peds.append(ped)
+    env.actors._rebuild(env.ego)
+    return ped
+
+
+@pytest.mark.parametrize("rule", ["stand", "fall"])
+def test_a_hit_pedestrian_stands_and_pins_the_ego_or_falls_and_is_passed_over(rule):
+    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "hit_pedestrians": rule}}))
+    place_on_route(env, 20.0, speed=5.0)
+    ped = put_pedestrian(env)
+    start = env.ego.position.copy()
+    info = drive(env, FULL_THROTTLE, 200.0)
+    rec = info["record"]
+    assert [e.kind for e in rec.events if e.kind == "Ped"] == ["Ped"] and ped.hit and not ped.walking
+    drawn = 777 in {int(i) for i in env._scene_boxes().actor_id}
+    if rule == "stand":                                       # solid: pinned where it hit, then Block
+        assert rec.status == "Failed - Block" and np.hypot(*(env.ego.position - start)) < 13.0 and drawn
+    else:                                                     # lies down: not drawn, driven over
+        assert rec.status != "Failed - Block" and np.hypot(*(env.ego.position - start)) > 30.0 and not drawn
 
 
 def test_v1_drives_through_the_same_cone():

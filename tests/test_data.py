@@ -87,6 +87,10 @@ def test_cache_key_ignores_workers_but_not_content():
     assert identity.dataset_key(C.preset("tiny", {"fusion": "late", "seed": 3})) == key
     assert identity.dataset_key(C.preset("tiny", {"data": {"frame_hz": 4.0}})) != key
     assert identity.dataset_key(C.preset("tiny", {"model": {"n_waypoints": 6}})) != key
+    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall"}})   # an evaluation setting:
+    assert identity.dataset_key(falls) == key                            # the data is driven without it
+    assert identity.as_collected(falls).world.hit_pedestrians == "stand"
+    assert identity.as_collected(falls).data == falls.data
 
 
 def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):

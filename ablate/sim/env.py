@@ -138,7 +138,7 @@ class Rules:
     check_off_route: Callable[["DrivingEnv"], None]
     deviated: Callable[["DrivingEnv", float], bool]
     min_off_route_m: float
-    solid_contacts: bool        # no driving through anything; hit pedestrians stay standing
+    solid_contacts: bool        # no driving through anything (hit pedestrians: world.hit_pedestrians)
 
 
 def rules_for(version: str) -> Rules:
@@ -161,6 +161,8 @@ class DrivingEnv(gym.Env):
         self.init_seed = seed       # the constructor's seed: the first reset's (None = 0)
         self._seeded = False
         self.rules = rules_for(cfg.world.suite_version)
+        # a hit pedestrian lies down (not drawn, passed over) unless solid contacts keep it standing
+        self.peds_fall = not self.rules.solid_contacts or cfg.world.hit_pedestrians == "fall"
         self.world = get_world(route.map_name, route.map_seed)
         self.route = _route_for(route)
         obs = {"target_point": spaces.Box(-1e3, 1e3, (2,), np.float32),
@@ -330,7 +332,7 @@ class DrivingEnv(gym.Env):
 
     def _contacts(self) -> list:
         """(object, is map layout) of everything the ego's box overlaps: actors, then the map's
-        poles and railings. Hit pedestrians lie down and are passed over unless contacts are solid."""
+        poles and railings. Hit pedestrians that fall (`peds_fall`) are passed over."""
         e = self.ego
         esize = (e.LENGTH, e.WIDTH)
         hits = []
@@ -348,8 +350,7 @@ class DrivingEnv(gym.Env):
         return hits
 
     def _lying_down(self, o) -> bool:
-        return (not self.rules.solid_contacts and isinstance(o, Pedestrian) and getattr(o, "done", False)
-                and getattr(o, "hit", False))
+        return self.peds_fall and isinstance(o, Pedestrian) and getattr(o, "hit", False)
 
     # ------------------------------------------------------------------ events
     def _front(self):
@@ -523,15 +524,14 @@ class DrivingEnv(gym.Env):
                      daylight=self.spec_route.daylight, t=float(self.t))
 
     def _scene_boxes(self) -> Boxes:
-        """Actors (hit pedestrians lie down: not drawn) and fixed boxes within SCENE_RANGE_M."""
+        """Actors (fallen pedestrians are not drawn) and fixed boxes within SCENE_RANGE_M."""
         e = self.ego
         objs = self.actors.grid.query(e.position, SCENE_RANGE_M)
         fixed = []
         if len(self._fixed):
             d = np.hypot(*(self._fixed_xy - e.position[None]).T)
             fixed = [self._fixed[k] for k in np.nonzero(d < SCENE_RANGE_M + self._fixed_r)[0]]
-        objs = [o for o in objs if not (isinstance(o, Pedestrian) and getattr(o, "hit", False)
-                                        and not self.rules.solid_contacts)] + fixed
+        objs = [o for o in objs if not self._lying_down(o)] + fixed
         n = len(objs)
         if not n:
             return Boxes.empty()
