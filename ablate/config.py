@@ -483,6 +483,9 @@ def _check_across_fields(cfg: RunConfig) -> None:
     if cfg.model.aux_light > 0 and not cfg.data.light_labels:
         raise ConfigError("config key 'model.aux_light': the light loss needs frames with light labels; "
                           "set data.light_labels=true as well (its dataset is collected apart)")
+    if cfg.world.hit_pedestrians == "fall" and cfg.world.suite_version == "v1":
+        raise ConfigError("config key 'world.hit_pedestrians': 'fall' is for v2's solid contacts; "
+                          "on v1 a hit pedestrian always lies down")
 
 
 # ---------------------------------------------------------------------------------------------

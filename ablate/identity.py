@@ -90,11 +90,9 @@ def dataset_spec(cfg) -> dict:
 
 
 def as_collected(cfg):
-    """cfg as a dataset is driven: the world's evaluation settings (e.g. `hit_pedestrians`),
-    which the dataset key leaves out, at their defaults."""
-    defaults = C.WorldConfig()
-    names = C.keys_where(lambda m: m["stage"] == "evaluate", "world")
-    world = dataclasses.replace(cfg.world, **{k: getattr(defaults, k) for k in names})
+    """cfg as a dataset is driven: `world.hit_pedestrians`, an evaluation setting the dataset
+    key leaves out, at its default."""
+    world = dataclasses.replace(cfg.world, hit_pedestrians=C.WorldConfig().hit_pedestrians)
     return dataclasses.replace(cfg, world=world)
 
 

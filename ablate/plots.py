@@ -360,7 +360,7 @@ ENDING_COLORS = {"completed": "#4daf4a", "deviated": "#ff9f1c", "at_static": "#8
 def plot_endings(res: R.Results, suite: str, out_base, methods=None, labels=None, header=None) -> list[Path]:
     """One stacked bar per method: the % of its routes by how they end (`ablate table --endings`)."""
     from ablate import summary as S
-    from ablate.sim.scoring import ENDING_NAMES, ENDINGS
+    from ablate.sim.scoring import ENDING_NAMES, ENDINGS, PINNED_M
     frame = S.ending_frame(res, suite, methods)
     rows = list(frame.index)[::-1]                      # the first method on top
     fig, ax = plt.subplots(figsize=(9, 0.38 * len(rows) + 1.6))
@@ -374,8 +374,8 @@ def plot_endings(res: R.Results, suite: str, out_base, methods=None, labels=None
     ax.set_xlim(0, 100)
     ax.set_xlabel("% of routes (pooled over seeds)")
     ax.legend(fontsize=8, ncol=4, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
-    fig.suptitle(f"{suite}: how the routes end (a time-out or Block within 3 m of a collision ends at what "
-                 "the ego hit)", fontsize=10, y=0.995)
+    fig.suptitle(f"{suite}: how the routes end (a time-out or Block within {PINNED_M:g} m of a collision "
+                 "ends beside what the ego hit)", fontsize=10, y=0.995)
     fig.tight_layout()
     return save(fig, out_base, header)
 

@@ -7,9 +7,9 @@ Two frames, used by `ablate.tables` and `ablate.plots`:
 * **routes frame** — one row per (run, suite, route): ``run, method, seed, suite, route_id,
   map_name, weather, daylight, length_m, completion, status, duration_s, DS, RC, IS``, the
   eight infraction *counts* (``OR`` = number of off-route episodes), ``off_route_m``,
-  ``km_driven``, and per ability (``ablate.sim.scoring.ABILITIES``) ``n_<ability>`` (scenario
-  instances attempted) and ``ok_<ability>`` (of them passed); NaN for records made before
-  scenario outcomes were recorded.
+  ``km_driven``, ``ending`` (``ablate.sim.scoring.route_ending``; NaN for CARLA files), and per
+  ability (``ablate.sim.scoring.ABILITIES``) ``n_<ability>`` (scenario instances attempted) and
+  ``ok_<ability>`` (of them passed); NaN for records made before scenario outcomes were recorded.
 
 ``method`` identifies a configuration independent of its seed: the fusion name, plus
 ``,pos_enc=...`` / ``,sensor_enc=...`` when an encoding differs from the fusion's default, plus

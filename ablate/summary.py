@@ -1,6 +1,6 @@
 """The per-method numbers behind the robustness, ability and ending tables and plots (`ablate
-table --robustness / --abilities / --endings`, `ablate plot --kind robustness / abilities`):
-which evaluations are corrupted versions of which run, and the cells of each frame."""
+table --robustness / --abilities / --endings`, `ablate plot --kind robustness / abilities /
+endings`): which evaluations are corrupted versions of which run, and the cells of each frame."""
 
 from __future__ import annotations
 

@@ -347,7 +347,7 @@ def render_endings(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1,
             + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
     names = [ENDING_NAMES[e] for e in kinds] + ["routes (seeds)"]
     note = (f"how the routes end on {suite}, % of each method's routes pooled over seeds; a time-out "
-            f"or Block within {PINNED_M:g} m of a collision ends at what the ego hit")
+            f"or Block within {PINNED_M:g} m of a collision ends beside what the ego hit")
     if md:
         return _robust_markdown(names, body, note, False, header_comment, "Endings")
     return _robust_latex(names, body, note, False, header_comment, "Endings", "tab:endings")
@@ -392,13 +392,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", default=None, metavar="REFERENCE",
                         help="also print seed-aware paired comparisons of every row against REFERENCE "
                              "(needs per-route records) to stderr")
-    parser.add_argument("--robustness", action="store_true",
+    kind = parser.add_mutually_exclusive_group()
+    kind.add_argument("--robustness", action="store_true",
                         help="DS per corruption per method: each run's clean evaluation and its corrupted "
                              "evaluations in <run>/eval/ (docs/robustness.md)")
-    parser.add_argument("--abilities", action="store_true",
+    kind.add_argument("--abilities", action="store_true",
                         help="success rate per ability (scenario families) per method, with seed-aware "
                              "intervals and the number of instances (docs/benchmark.md, Abilities)")
-    parser.add_argument("--endings", action="store_true",
+    kind.add_argument("--endings", action="store_true",
                         help="%% of each method's routes by how they end: completed, deviated, stopped "
                              "for good at what the ego hit, or elsewhere (needs per-route records)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
@@ -411,16 +412,21 @@ def _methods(text: str | None) -> list[str] | None:
     return [R.canonical_method(x.strip()) for x in text.split(";") if x.strip()]
 
 
+def _share_digits(digits: int) -> int:
+    """Decimals of a % cell: 1 unless --digits was set away from the score tables' 2."""
+    return 1 if digits == 2 else digits
+
+
 def _table_text(args, sources, warnings) -> str:
     header = None if args.no_header else header_line(args._argv)
     if getattr(args, "abilities", False):
         return abilities_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
-                               labels=parse_labels(args.label), digits=1 if args.digits == 2 else args.digits,
+                               labels=parse_labels(args.label), digits=_share_digits(args.digits),
                                confidence=args.confidence, n_resamples=args.n_resamples,
                                header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "endings", False):
         return endings_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
-                             labels=parse_labels(args.label), digits=1 if args.digits == 2 else args.digits,
+                             labels=parse_labels(args.label), digits=_share_digits(args.digits),
                              header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "robustness", False):
         return robustness_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),

@@ -121,6 +121,17 @@ def test_a_hit_pedestrian_stands_and_pins_the_ego_or_falls_and_is_passed_over(ru
         assert rec.status != "Failed - Block" and np.hypot(*(env.ego.position - start)) > 30.0 and not drawn
 
 
+def test_v1_passes_over_a_hit_pedestrian_and_refuses_the_v2_rule():
+    env = make(V1)
+    place_on_route(env, 20.0, speed=5.0)
+    ped = put_pedestrian(env)
+    start = env.ego.position.copy()
+    drive(env, FULL_THROTTLE, 10.0)
+    assert ped.hit and env._lying_down(ped) and np.hypot(*(env.ego.position - start)) > 30.0
+    with pytest.raises(C.ConfigError, match="hit_pedestrians"):
+        C.preset("tiny", {"world": {"suite_version": "v1", "hit_pedestrians": "fall"}})
+
+
 def test_v1_drives_through_the_same_cone():
     env = make(V1)
     place_on_route(env, 20.0, speed=5.0)

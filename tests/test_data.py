@@ -90,7 +90,31 @@ def test_cache_key_ignores_workers_but_not_content():
     falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall"}})   # an evaluation setting:
     assert identity.dataset_key(falls) == key                            # the data is driven without it
     assert identity.as_collected(falls).world.hit_pedestrians == "stand"
-    assert identity.as_collected(falls).data == falls.data
+
+
+def test_collection_drives_with_the_default_pedestrian_rule(tmp_path, monkeypatch):
+    """`world.hit_pedestrians` is an evaluation setting: the expert's and the on-policy data are
+    driven without it, as the dataset key says."""
+    from ablate import evaluate, onpolicy
+    from ablate.sim import env as E
+    from ablate.sim.suites import get_suite
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(route, cfg, **kw):
+        seen.append(cfg.world.hit_pedestrians)
+        raise Stop
+    monkeypatch.setattr(E, "DrivingEnv", spy)
+    monkeypatch.setattr(evaluate, "make_agent", lambda ckpt, cfg: (None, None))
+    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall"}})
+    route = next(iter(get_suite("train", falls.world)))
+    with pytest.raises(Stop):
+        data.collect_route(falls, route, tmp_path / "d")
+    with pytest.raises(Stop):
+        onpolicy.drive_route(falls, tmp_path / "none.pt", route, tmp_path / "o")
+    assert seen == ["stand", "stand"]
 
 
 def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):

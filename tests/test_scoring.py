@@ -286,6 +286,9 @@ def test_a_route_stopped_for_good_ends_at_what_the_ego_hit_there():
     assert ending("Failed - Block", pole, Event("Block", 190.0, 5.5, 7.0)) == "at_static"
     hit_car = Event("Veh", 50.0, 40.0, 5.0, 7)
     assert ending("Failed - TO", pole, hit_car, Event("TO", 240.0, 41.0, 6.0)) == "at_vehicle"
+    hit_ped = Event("Ped", 60.0, 40.5, 5.0, 8)                 # two contacts beside the end: the last
+    assert ending("Failed - TO", hit_car, hit_ped, Event("TO", 240.0, 41.0, 6.0)) == "at_pedestrian"
+    assert ending("Failed - TO") == "no_contact"               # a record without the TO event
     assert ending("Failed - TO", pole, Event("TO", 240.0, 5.0 + PINNED_M + 0.1, 5.0)) == "no_contact"
     assert ending("Failed - Agent error: ValueError: boom") == "error"
     assert set(ENDING_NAMES) == set(ENDINGS)

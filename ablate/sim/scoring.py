@@ -45,18 +45,13 @@ ABILITY_NAMES = {"traffic_signs": "Traffic signs", "give_way": "Give way",
 NOT_ATTEMPTED = ("not_reached", "not_executed", "unfinished")
 SUCCESS = "success"
 
-#: How a route ends (`route_ending`), in table order: completed, a route deviation, stopped
-#: for good (time-out or Block) where a collision left the ego, by what it hit, stopped for good
-#: with no contact there, or an agent error.
+#: How a route ends (`route_ending`), in table order: completed, a route deviation, a time-out
+#: or Block with the ego beside its last collision, by what that hit, one away from any
+#: collision, or an agent error.
 ENDINGS = ("completed", "deviated", "at_static", "at_vehicle", "at_pedestrian", "no_contact", "error")
 ENDING_NAMES = {"completed": "Completed", "deviated": "Dev", "at_static": "TO/Block at a static",
                 "at_vehicle": "TO/Block at a vehicle", "at_pedestrian": "TO/Block at a pedestrian",
-                "no_contact": "TO/Block, no contact", "error": "Agent error"}
-_CONTACT_ENDINGS = {"Stat": "at_static", "Veh": "at_vehicle", "Ped": "at_pedestrian"}
-#: A route's end this close to a collision's position ends at that contact: CollisionTest
-#: keeps a pinned ego within 3 m of the collision it registered.
-PINNED_M = 3.0
-
+                "no_contact": "TO/Block elsewhere", "error": "Agent error"}
 #: Column names of the infraction rates, in the order of the paper's Table I.
 RATE_KEYS = KINDS
 
@@ -462,18 +457,24 @@ def score_route(rec: RouteRecord) -> dict:
     return {"DS": max(rc * is_, 0.0), "RC": rc, "IS": is_}
 
 
+_STATUS_ENDINGS = {"Completed": "completed", "Failed - Dev": "deviated"}
+_CONTACT_ENDINGS = {"Stat": "at_static", "Veh": "at_vehicle", "Ped": "at_pedestrian"}
+#: A time-out or Block this close to a collision ends beside it: the radius within which
+#: CollisionTest takes the ego to be still at a collision it registered.
+PINNED_M = CollisionTest.MIN_AREA
+
+
 def route_ending(rec: RouteRecord) -> str:
-    """How a route ended, one of ENDINGS. A time-out or Block whose event lies within PINNED_M
-    of a collision ends at that contact (the last such one): what the ego hit and stood at."""
-    if rec.status == "Completed":
-        return "completed"
-    if rec.status == "Failed - Dev":
-        return "deviated"
-    end = next((e for e in reversed(rec.events) if e.kind in ("TO", "Block")), None)
-    if end is None:
+    """How a route ended, one of ENDINGS, read from its status. A time-out or Block whose event
+    lies within PINNED_M of a collision ends beside the last such one (how long the ego stood
+    there is not asked: a time-out may come soon after the hit)."""
+    if rec.status.startswith("Failed - Agent error"):
         return "error"
-    hits = [e for e in rec.events if e.kind in _CONTACT_ENDINGS
-            and np.hypot(e.x - end.x, e.y - end.y) <= PINNED_M]
+    if rec.status in _STATUS_ENDINGS:
+        return _STATUS_ENDINGS[rec.status]
+    end = next((e for e in reversed(rec.events) if e.kind in ("TO", "Block")), None)
+    hits = [] if end is None else [e for e in rec.events if e.kind in _CONTACT_ENDINGS
+                                   and np.hypot(e.x - end.x, e.y - end.y) <= PINNED_M]
     return _CONTACT_ENDINGS[hits[-1].kind] if hits else "no_contact"
 
 
