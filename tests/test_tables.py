@@ -158,8 +158,19 @@ def test_table_endings_shares_every_route_once(tmp_path, capsys):
     assert "\\label{tab:endings}" in capsys.readouterr().out
 
 
-def test_plot_endings_stacks_every_route(tmp_path):
+def test_plot_endings_stacks_every_route(tmp_path, monkeypatch):
+    from ablate import plots as P
+    from ablate import results as R
     root = make_results(tmp_path)
     assert main(["plot", str(root), "--kind", "endings", "--out-dir", str(tmp_path / "p")]) == 0
-    assert (tmp_path / "p" / "endings_longest6.png").stat().st_size > 5000
     assert (tmp_path / "p" / "endings_longest6.pdf").is_file()
+    figs = []
+    monkeypatch.setattr(P, "save", lambda fig, out_base, header=None: figs.append(fig) or [])
+    res = R.load_sources([root], suite="longest6")
+    P.plot_endings(res, "longest6", tmp_path / "q")
+    bars = figs[0].axes[0].patches
+    per_row = {}
+    for b in bars:
+        per_row[round(b.get_y(), 3)] = per_row.get(round(b.get_y(), 3), 0.0) + b.get_width()
+    assert len(per_row) == len(res.methods("longest6"))
+    assert all(abs(total - 100.0) < 1e-6 for total in per_row.values())     # every route once
