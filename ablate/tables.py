@@ -20,8 +20,8 @@ families grouped as in docs/benchmark.md, "Abilities"), pooled over seeds (passe
 with the same seed-aware interval and the number of attempted instances (`abilities_table`).
 
 `--endings`: per method, the % of its routes (pooled over seeds) by how they end: completed,
-deviated, stopped for good (time-out or Block) where a collision left the ego, by what it hit,
-stopped for good elsewhere (`ablate.sim.scoring.route_ending`; `endings_table`).
+deviated, a time-out or Block within `PINNED_M` of a collision (by what the last such one hit),
+one elsewhere, an agent error (`ablate.sim.scoring.route_ending`; `endings_table`).
 """
 
 from __future__ import annotations
@@ -292,6 +292,17 @@ def robustness_table(sources, suite="longest6", *, fmt="markdown", rows=None, la
 
 
 # --------------------------------------------------------------------------- abilities
+def _load_suite(sources, suite: str, allow_mixed: bool, warnings) -> R.Results:
+    """The sources' results of `suite`, their warnings appended to `warnings`; ValueError when
+    they hold none (the per-route tables: abilities, endings)."""
+    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
+    if warnings is not None:
+        warnings += res.warnings
+    if res.runs.empty or suite not in set(res.runs["suite"]):
+        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    return res
+
+
 def _ability_cell(frame, m, a, digits, md: bool) -> str:
     n = int(frame.at[m, f"{a}_n"])
     if not n:
@@ -325,11 +336,7 @@ def abilities_table(sources, suite="longest6", *, fmt="markdown", rows=None, lab
                     confidence=0.95, n_resamples=2000, header_comment=None, allow_mixed=False,
                     warnings=None) -> str:
     """Load sources and render the success rate per ability per method (`ablate table --abilities`)."""
-    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
-    if warnings is not None:
-        warnings += res.warnings
-    if res.runs.empty or suite not in set(res.runs["suite"]):
-        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    res = _load_suite(sources, suite, allow_mixed, warnings)
     frame = ability_frame(res, suite, rows, confidence, n_resamples)
     return render_abilities(frame, suite, fmt=fmt, digits=digits, labels=labels,
                             header_comment=header_comment)
@@ -356,11 +363,7 @@ def render_endings(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1,
 def endings_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
                   header_comment=None, allow_mixed=False, warnings=None) -> str:
     """Load sources and render how each method's routes end (`ablate table --endings`)."""
-    res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
-    if warnings is not None:
-        warnings += res.warnings
-    if res.runs.empty or suite not in set(res.runs["suite"]):
-        raise ValueError(f"no results for suite {suite!r} in {', '.join(map(str, sources))}")
+    res = _load_suite(sources, suite, allow_mixed, warnings)
     return render_endings(ending_frame(res, suite, rows), suite, fmt=fmt, digits=digits, labels=labels,
                           header_comment=header_comment)
 
@@ -394,14 +397,14 @@ def add_arguments(parser) -> None:
                              "(needs per-route records) to stderr")
     kind = parser.add_mutually_exclusive_group()
     kind.add_argument("--robustness", action="store_true",
-                        help="DS per corruption per method: each run's clean evaluation and its corrupted "
-                             "evaluations in <run>/eval/ (docs/robustness.md)")
+                      help="DS per corruption per method: each run's clean evaluation and its corrupted "
+                           "evaluations in <run>/eval/ (docs/robustness.md)")
     kind.add_argument("--abilities", action="store_true",
-                        help="success rate per ability (scenario families) per method, with seed-aware "
-                             "intervals and the number of instances (docs/benchmark.md, Abilities)")
+                      help="success rate per ability (scenario families) per method, with seed-aware "
+                           "intervals and the number of instances (docs/benchmark.md, Abilities)")
     kind.add_argument("--endings", action="store_true",
-                        help="%% of each method's routes by how they end: completed, deviated, stopped "
-                             "for good at what the ego hit, or elsewhere (needs per-route records)")
+                      help="%% of each method's routes by how they end: completed, deviated, a time-out or "
+                           "Block beside what the ego hit last, or elsewhere (needs per-route records)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
 
