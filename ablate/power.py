@@ -3,8 +3,9 @@
 From existing runs (``ablate.results.load_sources``): the variance components of a metric per
 method and per paired difference against the reference, the smallest paired difference the
 seed-aware test (``ablate.stats.paired_test``) detects at the requested power with the present
-seeds x routes x repeats, a grid of detectable differences for other designs, and the fewest
-seeds per repeat count that reach ``--delta``. The model is in ``docs/statistics.md``.
+seeds x routes x repeats, a grid of detectable differences for other designs (``--routes``: also
+for suites of other sizes, drawn like the suite's own routes), and the fewest seeds per repeat
+count that reach ``--delta``. The model is in ``docs/statistics.md``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from ablate import stats as S
 
 GRID_SEEDS = (2, 3, 5, 8, 10, 20, 25)   # 25: the reference study (ablate.sweep.REFERENCE_SEEDS)
+STUDY_SEEDS = GRID_SEEDS[-1]            # each comparison is also projected to the study's seeds
 
 
 def add_arguments(parser) -> None:
@@ -32,6 +34,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--alpha", type=float, default=0.05, help="two-sided level (default 0.05)")
     parser.add_argument("--power", type=float, default=0.8, help="power (default 0.8)")
     parser.add_argument("--repeats", default="1,2,4,8", help="repeat counts to consider (default 1,2,4,8)")
+    parser.add_argument("--routes", default="",
+                        help="route counts to project the grid and --delta to, e.g. 36,54,72: a suite of "
+                             "that many routes like these (default: the suite's own count)")
     parser.add_argument("--max-seeds", type=int, default=20, help="most seeds considered (default 20)")
     parser.add_argument("--repeat-share", type=float, default=0.0,
                         help="without repeat data: share of the residual taken as evaluation noise "
@@ -74,9 +79,12 @@ def pair_rows(routes, suite, metric, reference, design_of, alpha, power, seeds) 
         row["pair_resid_sd"] = _finite(math.sqrt(comp.pair_resid_var))
         if S.estimated(comp) and min(a.shape[0], b.shape[0]) > 1:
             comps.append(comp)
-            row["detectable"] = S.detectable_difference(comp, design_of(a, b), alpha, power)
+            present = design_of(a, b)
+            row["detectable"] = S.detectable_difference(comp, present, alpha, power)
+            row["detectable_at_study_seeds"] = S.detectable_difference(
+                comp, S.Design(STUDY_SEEDS, present.n_routes, present.n_repeats), alpha, power)
         else:
-            row["detectable"] = None
+            row["detectable"] = row["detectable_at_study_seeds"] = None
             row["note"] = S.ONE_SEED
         rows.append(row)
     return rows, comps
@@ -88,7 +96,7 @@ def suite_report(routes, suite, args) -> dict:
                          f"(available: {', '.join(sorted(set(routes['suite']))) or 'none'})")
     if not ((routes["suite"] == suite) & (routes["method"] == args.reference)).any():
         raise ValueError(f"reference {args.reference!r} has no per-route records on {suite!r}")
-    repeats = [int(k) for k in str(args.repeats).split(",") if k.strip()]
+    repeats = _counts(args.repeats, "--repeats")
 
     def design_of(a, b):
         return S.Design(min(a.shape[0], b.shape[0]), a.shape[1], min(a.shape[2], b.shape[2]))
@@ -113,14 +121,29 @@ def suite_report(routes, suite, args) -> dict:
                       "detectable": S.detectable_difference(pool, present, args.alpha, args.power),
                       "detectable_known_variance": S.detectable_difference(pool, present, args.alpha,
                                                                            args.power, "normal")}
-    out["grid"] = [{"seeds": s, "repeats": k, "detectable": S.detectable_difference(
-        pool, S.Design(s, present.n_routes, k), args.alpha, args.power)} for s in GRID_SEEDS for k in repeats]
+    route_counts = _counts(args.routes, "--routes") or [present.n_routes]
+    designs = [S.Design(s, r, k) for r in route_counts for s in GRID_SEEDS for k in repeats]
+    out["grid"] = [{"routes": d.n_routes, "seeds": d.n_seeds, "repeats": d.n_repeats,
+                    "detectable": S.detectable_difference(pool, d, args.alpha, args.power)} for d in designs]
     if args.delta is not None:
-        reach = S.designs_reaching(args.delta, pool, present.n_routes, range(2, args.max_seeds + 1), repeats,
-                                   args.alpha, args.power)
+        seeds = range(2, args.max_seeds + 1)
+        reach = [S.designs_reaching(args.delta, pool, r, seeds, repeats, args.alpha, args.power)
+                 for r in route_counts]
         out["delta"] = args.delta
-        out["reaching"] = [{"seeds": d.n_seeds, "repeats": d.n_repeats, "detectable": v} for d, v in reach]
+        out["reaching"] = [{"routes": d.n_routes, "seeds": d.n_seeds, "repeats": d.n_repeats, "detectable": v}
+                           for found in reach for d, v in found]
     return out
+
+
+def _counts(text: str, flag: str) -> list[int]:
+    """'1,2,4' -> [1, 2, 4]; a count below 1 or not an integer is an error naming the flag."""
+    try:
+        counts = [int(k) for k in str(text).split(",") if k.strip()]
+    except ValueError:
+        raise ValueError(f"{flag} takes comma-separated integers, got {text!r}") from None
+    if any(c < 1 for c in counts):
+        raise ValueError(f"{flag} takes counts >= 1, got {text!r}")
+    return counts
 
 
 def _sd(x) -> str:
@@ -136,9 +159,11 @@ def print_report(r: dict, file=None) -> None:
     for m in r["methods"]:
         p(f"  {m['method']:<34} {m['seeds']:>5} {m['repeats']:>7} {_sd(m['route_sd'])} {_sd(m['seed_sd'])} "
           f"{_sd(m['resid_sd'])} {_sd(m['repeat_sd'])}")
-    p(f"  paired differences vs {r['reference']} (sd)     pairing inter.   seed  resid detectable")
+    p(f"  paired differences vs {r['reference']} (sd)     pairing inter.   seed  resid detectable "
+      f"at {STUDY_SEEDS} seeds")
     for m in r["pairs"]:
-        det = f"{m['detectable']:10.1f}" if m["detectable"] is not None else f"  ({m['note']})"
+        det = (f"  ({m['note']})" if m["detectable"] is None
+               else f"{m['detectable']:10.1f} {m['detectable_at_study_seeds']:12.1f}")
         p(f"  {m['method']:<34} {m['pairing']:>11} {_sd(m['interaction_sd'])} {_sd(m['seed_sd'])} "
           f"{_sd(m['resid_sd'])}{det}")
     if "pooled" not in r:
@@ -153,13 +178,18 @@ def print_report(r: dict, file=None) -> None:
       f"repeat(s): {pr['detectable']:.1f} (t-test; {pr['detectable_known_variance']:.1f} if the variance "
       "were known)")
     repeats = sorted({g["repeats"] for g in r["grid"]})
-    p("  detectable difference by seeds (rows) x repeats (columns): " + " ".join(f"{k:>6}" for k in repeats))
-    for s in GRID_SEEDS:
-        vals = {g["repeats"]: g["detectable"] for g in r["grid"] if g["seeds"] == s}
-        p(f"  {s:>58} " + " ".join(f"{vals[k]:6.1f}" for k in repeats))
+    route_counts = list(dict.fromkeys(g["routes"] for g in r["grid"]))
+    for n in route_counts:
+        where = "" if route_counts == [pr["routes"]] else f", {n} routes"
+        p(f"  detectable difference by seeds (rows) x repeats (columns){where}: "
+          + " ".join(f"{k:>6}" for k in repeats))
+        for s in GRID_SEEDS:
+            vals = {g["repeats"]: g["detectable"] for g in r["grid"] if g["seeds"] == s and g["routes"] == n}
+            p(f"  {s:>58} " + " ".join(f"{vals[k]:6.1f}" for k in repeats))
     if "delta" in r:
-        reach = ", ".join(f"{d['seeds']} seeds x {d['repeats']} repeat(s) ({d['detectable']:.1f})"
-                          for d in r["reaching"]) or "none within the seeds considered"
+        reach = ", ".join(f"{d['seeds']} seeds x {d['routes']} routes x {d['repeats']} repeat(s) "
+                          f"({d['detectable']:.1f})" for d in r["reaching"])
+        reach = reach or "none within the seeds considered"
         p(f"  reaching {r['delta']:g}: {reach}")
 
 

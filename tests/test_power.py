@@ -49,7 +49,35 @@ def test_json_matches_the_statistics(sweep, capsys):
     comp = S.pair_components(routes, "longest6", "transfuser", "spatial")
     assert pairs["transfuser"]["seed_sd"] == pytest.approx(math.sqrt(comp.seed_var))
     assert r["present"]["detectable"] == pytest.approx(S.detectable_difference(comp, S.Design(3, 8)))
+    assert pairs["transfuser"]["detectable_at_study_seeds"] == pytest.approx(
+        S.detectable_difference(comp, S.Design(power.STUDY_SEEDS, 8)))
     assert {g["seeds"] for g in r["grid"]} == set(power.GRID_SEEDS)
+    assert {g["routes"] for g in r["grid"]} == {8}                       # the suite's own count
+
+
+def test_the_projection_is_to_the_reference_study():
+    from ablate.sweep import REFERENCE_SEEDS
+    assert power.STUDY_SEEDS == len(REFERENCE_SEEDS)
+
+
+def test_routes_project_the_grid_and_the_target(sweep, capsys):
+    assert power.main(parse(str(sweep), "--routes", "8,32", "--repeats", "1", "--delta", "60", "--json")) == 0
+    r = json.loads(capsys.readouterr().out)
+    pool = S.DiffComponents(*(r["pooled"][k] ** 2 for k in ("interaction", "seed", "resid")),
+                            repeat_var=np.nan, paired=False)          # the seeds are independent
+    at = {(g["routes"], g["seeds"]): g["detectable"] for g in r["grid"]}
+    assert at[(32, 5)] == pytest.approx(S.detectable_difference(pool, S.Design(5, 32)), rel=1e-6)
+    assert all(at[(32, s)] < at[(8, s)] for s in power.GRID_SEEDS)      # more routes resolve more
+    assert {d["routes"] for d in r["reaching"]} <= {8, 32}
+    assert power.main(parse(str(sweep), "--routes", "8,32", "--repeats", "1")) == 0
+    out = capsys.readouterr().out
+    assert "x repeats (columns), 32 routes:" in out and "x repeats (columns), 8 routes:" in out
+
+
+@pytest.mark.parametrize("flag,value", [("--routes", "many"), ("--routes", "0"), ("--repeats", "1,x")])
+def test_bad_counts_name_their_flag(sweep, capsys, flag, value):
+    assert power.main(parse(str(sweep), flag, value)) == 2
+    assert f"ablate power: error: {flag} takes" in capsys.readouterr().err
 
 
 def test_known_components_are_reported():
