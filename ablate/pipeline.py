@@ -83,12 +83,9 @@ def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log)
     ckpt, out = ck.kept_checkpoint(run_dir, cfg.train.keep), evaluation_dir(run_dir, cfg)
     key = ev.eval_key(cfg, ckpt, suite)
     marker = f"evaluate:{suite}" if out == run_dir else f"evaluate:{out.name}:{suite}"
-    metrics_p = out / "metrics.json"
-    cur = read_json(metrics_p, "run metrics") if metrics_p.exists() else {}
-    if (stages.get(marker, {}).get("key") == key and (out / "routes" / f"{suite}.jsonl").exists()
-            and suite in cur.get("suites", {})):
+    if stages.get(marker, {}).get("key") == key and ev.evaluated(out, cfg, ckpt, suite):
         log(f"[{run_dir.name}] evaluate {suite}: done")
-        return cur["suites"][suite], stages[marker]["s"]
+        return read_json(out / "metrics.json", "run metrics")["suites"][suite], stages[marker]["s"]
     log(f"[{run_dir.name}] evaluate {suite}" + ("" if out == run_dir else f" into {out}"))
     if out != run_dir:
         write_json_atomic(ensure_dir(out) / "config.json", C.to_dict(cfg))
