@@ -1,11 +1,12 @@
-"""`ablate power [SOURCES...] [--suite S] [--delta D] [--reference R] [--json]`: what a sweep resolves.
+"""`ablate power [SOURCES...] [--suite S] [--delta D] [--routes N,...] [--json]`: what a sweep resolves.
 
 From existing runs (``ablate.results.load_sources``): the variance components of a metric per
 method and per paired difference against the reference, the smallest paired difference the
 seed-aware test (``ablate.stats.paired_test``) detects at the requested power with the present
-seeds x routes x repeats, a grid of detectable differences for other designs (``--routes``: also
-for suites of other sizes, drawn like the suite's own routes), and the fewest seeds per repeat
-count that reach ``--delta``. The model is in ``docs/statistics.md``.
+seeds x routes x repeats (and, per comparison, at the reference study's seeds), a grid of
+detectable differences for other designs (``--routes``: also for suites of other sizes, drawn like
+the suite's own routes), and the fewest seeds per repeat count that reach ``--delta``. The model
+is in ``docs/statistics.md``.
 """
 
 from __future__ import annotations
@@ -35,9 +36,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--power", type=float, default=0.8, help="power (default 0.8)")
     parser.add_argument("--repeats", default="1,2,4,8", help="repeat counts to consider (default 1,2,4,8)")
     parser.add_argument("--routes", default="",
-                        help="route counts to project the grid and --delta to, e.g. 36,54,72: a suite of "
-                             "that many routes like these (default: the suite's own count)")
-    parser.add_argument("--max-seeds", type=int, default=20, help="most seeds considered (default 20)")
+                        help="route counts to project the grid and --delta to, besides the suite's own, "
+                             "e.g. 54,72: a suite of that many routes like these")
+    parser.add_argument("--max-seeds", type=int, default=STUDY_SEEDS,
+                        help=f"most seeds --delta considers (default {STUDY_SEEDS})")
     parser.add_argument("--repeat-share", type=float, default=0.0,
                         help="without repeat data: share of the residual taken as evaluation noise "
                              "(default 0: repeats assumed not to help)")
@@ -81,8 +83,9 @@ def pair_rows(routes, suite, metric, reference, design_of, alpha, power, seeds) 
             comps.append(comp)
             present = design_of(a, b)
             row["detectable"] = S.detectable_difference(comp, present, alpha, power)
-            row["detectable_at_study_seeds"] = S.detectable_difference(
-                comp, S.Design(STUDY_SEEDS, present.n_routes, present.n_repeats), alpha, power)
+            row["detectable_at_study_seeds"] = None if present.n_seeds >= STUDY_SEEDS else \
+                S.detectable_difference(comp, S.Design(STUDY_SEEDS, present.n_routes, present.n_repeats),
+                                        alpha, power)
         else:
             row["detectable"] = row["detectable_at_study_seeds"] = None
             row["note"] = S.ONE_SEED
@@ -97,6 +100,7 @@ def suite_report(routes, suite, args) -> dict:
     if not ((routes["suite"] == suite) & (routes["method"] == args.reference)).any():
         raise ValueError(f"reference {args.reference!r} has no per-route records on {suite!r}")
     repeats = _counts(args.repeats, "--repeats")
+    more_routes = _counts(args.routes, "--routes", least=2)        # a design needs 2 routes
 
     def design_of(a, b):
         return S.Design(min(a.shape[0], b.shape[0]), a.shape[1], min(a.shape[2], b.shape[2]))
@@ -121,7 +125,7 @@ def suite_report(routes, suite, args) -> dict:
                       "detectable": S.detectable_difference(pool, present, args.alpha, args.power),
                       "detectable_known_variance": S.detectable_difference(pool, present, args.alpha,
                                                                            args.power, "normal")}
-    route_counts = _counts(args.routes, "--routes") or [present.n_routes]
+    route_counts = list(dict.fromkeys([present.n_routes, *more_routes]))
     designs = [S.Design(s, r, k) for r in route_counts for s in GRID_SEEDS for k in repeats]
     out["grid"] = [{"routes": d.n_routes, "seeds": d.n_seeds, "repeats": d.n_repeats,
                     "detectable": S.detectable_difference(pool, d, args.alpha, args.power)} for d in designs]
@@ -132,17 +136,18 @@ def suite_report(routes, suite, args) -> dict:
         out["delta"] = args.delta
         out["reaching"] = [{"routes": d.n_routes, "seeds": d.n_seeds, "repeats": d.n_repeats, "detectable": v}
                            for found in reach for d, v in found]
+        out["not_reaching_routes"] = [r for r, found in zip(route_counts, reach) if not found]
     return out
 
 
-def _counts(text: str, flag: str) -> list[int]:
-    """'1,2,4' -> [1, 2, 4]; a count below 1 or not an integer is an error naming the flag."""
+def _counts(text: str, flag: str, least: int = 1) -> list[int]:
+    """'1,2,4' -> [1, 2, 4]; a count below `least` or not an integer is an error naming the flag."""
     try:
         counts = [int(k) for k in str(text).split(",") if k.strip()]
     except ValueError:
         raise ValueError(f"{flag} takes comma-separated integers, got {text!r}") from None
-    if any(c < 1 for c in counts):
-        raise ValueError(f"{flag} takes counts >= 1, got {text!r}")
+    if any(c < least for c in counts):
+        raise ValueError(f"{flag} takes counts >= {least}, got {text!r}")
     return counts
 
 
@@ -162,8 +167,9 @@ def print_report(r: dict, file=None) -> None:
     p(f"  paired differences vs {r['reference']} (sd)     pairing inter.   seed  resid detectable "
       f"at {STUDY_SEEDS} seeds")
     for m in r["pairs"]:
-        det = (f"  ({m['note']})" if m["detectable"] is None
-               else f"{m['detectable']:10.1f} {m['detectable_at_study_seeds']:12.1f}")
+        at_study = m["detectable_at_study_seeds"]
+        at_study = f"{'--':>12}" if at_study is None else f"{at_study:12.1f}"
+        det = f"  ({m['note']})" if m["detectable"] is None else f"{m['detectable']:10.1f} {at_study}"
         p(f"  {m['method']:<34} {m['pairing']:>11} {_sd(m['interaction_sd'])} {_sd(m['seed_sd'])} "
           f"{_sd(m['resid_sd'])}{det}")
     if "pooled" not in r:
@@ -189,7 +195,9 @@ def print_report(r: dict, file=None) -> None:
     if "delta" in r:
         reach = ", ".join(f"{d['seeds']} seeds x {d['routes']} routes x {d['repeats']} repeat(s) "
                           f"({d['detectable']:.1f})" for d in r["reaching"])
-        reach = reach or "none within the seeds considered"
+        missed = ", ".join(str(n) for n in r["not_reaching_routes"])
+        missed = missed and f"not with {missed} routes within the seeds considered"
+        reach = "; ".join(x for x in (reach, missed) if x)
         p(f"  reaching {r['delta']:g}: {reach}")
 
 

@@ -60,24 +60,61 @@ def test_the_projection_is_to_the_reference_study():
     assert power.STUDY_SEEDS == len(REFERENCE_SEEDS)
 
 
-def test_routes_project_the_grid_and_the_target(sweep, capsys):
-    assert power.main(parse(str(sweep), "--routes", "8,32", "--repeats", "1", "--delta", "60", "--json")) == 0
-    r = json.loads(capsys.readouterr().out)
+def _three_methods(n_routes=12, n_seeds=4):
+    """spatial and two methods against it: `close` differs from spatial by seed and residual
+    noise only, `wide` also by a route-by-route offset (interaction sd 12)."""
+    rng = np.random.default_rng(3)
+    ref = 50.0 + rng.normal(0, 30, (1, n_routes, 1)) + rng.normal(0, 15, (n_seeds, n_routes, 1))
+
+    def noisy(y):
+        return y + rng.normal(0, 6, (n_seeds, 1, 1)) + rng.normal(0, 15, (n_seeds, n_routes, 1))
+    close = noisy(ref.mean(0, keepdims=True))
+    wide = noisy(ref.mean(0, keepdims=True) + rng.normal(0, 12, (1, n_routes, 1)))
+    return tidy({"spatial": ref, "wide": wide, "close": close})
+
+
+def test_each_comparison_is_projected_from_its_own_components():
+    routes = _three_methods()
+    r = power.suite_report(routes, "longest6", parse())
+    pairs = {p["method"]: p for p in r["pairs"]}
+    for m in ("wide", "close"):
+        comp = S.pair_components(routes, "longest6", m, "spatial")
+        assert pairs[m]["detectable_at_study_seeds"] == pytest.approx(
+            S.detectable_difference(comp, S.Design(power.STUDY_SEEDS, 12)))
+        assert pairs[m]["detectable_at_study_seeds"] < pairs[m]["detectable"]
+    assert pairs["wide"]["detectable_at_study_seeds"] > pairs["close"]["detectable_at_study_seeds"]
+
+
+def test_routes_project_the_grid_and_the_target():
+    r = power.suite_report(_three_methods(), "longest6", parse("--routes", "48,12,48", "--repeats", "1",
+                                                               "--delta", "12", "--max-seeds", "40"))
     pool = S.DiffComponents(*(r["pooled"][k] ** 2 for k in ("interaction", "seed", "resid")),
                             repeat_var=np.nan, paired=False)          # the seeds are independent
+    assert pool.seed_var > 0 and pool.interaction_var > 0
     at = {(g["routes"], g["seeds"]): g["detectable"] for g in r["grid"]}
-    assert at[(32, 5)] == pytest.approx(S.detectable_difference(pool, S.Design(5, 32)), rel=1e-6)
-    assert all(at[(32, s)] < at[(8, s)] for s in power.GRID_SEEDS)      # more routes resolve more
-    assert {d["routes"] for d in r["reaching"]} <= {8, 32}
-    assert power.main(parse(str(sweep), "--routes", "8,32", "--repeats", "1")) == 0
+    assert sorted({n for n, _ in at}) == [12, 48]                        # its own first, each once
+    assert at[(48, 5)] == pytest.approx(S.detectable_difference(pool, S.Design(5, 48)), rel=1e-6)
+    assert all(at[(48, s)] < at[(12, s)] for s in power.GRID_SEEDS)     # more routes resolve more
+    need = {d["routes"]: d["seeds"] for d in r["reaching"]}
+    assert set(need) == {12, 48} and need[48] <= need[12]
+    assert all(d["detectable"] <= 12 for d in r["reaching"])
+
+
+def test_routes_print_a_grid_per_count(sweep, capsys):
+    assert power.main(parse(str(sweep), "--routes", "32", "--repeats", "1", "--delta", "0.1")) == 0
     out = capsys.readouterr().out
     assert "x repeats (columns), 32 routes:" in out and "x repeats (columns), 8 routes:" in out
+    assert "not with 8, 32 routes within the seeds considered" in out
 
 
-@pytest.mark.parametrize("flag,value", [("--routes", "many"), ("--routes", "0"), ("--repeats", "1,x")])
-def test_bad_counts_name_their_flag(sweep, capsys, flag, value):
+@pytest.mark.parametrize("flag,value", [("--routes", "many"), ("--routes", "1"), ("--repeats", "1,x")])
+def test_bad_counts_name_their_flag(sweep, tmp_path, capsys, flag, value):
     assert power.main(parse(str(sweep), flag, value)) == 2
     assert f"ablate power: error: {flag} takes" in capsys.readouterr().err
+    write_run(tmp_path, "spatial", 0, 0.8, suites=(("longest6", 8),))      # power not estimated
+    write_run(tmp_path, "late", 0, 0.6, suites=(("longest6", 8),))
+    assert power.main(parse(str(tmp_path), flag, value)) == 2
+    assert f"{flag} takes" in capsys.readouterr().err
 
 
 def test_known_components_are_reported():
