@@ -564,6 +564,19 @@ def designs_reaching(delta: float, comp: DiffComponents, n_routes: int, seeds=ra
     return out
 
 
+def holm(p_values) -> np.ndarray:
+    """Holm's step-down adjustment of a family of p-values (NaN kept out of the family and
+    returned as NaN): rejecting where the adjusted p <= alpha keeps the family-wise error rate at
+    alpha for any dependence between the tests."""
+    p = np.asarray(p_values, float)
+    out = np.full(p.shape, np.nan)
+    ok = np.flatnonzero(np.isfinite(p))
+    order = ok[np.argsort(p[ok], kind="stable")]
+    steps = (len(order) - np.arange(len(order))) * p[order]
+    out[order] = np.minimum(1.0, np.maximum.accumulate(steps))
+    return out
+
+
 # --------------------------------------------------------------------------- one method
 def method_ci(routes, suite, method, metric="DS", *, confidence=0.95, n_resamples=2000,
               seed=0) -> tuple[float, float, float]:

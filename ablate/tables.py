@@ -33,6 +33,7 @@ from pathlib import Path
 import pandas as pd
 
 from ablate import results as R
+from ablate import stats as S
 from ablate.files import ensure_dir, write_text_atomic
 from ablate.summary import CLEAN, ability_frame, ending_frame, robustness_frame, robustness_results
 from ablate.report import add_source_arguments, default_sources, header_line, parse_labels, run_command, warn
@@ -463,27 +464,38 @@ def main(args) -> int:
     return run_command("table", lambda: _table(args))
 
 
-def _comparison(res, suite, method, reference, metrics) -> str:
-    """"DS +1.23 [-0.50, +2.90] p=0.123; RC ..." of one method against the reference."""
-    parts = []
+def _comparisons(res, suite, method, reference, metrics) -> tuple[dict, str]:
+    """{metric: paired_compare result} of one method against the reference, up to the first metric
+    that cannot be compared, and the test's note (or the error that stopped it)."""
+    out, note = {}, ""
     for k in metrics:
         try:
-            c = R.paired_compare(res.routes, suite, method, reference, k)
+            out[k] = R.paired_compare(res.routes, suite, method, reference, k)
         except ValueError as e:
-            parts.append(f"{k} n/a ({e})")
-            break
-        parts.append(f"{k} {c['diff']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}] p={c['p_value']:.3f}")
-    note = c.get("message") if parts and "n/a" not in parts[-1] else ""
-    return "; ".join(parts) + (f"  ({note})" if note else "")
+            return out, f"{k} n/a ({e})"
+        note = out[k].get("message") or ""
+    return out, note
 
 
 def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, file=None,
                       allow_mixed=False) -> None:
+    """Each row against the reference, metric by metric: the seed-aware t-test's p and its Holm
+    adjustment over the rows compared (one family per metric)."""
     file = file or sys.stderr
     res = R.load_sources(sources, suite=suite, allow_mixed=allow_mixed)
-    methods = rows or res.methods(suite)
+    methods = [m for m in (rows or res.methods(suite)) if m != reference]
+    found = {m: _comparisons(res, suite, m, reference, metrics) for m in methods}
+    holm = {k: dict(zip(methods, S.holm([found[m][0][k]["p_value"] if k in found[m][0] else math.nan
+                                         for m in methods]))) for k in metrics}
     print(f"seed-aware paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI over seeds, "
-          f"routes and repeats], p of the seed-aware t-test; docs/statistics.md):", file=file)
+          f"routes and repeats], p of the seed-aware t-test, holm = p adjusted over the {len(methods)} rows "
+          "compared; docs/statistics.md):", file=file)
     for m in methods:
-        if m != reference:
-            print(f"  {R.method_label(m)}: " + _comparison(res, suite, m, reference, metrics), file=file)
+        done, note = found[m]
+        parts = [f"{k} {c['diff']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}] p={c['p_value']:.3f} "
+                 f"holm={holm[k][m]:.3f}" for k, c in done.items()]
+        if len(done) < len(metrics):
+            parts.append(note)                                        # the error that stopped it
+        elif note:
+            parts[-1] += f"  ({note})"
+        print(f"  {R.method_label(m)}: " + "; ".join(parts), file=file)

@@ -259,3 +259,13 @@ def test_method_ci_and_seed_interval():
     half = sps.t.ppf(0.975, 2) * np.std([40.0, 42.0, 47.0], ddof=1) / math.sqrt(3)
     assert (lo, hi) == pytest.approx((43.0 - half, 43.0 + half))
     assert all(math.isnan(x) for x in S.seed_interval([40.0]))
+
+
+def test_holm_adjusts_step_down_and_keeps_the_family_wise_rate():
+    adj = S.holm([0.01, 0.04, 0.03, np.nan])
+    assert adj[:3] == pytest.approx([0.03, 0.06, 0.06]) and np.isnan(adj[3])   # 3 x, 2 x, then monotone
+    assert S.holm([0.5, 0.9]).tolist() == [1.0, 1.0]
+    rng = np.random.default_rng(0)
+    null = rng.uniform(size=(4000, 8))                                   # 8 true nulls a family
+    assert np.mean([(S.holm(p) <= 0.05).any() for p in null]) <= 0.06    # 0.049 expected, sd 0.0035
+    assert np.mean((null <= 0.05).any(axis=1)) > 0.3                    # what uncorrected tests give

@@ -6,9 +6,11 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _runs import make_results
 
+from ablate import stats as S
 from ablate import tables as T
 from ablate.cli import main
 from ablate.report import command_line, header_line, parse_labels
@@ -100,6 +102,12 @@ def test_compare_prints_paired_tests(tmp_path, capsys):
     assert main(["table", str(tmp_path), "--suite", "town05long", "--compare", "Ours", "--no-header"]) == 0
     err = capsys.readouterr().err
     assert "paired bootstrap vs Ours" in err and "Late Fusion: DS" in err and "p=" in err
+    rows = [line.strip() for line in err.splitlines() if line.startswith("  ")]
+    found = [re.search(r"^(.+?): DS [^;]* p=([\d.]+) holm=([\d.]+)", line) for line in rows]
+    p = np.array([float(f.group(2)) for f in found])
+    holm = np.array([float(f.group(3)) for f in found])
+    assert f"adjusted over the {len(rows)} rows compared" in err and len(rows) >= 2
+    assert holm == pytest.approx(S.holm(p), abs=len(p) * 1e-3)    # the family: the rows printed
 
 
 def _document(tables) -> str:
