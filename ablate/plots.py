@@ -207,8 +207,9 @@ def plot_scores(res: R.Results, suite: str, out_base, methods=None, labels=None,
         xmax = 1.0 if k == "IS" else 100.0
         for yi, v, c in zip(y, vals, colors, strict=True):
             if not np.isnan(v):
+                on_hatch = {"bbox": {"fc": "white", "ec": "none", "pad": 1.0}} if c == "white" else {}
                 ax.text(0.015 * xmax, yi, f"{v:.2f}" if k == "IS" else f"{v:.1f}", fontsize=8, va="center",
-                        ha="left", color="black" if c == "white" else "white", fontweight="bold")
+                        ha="left", color="black" if c == "white" else "white", fontweight="bold", **on_hatch)
         ax.set_title({"DS": "Driving score ↑", "RC": "Route completion (%) ↑", "IS": "Infraction score ↑"}[k],
                      fontsize=10)
         ax.set_xlim(0, 1.0 if k == "IS" else 100.0)
