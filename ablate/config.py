@@ -142,6 +142,10 @@ class ModelConfig:
                                 "whether the next signalised stop line within 30 m shows red or yellow "
                                 "(binary cross-entropy; needs data.light_labels); 0 = the paper's waypoint "
                                 "loss alone, no head", ge=0.0, legacy=0.0)
+    aux_bev: float = opt(0.0, "weight of an auxiliary loss: a small decoder on the fused vector predicts "
+                              "the BEV occupancy of road, statics and agents on the LiDAR grid at half its "
+                              "resolution (binary cross-entropy; needs data.bev_labels); 0 = no head",
+                         ge=0.0, legacy=0.0)
     pos_enc: str = opt("default", "positional encoding: sinusoidal | learned | none | default "
                                   "(the fusion's own)",
                        named=True, choices=_pos_encodings)
@@ -224,6 +228,9 @@ class DataConfig:
     light_labels: bool = opt(False, "record with each frame the state of the next signalised stop line "
                                     "within 30 m (`light`: -1 none, 0 green, 1 yellow, 2 red), the target "
                                     "of model.aux_light", legacy=False)
+    bev_labels: bool = opt(False, "record with each frame the BEV occupancy of road, statics and agents on "
+                                  "the LiDAR grid, from the simulator's scene (`bev`, a bitmask), the "
+                                  "target of model.aux_bev", legacy=False)
     standstill_keep: float = opt(1.0, "fraction of the training frames with ego speed < 0.1 m/s kept, "
                                       "drawn per epoch from the seed (validation keeps all); 1.0 = all",
                                  stage="train", legacy=1.0, **FRACTION)
@@ -483,6 +490,9 @@ def _check_across_fields(cfg: RunConfig) -> None:
     if cfg.model.aux_light > 0 and not cfg.data.light_labels:
         raise ConfigError("config key 'model.aux_light': the light loss needs frames with light labels; "
                           "set data.light_labels=true as well (its dataset is collected apart)")
+    if cfg.model.aux_bev > 0 and not cfg.data.bev_labels:
+        raise ConfigError("config key 'model.aux_bev': the BEV loss needs frames with occupancy labels; "
+                          "set data.bev_labels=true as well (its dataset is collected apart)")
     if cfg.world.hit_pedestrians == "fall" and cfg.world.suite_version == "v1":
         raise ConfigError("config key 'world.hit_pedestrians': 'fall' is for v2's solid contacts; "
                           "on v1 a hit pedestrian always lies down")

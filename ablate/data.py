@@ -19,6 +19,8 @@ Dataset layout (one directory per data config, so every fusion trains on the sam
             t.npy           float32 [N]           simulated time of the frame, s
             route.npy       int32   [N]           training-route index (val split is by route)
             light.npy       int8    [N]           with data.light_labels: next stop line's state
+            bev.npy         uint8   [N,1,Hb,Wb]   with data.bev_labels: occupancy bitmask of
+                                                  road, statics, agents (ablate/occupancy.py)
             path.npy        float32 [N,K,2]       with model.path_points: the expert's path at
                                                   1, 2, ... K m along it, ego frame
 
@@ -122,8 +124,8 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
         env.set_sensors(True)
         while True:
             if n_steps % frame_every == 0:
-                frames.add(n_steps, _frame(obs, frames.poses[-1], n_steps / sim_hz, rid,
-                                           lights.light_label(env) if cfg.data.light_labels else None))
+                frame = _frame(obs, frames.poses[-1], n_steps / sim_hz, rid, frame_labels(cfg, env))
+                frames.add(n_steps, frame)
             perturb.before(n_steps, float(np.asarray(obs["speed"])), expert)
             action = perturb.apply(n_steps, np.array(expert.act(), np.float32))
             env.set_sensors((n_steps + 1) % frame_every == 0)
@@ -146,15 +148,27 @@ def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:
     return marker
 
 
-def _frame(obs, pose, t: float, rid: int, light: int | None = None) -> dict:
-    """One recorded frame (its waypoints are added once its future poses exist); `light` with
-    data.light_labels."""
+def frame_labels(cfg, env) -> dict:
+    """The optional labels of the frame the env is at that the data config asks for: `light`
+    (data.light_labels) and `bev` (data.bev_labels). Neither draws from any random stream."""
+    from ablate.occupancy import occupancy_label
+    from fusions.calibration import Calibration
+    out = {}
+    if cfg.data.light_labels:
+        out["light"] = np.int8(lights.light_label(env))
+    if cfg.data.bev_labels:
+        out["bev"] = occupancy_label(env.scene(), Calibration.from_sensor_config(cfg.sensors))
+    return out
+
+
+def _frame(obs, pose, t: float, rid: int, labels: dict | None = None) -> dict:
+    """One recorded frame (its waypoints are added once its future poses exist) with the
+    optional `labels` of `frame_labels`."""
     frame = {"camera": np.asarray(obs["camera"], np.uint8), "lidar": lidar_to_counts(obs["lidar"]),
              "target_point": np.asarray(obs["target_point"], np.float32).reshape(2),
              "speed": np.float32(np.asarray(obs["speed"]).reshape(())), "pose": np.asarray(pose, np.float32),
              "t": np.float32(t), "route": np.int32(rid)}
-    if light is not None:
-        frame["light"] = np.int8(light)
+    frame.update(labels or {})
     return frame
 
 

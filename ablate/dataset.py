@@ -21,9 +21,10 @@ from ablate.sim.sensors import BEV_CLIP
 
 ARRAYS = ("camera", "lidar", "target_point", "speed", "waypoints", "pose", "t", "route")
 BATCH_KEYS = ("camera", "lidar", "target_point", "speed", "waypoints", "route")    # what training reads
-#: Arrays a dataset holds only when collected with them (`data.light_labels`, `model.path_points`):
-#: written, checked and read like the others where the shard's manifest entry lists them.
-OPTIONAL_ARRAYS = ("light", "path")
+#: Arrays a dataset holds only when collected with them (`data.light_labels`, `model.path_points`,
+#: `data.bev_labels`): written, checked and read like the others where the shard's manifest lists them.
+OPTIONAL_ARRAYS = ("light", "path", "bev")
+BEV_ARRAYS = ("lidar", "bev")                              # on the BEV grid: the yaw resamples them
 POINT_ARRAYS = ("target_point", "waypoints", "path")       # ego-frame points: the yaw rotates them
 
 
@@ -102,13 +103,14 @@ def arc_points(curv: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 0, repeat: int = 1,
-                      standstill: float = 0.0, light: bool = False, path: int = 0) -> Path:
+                      standstill: float = 0.0, light: bool = False, path: int = 0, bev: bool = False) -> Path:
     """A dataset in the collected format with random sensors and smooth random-curvature
     labels (no simulator): for trainer tests and speed benchmarks. `repeat` tiles each route's
     frames (the same `frames` distinct frames, `repeat` times); a `standstill` fraction of the
     frames stands still (speed 0, waypoints at the origin); `light` adds random light labels
     (-1..2, as data.light_labels records), `path` > 0 that many path points along each frame's
-    arc (as model.path_points records). Returns root."""
+    arc (as model.path_points records), `bev` random occupancy bitmasks (as data.bev_labels
+    records). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -134,6 +136,9 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
             "route": np.full(n, r, np.int32)}
         if light:                            # its own stream: the other arrays stay as without it
             arrays["light"] = np.random.default_rng([seed, r, 98]).integers(-1, 3, n).astype(np.int8)
+        if bev:
+            bits = np.random.default_rng([seed, r, 97])
+            arrays["bev"] = bits.integers(0, 8, (n, 1, hb, wb), dtype=np.uint8)
         if path:
             arrays["path"] = arc_points(curv, np.broadcast_to(np.arange(1.0, path + 1), (n, path)))
         if repeat > 1:
@@ -234,7 +239,9 @@ class YawAugment:
             return sample
         out = dict(sample)
         out["camera"] = self.camera(sample["camera"], theta)
-        out["lidar"] = self.lidar(sample["lidar"], theta)
+        for k in BEV_ARRAYS:
+            if k in sample:
+                out[k] = self.lidar(sample[k], theta)
         for k in POINT_ARRAYS:
             if k in sample:
                 out[k] = rotate_xy(sample[k], theta)
@@ -254,7 +261,9 @@ class YawAugment:
         cos, sin = cos_sin(thetas)                                            # [B,1] each
         out = dict(b)
         out["camera"] = self.camera_batch(b["camera"], thetas)
-        out["lidar"] = self.lidar_batch(b["lidar"], thetas)
+        for k in BEV_ARRAYS:
+            if k in b:
+                out[k] = self.lidar_batch(b[k], thetas)
         for k in POINT_ARRAYS:
             if k in b:
                 pts = b[k][:, None] if b[k].dim() == 2 else b[k]              # [B,K,2]
@@ -398,6 +407,7 @@ class ShardDataset:
             "route": int(s["route"]),
             **({"light": int(s["light"])} if "light" in s else {}),
             **({"path": torch.from_numpy(np.asarray(s["path"], np.float32))} if "path" in s else {}),
+            **({"bev": torch.from_numpy(np.ascontiguousarray(s["bev"]))} if "bev" in s else {}),
         }
 
     def raw_batch(self, indices) -> dict:

@@ -445,7 +445,19 @@ def offline_report(cfg, ckpt) -> str:
              f"{'speed m/s':<14}{'frames':>8}{'L1':>8}{'x':>8}{'y':>8}"]
     for row in [*b["bands"], *b["shapes"], dict(b, speed="all")]:
         lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
-    return "\n".join(lines + ["", light_report(cfg, model, ds, val)])
+    return "\n".join(lines + ["", light_report(cfg, model, ds, val), *occupancy_report(model, ds)])
+
+
+def occupancy_report(model, ds) -> list[str]:
+    """The BEV head's (model.aux_bev) intersection over union per class on the validation
+    frames, or nothing for a model without one."""
+    from ablate.occupancy import validation_iou
+    from fusions.head import BEV_CLASSES
+    if model.bev_head is None or "bev" not in ds.optional:
+        return []
+    iou = validation_iou(model, ds)
+    return ["", "the BEV head (model.aux_bev) on the validation frames: intersection over union",
+            "  ".join(f"{c} {v:.3f}" for c, v in zip(BEV_CLASSES, iou))]
 
 
 def light_report(cfg, model, ds, val) -> str:

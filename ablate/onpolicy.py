@@ -29,11 +29,10 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import _frame, _pose, _route_done, collection_seed, future_waypoints
+from ablate.data import _frame, _pose, _route_done, collection_seed, frame_labels, future_waypoints
 from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import as_collected, dataset_dir, dataset_key, short_hash
-from ablate.lights import light_label
 
 ONPOLICY_VERSION = 1
 
@@ -89,8 +88,8 @@ def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None
                 if label is None:
                     unlabelled += 1
                 else:
-                    light = light_label(env) if cfg.data.light_labels else None
-                    frames.append(dict(_frame(obs, _pose(info), n / sim_hz, rid, light), waypoints=label))
+                    frames.append(dict(_frame(obs, _pose(info), n / sim_hz, rid, frame_labels(cfg, env)),
+                                       waypoints=label))
             action = agent.act(obs)
             env.set_sensors(agent.needs_sensors_next() or (n + 1) % frame_every == 0)
             obs, _, terminated, truncated, info = env.step(action)

@@ -31,6 +31,7 @@ from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, 
                             standstill_subsample, turning, weighted_draw)
 from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
+from ablate.occupancy import occupancy_loss
 from ablate.schedules import lr_factor
 
 CURVES = "curves.csv"
@@ -311,6 +312,8 @@ class TrainStep:
             loss = loss + waypoint_loss(out["path"], b["path"])      # the same L1, on the path points
         if "light" in out:
             loss = loss + float(self.cfg.model.aux_light) * light_loss(out["light"], b["light"])
+        if "bev" in out:
+            loss = loss + float(self.cfg.model.aux_bev) * occupancy_loss(out["bev"], b["bev"])
         if not torch.isfinite(loss):
             return loss
         self.opt.zero_grad(set_to_none=True)
@@ -357,6 +360,9 @@ class Trainer:
         if cfg.model.aux_light > 0 and "light" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no light labels, which "
                             "model.aux_light needs; collect them with data.light_labels=true")
+        if cfg.model.aux_bev > 0 and "bev" not in self.train_ds.optional:
+            raise DataError(f"the training frames of {root} (and data.extra) carry no occupancy labels, "
+                            "which model.aux_bev needs; collect them with data.bev_labels=true")
         if cfg.model.path_points and "path" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no path labels, which "
                             "model.path_points needs; collect them with the same model.path_points")

@@ -37,3 +37,25 @@ class WaypointHead(nn.Module):
             x = x + self.out(z)                              # [B,2]
             wps.append(x)
         return torch.stack(wps, 1)                           # [B,T,2]
+
+
+#: What the BEV head (model.aux_bev) predicts, one binary map each; bit k of a stored label is class k.
+BEV_CLASSES = ("road", "static", "agent")
+
+
+class BevHead(nn.Module):
+    """An auxiliary decoder: the fused vector -> BEV occupancy logits, so that the vector the
+    waypoint head reads must hold where the road, the statics and the other agents are
+    (TransFuser's later versions decode a BEV map from their features for the same reason)."""
+
+    def __init__(self, in_dim: int, out_hw, classes: int = len(BEV_CLASSES), width: int = 32):
+        super().__init__()
+        self.width = width
+        self.proj = nn.Linear(in_dim, width * 8 * 8)
+        self.up = nn.Sequential(nn.Upsample(size=tuple(out_hw), mode="bilinear", align_corners=False),
+                                nn.Conv2d(width, width, 3, padding=1), nn.ReLU(inplace=True),
+                                nn.Conv2d(width, classes, 1))
+
+    def forward(self, fused):                                # fused [B,512]
+        x = self.proj(fused).reshape(-1, self.width, 8, 8)   # [B,32,8,8]
+        return self.up(x)                                    # [B,C,h,w] logits

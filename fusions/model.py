@@ -10,6 +10,7 @@ an NHWC map are contiguous without a copy.
     join(cam, lidar) -> [B,512] -> head(., target_point, speed) -> waypoints [B,T,2] (ego, m)
                               (-> path_head(., target_point) -> path [B,K,2], with model.path_points)
                               (-> light_head -> red-ahead logit [B], with model.aux_light)
+                              (-> bev_head -> occupancy logits [B,3,Hb/2,Wb/2], with model.aux_bev)
 
 `build_model(model_cfg, calibration, fusion_name)` reads an `ablate.config.ModelConfig`
 (duck-typed; `fusions` never imports `ablate`) and takes image / BEV sizes from the Calibration.
@@ -21,7 +22,7 @@ import torch
 from torch import nn
 
 from fusions.backbones import RegNet, create_backbone
-from fusions.head import WaypointHead
+from fusions.head import BevHead, WaypointHead
 from fusions.registry import get_fusion
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -37,12 +38,13 @@ def coordinate_image(hw) -> torch.Tensor:
 
 class DrivingModel(nn.Module):
     def __init__(self, cam_backbone, lidar_backbone, fusion, head, image_hw, bev_hw, light_head=None,
-                 path_head=None):
+                 path_head=None, bev_head=None):
         super().__init__()
         self.cam_backbone, self.lidar_backbone = cam_backbone, lidar_backbone
         self.fusion, self.head = fusion, head
         self.light_head = light_head            # [B,512] -> [B,1] red-ahead logit (model.aux_light), or None
         self.path_head = path_head              # a WaypointHead of K path points (model.path_points), or None
+        self.bev_head = bev_head                # [B,512] -> [B,3,h,w] BEV logits (model.aux_bev), or None
         self.image_hw, self.bev_hw = tuple(image_hw), tuple(bev_hw)
         self.lidar_input = fusion.lidar_input
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN) * 255, persistent=False)   # [3]
@@ -97,13 +99,16 @@ class DrivingModel(nn.Module):
 
     def outputs(self, batch) -> dict:
         """Every head's output from one pass: `waypoints` [B,T,2], and `path` [B,K,2] / `light`
-        (red-ahead logit [B]) when the model has those heads. What the losses and the agent read."""
+        (red-ahead logit [B]) / `bev` (occupancy logits [B,3,h,w]) when the model has those heads.
+        What the losses and the agent read."""
         fused = self.features(batch)                             # [B,512]
         out = {"waypoints": self._waypoints(fused, batch)}
         if self.path_head is not None:
             out["path"] = self.path_head(fused, batch["target_point"].float()).float()
         if self.light_head is not None:
             out["light"] = self.light_head(fused)[:, 0].float()
+        if self.bev_head is not None:
+            out["bev"] = self.bev_head(fused).float()
         return out
 
     def _waypoints(self, fused, batch) -> torch.Tensor:
@@ -144,8 +149,10 @@ def build_model(model_cfg, calibration, fusion_name: str) -> DrivingModel:
     light_head = nn.Linear(512, 1) if getattr(model_cfg, "aux_light", 0.0) > 0 else None
     k = int(getattr(model_cfg, "path_points", 0))
     path_head = WaypointHead(512, k) if k else None
+    hb, wb = calibration.bev_hw
+    bev_head = BevHead(512, (hb // 2, wb // 2)) if getattr(model_cfg, "aux_bev", 0.0) > 0 else None
     model = DrivingModel(cam_bb, lid_bb, fusion, head, calibration.image_hw, calibration.bev_hw, light_head,
-                         path_head)
+                         path_head, bev_head)
     return model.to(memory_format=torch.channels_last)     # oneDNN convs and BN are fastest NHWC
 
 

@@ -21,18 +21,22 @@ def cal():
 
 
 def frame_with_an_object(cal, xy=(20.0, 3.0)):
-    """One frame [numpy, as stored] with a 3x3 LiDAR blob at ego `xy`, a bright camera column
-    where `xy` (1 m up) projects, `xy` as target point and first waypoint, and a path through it."""
+    """One frame [numpy, as stored] with a 3x3 LiDAR blob at ego `xy` and the same blob in its
+    occupancy label, a bright camera column where `xy` (1 m up) projects, `xy` as target point
+    and first waypoint, and a path through it."""
     p = np.array([xy], np.float32)
     bev = np.zeros((2, *cal.bev_hw), np.uint8)
     r, c = cal.ego_to_bev(p)[0]
     bev[1, r - 1:r + 2, c - 1:c + 2] = 5
+    occupancy = np.ones((1, *cal.bev_hw), np.uint8)                          # road everywhere
+    occupancy[0, r - 1:r + 2, c - 1:c + 2] |= 4                                # an agent on it
     img = np.zeros((3, *cal.image_hw), np.uint8)
     u = int(round(cal.project(np.array([[*xy, 1.0]]))[0][0, 0]))
     img[:, :, u] = 255
     wp = np.repeat(p, 4, 0) * np.arange(1, 5, dtype=np.float32)[:, None]      # [T,2]
     path = p * np.linspace(0.1, 1.0, 10, dtype=np.float32)[:, None]            # [K,2]
-    return {"camera": img, "lidar": bev, "target_point": p[0], "waypoints": wp, "path": path}
+    return {"camera": img, "lidar": bev, "target_point": p[0], "waypoints": wp, "path": path,
+            "bev": occupancy}
 
 
 def as_batch(frames: list[dict]) -> dict:
@@ -63,22 +67,23 @@ def test_the_object_moves_with_its_labels(cal):
     rr, cc = np.argwhere(out["lidar"][1] == 5).mean(0)
     r2, c2 = cal.ego_to_bev(q[None])[0]
     assert abs(rr - r2) <= 1 and abs(cc - c2) <= 1, "BEV blob not where the rotated label is"
+    np.testing.assert_array_equal(out["bev"][0] >= 4, out["lidar"][1] == 5)     # the label moves with it
     u1 = cal.project(np.array([[*q, 1.0]]))[0][0, 0]
     col = np.argwhere(out["camera"][0].max(0) == 255).ravel()
     assert len(col) == 1 and abs(col[0] - u1) <= 1.0, "camera column not where the rotated label projects"
     assert q[1] > f["target_point"][1] and col[0] < np.argwhere(f["camera"][0].max(0) == 255)[0, 0]
 
 
-@pytest.mark.parametrize("path", [0, 5])
-def test_a_dataset_batch_is_the_stacked_frames(tmp_path, cal, path):
+@pytest.mark.parametrize("path,bev", [(0, False), (5, True)])
+def test_a_dataset_batch_is_the_stacked_frames(tmp_path, cal, path, bev):
     cfg = C.preset("tiny")
-    root = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12, path=path)
+    root = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=12, path=path, bev=bev)
     tiny = Calibration.from_sensor_config(cfg.sensors)
     ds = dataset.ShardDataset(root, augment=dataset.YawAugment(tiny, 5.0, 0.9), seed=7)
     ds.set_epoch(3)
     idx = list(np.random.default_rng(1).permutation(len(ds))[:20])          # across the shards
     ref, got = default_collate([ds[i] for i in idx]), ds[idx]
-    assert set(ref) == set(got) and ("path" in got) == bool(path)
+    assert set(ref) == set(got) and ("path" in got) == bool(path) and ("bev" in got) == bev
     for k in ref:
         assert ref[k].dtype == got[k].dtype and torch.equal(ref[k], got[k]), k
 

@@ -273,6 +273,24 @@ def test_light_labels_are_the_next_lights_state_and_change_nothing_else(tmp_path
     assert {-1, 2} <= labels                     # these routes meet red lights, and frames with none
 
 
+def test_occupancy_labels_mark_the_road_ahead_and_change_nothing_else(tmp_path, collected):
+    base_cfg, base_root = collected
+    cfg = small_cfg(tmp_path, bev_labels=True)
+    assert identity.dataset_key(cfg) != identity.dataset_key(base_cfg)   # collected apart
+    root = data.collect(cfg, progress=False)
+    base, ds = dataset.ShardDataset(base_root), dataset.ShardDataset(root)
+    assert ds.optional == ("bev",)
+    cal = Calibration.from_sensor_config(cfg.sensors)
+    r, c = cal.ego_to_bev(np.array([[3.0, 0.0]]))[0]                     # 3 m ahead of the ego
+    road_ahead = []
+    for i in range(len(ds)):
+        got, want = ds.raw(i), base.raw(i)
+        assert all(np.array_equal(got[k], want[k]) for k in dataset.ARRAYS)   # the same frames
+        assert got["bev"].shape == (1, *cal.bev_hw) and got["bev"].max() <= 7
+        road_ahead.append(bool(got["bev"][0, r, c] & 1))
+    assert np.mean(road_ahead) > 0.95                    # the expert drives on the road
+
+
 def test_a_path_label_is_the_driven_path_at_one_metre_steps():
     r = 10.0                                             # a left circle of 10 m radius, 0.2 m a step,
     a = np.concatenate([np.zeros(5), np.arange(1, 60) * 0.02])    # standing for the first 5 poses
