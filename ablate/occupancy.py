@@ -5,7 +5,8 @@ it exactly as it warps the LiDAR. It is read from the simulator's own Scene, not
 sensors: bit k is class k of `fusions.head.BEV_CLASSES` (drivable road, statics and poles,
 vehicles and pedestrians), set where a cell centre lies on it. A box also sets the cell of its
 centre, so a pole thinner than a cell is not lost. The loss max-pools the bits to the head's
-grid and scores every cell of every class with binary cross-entropy.
+grid and scores every cell of every class with binary cross-entropy, balanced between the
+occupied and the free cells of each class.
 """
 
 from __future__ import annotations
@@ -68,11 +69,18 @@ def occupancy_targets(label, hw):
 
 
 def occupancy_loss(logits, label):
-    """Binary cross-entropy of the BEV head's logits [B,C,h,w] against the labels [B,1,Hb,Wb],
-    mean over cells and classes."""
+    """Class-balanced binary cross-entropy of the BEV head's logits [B,C,h,w] against the labels
+    [B,1,Hb,Wb]: per class, the mean over its occupied cells and the mean over its free cells
+    count half each. Statics and agents cover about 1% of the cells, so a plain mean is lowest
+    for a head that never predicts them (measured: validation IoU 0 for both)."""
     import torch
-    target = occupancy_targets(label, logits.shape[-2:])
-    return torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), target)
+    target = occupancy_targets(label, logits.shape[-2:])                     # [B,C,h,w]
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
+    on = target.sum(dim=(0, 2, 3))                                            # [C]
+    off = target[:, :1].numel() - on
+    occupied = (bce * target).sum(dim=(0, 2, 3)) / on.clamp(min=1)
+    free = (bce * (1 - target)).sum(dim=(0, 2, 3)) / off.clamp(min=1)
+    return (0.5 * (occupied + free)).mean()
 
 
 def occupancy_counts(logits, label) -> tuple[np.ndarray, np.ndarray]:

@@ -487,9 +487,12 @@ def print_comparisons(sources, suite, reference, rows=None, metrics=R.SCORES, fi
     found = {m: _comparisons(res, suite, m, reference, metrics) for m in methods}
     holm = {k: dict(zip(methods, S.holm([found[m][0][k]["p_value"] if k in found[m][0] else math.nan
                                          for m in methods]))) for k in metrics}
+    complete = sum(len(found[m][0]) == len(metrics) for m in methods)
+    family = (f"the {len(methods)} rows compared" if complete == len(methods) else
+              f"the rows compared on each metric ({complete} of {len(methods)} on every one)")
     print(f"seed-aware paired bootstrap vs {R.method_label(reference)} on {suite} (diff [95% CI over seeds, "
-          f"routes and repeats], p of the seed-aware t-test, holm = p adjusted over the {len(methods)} rows "
-          "compared; docs/statistics.md):", file=file)
+          f"routes and repeats], p of the seed-aware t-test, holm = p adjusted over {family}; "
+          "docs/statistics.md):", file=file)
     for m in methods:
         done, note = found[m]
         parts = [f"{k} {c['diff']:+.2f} [{c['ci_low']:+.2f}, {c['ci_high']:+.2f}] p={c['p_value']:.3f} "

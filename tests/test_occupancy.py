@@ -79,8 +79,12 @@ def test_the_targets_pool_every_bit_and_the_loss_is_their_cross_entropy():
     assert t.shape == (2, 3, 4, 4) and t.sum() == 3
     assert t[0, 0, 0, 0] == t[0, 2, 0, 0] == t[1, 1, 3, 3] == 1
     logits = torch.randn(2, 3, 4, 4)
-    want = -(t * torch.log(torch.sigmoid(logits)) + (1 - t) * torch.log(1 - torch.sigmoid(logits))).mean()
-    assert occupancy_loss(logits, label).item() == pytest.approx(want.item(), rel=1e-5)
+    bce = -(t * torch.log(torch.sigmoid(logits)) + (1 - t) * torch.log(1 - torch.sigmoid(logits)))
+    want = np.mean([0.5 * (bce[:, c][t[:, c] > 0].mean() + bce[:, c][t[:, c] == 0].mean()) for c in range(3)])
+    assert occupancy_loss(logits, label).item() == pytest.approx(float(want), rel=1e-5)
+    # balanced: a head that predicts no obstacle anywhere is not the cheapest one
+    nothing = torch.full_like(t, -5.0)
+    assert occupancy_loss(torch.where(t > 0, 5.0, -5.0), label) < 0.1 < occupancy_loss(nothing, label)
     inter, union = occupancy_counts(torch.where(t > 0, 5.0, -5.0), label)
     assert inter.tolist() == union.tolist() == [1, 1, 1]
     inter, union = occupancy_counts(torch.full((2, 3, 4, 4), 5.0), label)          # every cell on

@@ -110,6 +110,24 @@ def test_compare_prints_paired_tests(tmp_path, capsys):
     assert holm == pytest.approx(S.holm(p), abs=len(p) * 1e-3)    # the family: the rows printed
 
 
+def test_a_row_that_cannot_be_compared_leaves_the_family_and_the_header_says_so(tmp_path, capsys,
+                                                                                monkeypatch):
+    from ablate import results as R
+    make_results(tmp_path)
+    real = R.paired_compare
+
+    def fails_for_late(routes, suite, method, reference, metric):
+        if method == "late" and metric != "DS":
+            raise ValueError("no such metric here")
+        return real(routes, suite, method, reference, metric)
+    monkeypatch.setattr(R, "paired_compare", fails_for_late)
+    assert main(["table", str(tmp_path), "--suite", "town05long", "--compare", "Ours", "--no-header"]) == 0
+    err = capsys.readouterr().err
+    rows = [line.strip() for line in err.splitlines() if line.startswith("  ")]
+    assert f"the rows compared on each metric ({len(rows) - 1} of {len(rows)} on every one)" in err
+    assert "Late Fusion: DS" in err and "RC n/a (no such metric here)" in err
+
+
 def _document(tables) -> str:
     return ("\\documentclass{article}\n\\usepackage[margin=1cm,landscape]{geometry}\n\\begin{document}\n"
             + "\n".join(tables) + "\n\\end{document}\n")
