@@ -261,9 +261,10 @@ class YawAugment:
         cos, sin = cos_sin(thetas)                                            # [B,1] each
         out = dict(b)
         out["camera"] = self.camera_batch(b["camera"], thetas)
+        source = self.lidar_source(thetas)                                    # one resampling for every grid
         for k in BEV_ARRAYS:
             if k in b:
-                out[k] = self.lidar_batch(b[k], thetas)
+                out[k] = self.lidar_batch(b[k], thetas, source)
         for k in POINT_ARRAYS:
             if k in b:
                 pts = b[k][:, None] if b[k].dim() == 2 else b[k]              # [B,K,2]
@@ -286,11 +287,12 @@ class YawAugment:
         ok = (row >= 0) & (row < hb) & (col >= 0) & (col < wb)
         return row.mul_(wb).add_(col).mul_(ok), ok
 
-    def lidar_batch(self, bev, thetas: np.ndarray):
-        """[B,C,Hb,Wb] -> the same shape, out(p) = in(R(-theta) p), zero outside the grid."""
+    def lidar_batch(self, bev, thetas: np.ndarray, source=None):
+        """[B,C,Hb,Wb] -> the same shape, out(p) = in(R(-theta) p), zero outside the grid;
+        `source` is `lidar_source(thetas)` when the caller already has it."""
         import torch
         n, c = bev.shape[:2]
-        idx, ok = self.lidar_source(thetas)                                   # [B,N]
+        idx, ok = self.lidar_source(thetas) if source is None else source    # [B,N]
         flat = bev.reshape(n, c, -1)                                          # [B,C,N]
         out = torch.gather(flat, 2, idx[:, None].expand(-1, c, -1)) * ok[:, None]
         return out.reshape(bev.shape).to(bev.dtype)
