@@ -200,6 +200,11 @@ class WorldConfig:
                                         "down, not drawn and not hit again, as a walker dies in CARLA "
                                         "(v1 always); an evaluation setting, the data is driven with "
                                         "stand", stage="evaluate", choices=("stand", "fall"))
+    contacts: str = opt("stop", "what a contact does to the ego's step under v2's solid contacts: stop = "
+                                "the whole step stops where it first touches; slide = the rest of the "
+                                "step goes on along the obstacle's face, as CARLA's physics lets a car "
+                                "scrape along; an evaluation setting, the data is driven with stop",
+                        stage="evaluate", choices=("stop", "slide"))
 
 
 @dataclass
@@ -496,6 +501,9 @@ def _check_across_fields(cfg: RunConfig) -> None:
     if cfg.world.hit_pedestrians == "fall" and cfg.world.suite_version == "v1":
         raise ConfigError("config key 'world.hit_pedestrians': 'fall' is for v2's solid contacts; "
                           "on v1 a hit pedestrian always lies down")
+    if cfg.world.contacts == "slide" and cfg.world.suite_version == "v1":
+        raise ConfigError("config key 'world.contacts': 'slide' is for v2's solid contacts; "
+                          "on v1 the ego drives through everything")
 
 
 # ---------------------------------------------------------------------------------------------

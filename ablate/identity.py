@@ -90,9 +90,10 @@ def dataset_spec(cfg) -> dict:
 
 
 def as_collected(cfg):
-    """cfg as a dataset is driven: `world.hit_pedestrians`, an evaluation setting the dataset
-    key leaves out, at its default."""
-    world = dataclasses.replace(cfg.world, hit_pedestrians=C.WorldConfig().hit_pedestrians)
+    """cfg as a dataset is driven: `world.hit_pedestrians` and `world.contacts`, evaluation
+    settings the dataset key leaves out, at their defaults."""
+    default = C.WorldConfig()
+    world = dataclasses.replace(cfg.world, hit_pedestrians=default.hit_pedestrians, contacts=default.contacts)
     return dataclasses.replace(cfg, world=world)
 
 

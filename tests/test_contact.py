@@ -76,9 +76,10 @@ OBSTACLES = {"parked car": lambda env: put_static(env, (4.4, 1.8, 1.5), "parked"
              "pole": put_pole}
 
 
+@pytest.mark.parametrize("contacts", ["stop", "slide"])
 @pytest.mark.parametrize("what", list(OBSTACLES))
-def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what):
-    env = make(V2)
+def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what, contacts):
+    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "contacts": contacts}}))  # head-on:
     place_on_route(env, 20.0, speed=5.0)
     ob = OBSTACLES[what](env)
     drive(env, FULL_THROTTLE, 4.0)
@@ -93,6 +94,50 @@ def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what):
     t_contact = rec.events[0].t                               # blocked 180 s after the contact stop
     assert t_contact - 0.2 < rec.duration_s - AgentBlockedTest.MAX_TIME < t_contact + 0.5
     assert front_gap(env, ob) > -1e-6
+
+
+def test_contact_normal_is_the_face_touched():
+    car = ((0.0, 0.0), 0.0, (4.0, 2.0))
+    assert np.allclose(E.contact_normal(*car, (2.1, 0.5), 0.0, (0.25, 0.25)), (-1.0, 0.0))   # front
+    assert np.allclose(E.contact_normal(*car, (1.0, 1.1), 0.0, (0.25, 0.25)), (0.0, -1.0))   # left side
+    assert np.allclose(E.contact_normal(*car, (-2.1, -0.9), 0.0, (0.25, 0.25)), (1.0, 0.0))  # rear
+    assert not E.obb_overlap(*car, (2.2, 0.5), 0.0, (0.25, 0.25))
+
+
+def put_slanted_barrier(env, slant=0.1, x0=8.0):
+    """A 20 m barrier whose face meets the ego's right side line x0 m ahead, slanting into its path."""
+    e = env.ego
+    fwd = np.array([np.cos(e.heading), np.sin(e.heading)])
+    left = np.array([-fwd[1], fwd[0]])
+    xc = x0 + 6.0
+    face = np.array([xc, -e.WIDTH / 2 + 6.0 * np.tan(slant)])
+    centre = face - 0.15 * np.array([-np.sin(slant), np.cos(slant)])   # ego frame: x forward, y left
+    ob = StaticObstacle(e.position + centre[0] * fwd + centre[1] * left, e.heading + slant, (20.0, 0.3, 1.0),
+                        556, (200, 200, 200), label="barrier")
+    env.actors.add_static(ob)
+    env.actors._rebuild(env.ego)
+    return ob
+
+
+@pytest.mark.parametrize("contacts", ["stop", "slide"])
+def test_a_slanted_face_pins_the_ego_or_lets_it_scrape_along(contacts):
+    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "contacts": contacts}}))
+    place_on_route(env, 20.0, speed=5.0)
+    start = env.ego.position.copy()
+    put_slanted_barrier(env)
+    info = drive(env, np.array([0.3, 0.0], np.float32), 8.0)
+    moved = float(np.hypot(*(env.ego.position - start)))
+    assert not env._contacts()                                 # never inside the barrier
+    assert "record" not in info and [e.kind for e in env.log.events][:1] == ["Stat"]
+    if contacts == "stop":
+        assert moved < 9.0 and env.ego_speed < AgentBlockedTest.SPEED_THRESHOLD
+    else:                                                      # along the face, speed kept
+        assert moved > 25.0 and env.ego_speed > 3.0
+
+
+def test_slide_is_for_v2():
+    with pytest.raises(C.ConfigError, match="world.contacts"):
+        C.preset("tiny", {"world": {"suite_version": "v1", "contacts": "slide"}})
 
 
 def put_pedestrian(env, d=12.0):

@@ -87,14 +87,15 @@ def test_cache_key_ignores_workers_but_not_content():
     assert identity.dataset_key(C.preset("tiny", {"fusion": "late", "seed": 3})) == key
     assert identity.dataset_key(C.preset("tiny", {"data": {"frame_hz": 4.0}})) != key
     assert identity.dataset_key(C.preset("tiny", {"model": {"n_waypoints": 6}})) != key
-    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall"}})   # an evaluation setting:
-    assert identity.dataset_key(falls) == key                            # the data is driven without it
-    assert identity.as_collected(falls).world.hit_pedestrians == "stand"
+    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall", "contacts": "slide"}})   # evaluation
+    assert identity.dataset_key(falls) == key                            # settings: the data is driven
+    collected = identity.as_collected(falls).world                       # without them
+    assert (collected.hit_pedestrians, collected.contacts) == ("stand", "stop")
 
 
-def test_collection_drives_with_the_default_pedestrian_rule(tmp_path, monkeypatch):
-    """`world.hit_pedestrians` is an evaluation setting: the expert's and the on-policy data are
-    driven without it, as the dataset key says."""
+def test_collection_drives_with_the_default_contact_rules(tmp_path, monkeypatch):
+    """`world.hit_pedestrians` and `world.contacts` are evaluation settings: the expert's and the
+    on-policy data are driven without them, as the dataset key says."""
     from ablate import evaluate, onpolicy
     from ablate.sim import env as E
     from ablate.sim.suites import get_suite
@@ -104,17 +105,17 @@ def test_collection_drives_with_the_default_pedestrian_rule(tmp_path, monkeypatc
         pass
 
     def spy(route, cfg, **kw):
-        seen.append(cfg.world.hit_pedestrians)
+        seen.append((cfg.world.hit_pedestrians, cfg.world.contacts))
         raise Stop
     monkeypatch.setattr(E, "DrivingEnv", spy)
     monkeypatch.setattr(evaluate, "make_agent", lambda ckpt, cfg: (None, None))
-    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall"}})
+    falls = C.preset("tiny", {"world": {"hit_pedestrians": "fall", "contacts": "slide"}})
     route = next(iter(get_suite("train", falls.world)))
     with pytest.raises(Stop):
         data.collect_route(falls, route, tmp_path / "d")
     with pytest.raises(Stop):
         onpolicy.drive_route(falls, tmp_path / "none.pt", route, tmp_path / "o")
-    assert seen == ["stand", "stand"]
+    assert seen == [("stand", "stop")] * 2
 
 
 def test_resume_keeps_finished_routes_and_redoes_half_written(tmp_path):

@@ -77,21 +77,30 @@ def _route_for(spec: RouteSpec):
 
 def obb_overlap(c1, h1, s1, c2, h2, s2) -> bool:
     """Separating-axis test of two oriented rectangles (centre, heading, (length, width))."""
-    d = np.asarray(c2, np.float64) - np.asarray(c1, np.float64)
-    axes = []
+    return all(depth >= 0 for depth, _ in _axis_depths(c1, h1, s1, c2, h2, s2))
+
+
+def contact_normal(c1, h1, s1, c2, h2, s2) -> np.ndarray:
+    """The unit axis along which two overlapping oriented rectangles overlap least, pointing from
+    the second towards the first: the normal of the face they touch at."""
+    return min(_axis_depths(c1, h1, s1, c2, h2, s2), key=lambda t: t[0])[1]
+
+
+def _axis_depths(c1, h1, s1, c2, h2, s2):
+    """(overlap depth, unit axis pointing from rectangle 2 to 1) on each of the 4 separating
+    axes; a negative depth separates them."""
+    d = np.asarray(c1, np.float64) - np.asarray(c2, np.float64)
     for h in (h1, h2):
-        axes.append((math.cos(h), math.sin(h)))
-        axes.append((-math.sin(h), math.cos(h)))
-    u1, v1 = axes[0], axes[1]
-    u2, v2 = axes[2], axes[3]
-    a1, b1 = s1[0] / 2, s1[1] / 2
-    a2, b2 = s2[0] / 2, s2[1] / 2
-    for ax in axes:
-        r1 = a1 * abs(u1[0] * ax[0] + u1[1] * ax[1]) + b1 * abs(v1[0] * ax[0] + v1[1] * ax[1])
-        r2 = a2 * abs(u2[0] * ax[0] + u2[1] * ax[1]) + b2 * abs(v2[0] * ax[0] + v2[1] * ax[1])
-        if abs(d[0] * ax[0] + d[1] * ax[1]) > r1 + r2:
-            return False
-    return True
+        for ax in ((math.cos(h), math.sin(h)), (-math.sin(h), math.cos(h))):
+            along = d[0] * ax[0] + d[1] * ax[1]
+            depth = _half_extent(h1, s1, ax) + _half_extent(h2, s2, ax) - abs(along)
+            yield depth, (1.0 if along >= 0 else -1.0) * np.array(ax)
+
+
+def _half_extent(h, size, ax) -> float:
+    """Half the length of a rectangle of heading h and (length, width) `size` projected on ax."""
+    return (size[0] / 2 * abs(math.cos(h) * ax[0] + math.sin(h) * ax[1])
+            + size[1] / 2 * abs(-math.sin(h) * ax[0] + math.cos(h) * ax[1]))
 
 
 def _collision_kind(o) -> str:
@@ -163,6 +172,7 @@ class DrivingEnv(gym.Env):
         self.rules = rules_for(cfg.world.suite_version)
         # a hit pedestrian lies down (not drawn, passed over) unless solid contacts keep it standing
         self.peds_fall = not self.rules.solid_contacts or cfg.world.hit_pedestrians == "fall"
+        self.slide = self.rules.solid_contacts and cfg.world.contacts == "slide"
         self.world = get_world(route.map_name, route.map_seed)
         self.route = _route_for(route)
         obs = {"target_point": spaces.Box(-1e3, 1e3, (2,), np.float32),
@@ -307,11 +317,33 @@ class DrivingEnv(gym.Env):
     def _stop_at_contact(self, p0, h0: float, hits) -> None:
         e = self.ego
         p1, h1 = e.position.copy(), float(e.heading)
-        f = min(self._free_fraction(p0, h0, p1, h1, o) for o, _ in hits)
+        f, o = min(((self._free_fraction(p0, h0, p1, h1, o), o) for o, _ in hits), key=lambda t: t[0])
         if f < 1.0:
             e.position = p0 + f * (p1 - p0)
             e.heading = h0 + f * (h1 - h0)
-            e.speed = 0.0
+            e.speed *= self._slide(p0, h0, p1, h1, f, o) if self.slide else 0.0
+
+    def _slide(self, p0, h0: float, p1, h1: float, f: float, o) -> float:
+        """world.contacts = slide: from the contact pose, drive the rest of the step without its
+        component into the face of o first touched, if that touches nothing. A face met head-on
+        stops the ego; one met at a slant lets it scrape along. Returns the share of the rest
+        of the step driven (0: stopped)."""
+        e = self.ego
+        pc, hc = e.position.copy(), float(e.heading)
+        touch = min(f + 0.5 ** CONTACT_BISECTIONS, 1.0)        # the bisection's first touching pose
+        n = contact_normal(p0 + touch * (p1 - p0), h0 + touch * (h1 - h0), (e.LENGTH, e.WIDTH),
+                           o.position, o.heading, o.size[:2])
+        rest = p1 - pc
+        along = rest - min(float(rest @ n), 0.0) * n
+        share = float(np.hypot(*along)) / max(float(np.hypot(*rest)), 1e-9)
+        if share < 1e-6:
+            return 0.0
+        for heading in (h1, hc):                               # with the turn, else without it
+            e.position, e.heading = pc + along, heading
+            if not self._contacts():
+                return share
+        e.position, e.heading = pc, hc
+        return 0.0
 
     def _free_fraction(self, p0, h0: float, p1, h1: float, o) -> float:
         """The share of the step the ego can drive before touching o (bisection). Already in
