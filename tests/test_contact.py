@@ -13,7 +13,12 @@ from ablate.sim.scoring import AgentBlockedTest
 
 from _scenes import clear, place_on_route
 
-V2 = C.preset("tiny", {"world": {"suite_version": "v2"}})
+def v2(**world):
+    """The tiny preset on v2 with these world settings (an evaluation rule such as contacts)."""
+    return C.preset("tiny", {"world": {"suite_version": "v2", **world}})
+
+
+V2 = v2()
 V1 = C.preset("tiny", {"world": {"suite_version": "v1"}})
 FULL_THROTTLE = np.array([1.0, 0.0], np.float32)
 
@@ -79,7 +84,7 @@ OBSTACLES = {"parked car": lambda env: put_static(env, (4.4, 1.8, 1.5), "parked"
 @pytest.mark.parametrize("contacts", ["stop", "slide"])
 @pytest.mark.parametrize("what", list(OBSTACLES))
 def test_full_throttle_into_an_obstacle_stops_at_contact_and_ends_blocked(what, contacts):
-    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "contacts": contacts}}))  # head-on:
+    env = make(v2(contacts=contacts))                          # head-on: both rules stop the ego
     place_on_route(env, 20.0, speed=5.0)
     ob = OBSTACLES[what](env)
     drive(env, FULL_THROTTLE, 4.0)
@@ -121,7 +126,7 @@ def put_slanted_barrier(env, slant=0.1, x0=8.0):
 
 @pytest.mark.parametrize("contacts", ["stop", "slide"])
 def test_a_slanted_face_pins_the_ego_or_lets_it_scrape_along(contacts):
-    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "contacts": contacts}}))
+    env = make(v2(contacts=contacts))
     place_on_route(env, 20.0, speed=5.0)
     start = env.ego.position.copy()
     put_slanted_barrier(env)
@@ -152,7 +157,7 @@ def put_pedestrian(env, d=12.0):
 
 @pytest.mark.parametrize("rule", ["stand", "fall"])
 def test_a_hit_pedestrian_stands_and_pins_the_ego_or_falls_and_is_passed_over(rule):
-    env = make(C.preset("tiny", {"world": {"suite_version": "v2", "hit_pedestrians": rule}}))
+    env = make(v2(hit_pedestrians=rule))
     place_on_route(env, 20.0, speed=5.0)
     ped = put_pedestrian(env)
     start = env.ego.position.copy()
