@@ -77,30 +77,30 @@ def _route_for(spec: RouteSpec):
 
 def obb_overlap(c1, h1, s1, c2, h2, s2) -> bool:
     """Separating-axis test of two oriented rectangles (centre, heading, (length, width))."""
-    return all(depth >= 0 for depth, _ in _axis_depths(c1, h1, s1, c2, h2, s2))
+    return all(depth >= 0 for depth, _, _ in _axis_depths(c1, h1, s1, c2, h2, s2))
 
 
 def contact_normal(c1, h1, s1, c2, h2, s2) -> np.ndarray:
     """The unit axis along which two overlapping oriented rectangles overlap least, pointing from
     the second towards the first: the normal of the face they touch at."""
-    return min(_axis_depths(c1, h1, s1, c2, h2, s2), key=lambda t: t[0])[1]
+    _, ax, along = min(_axis_depths(c1, h1, s1, c2, h2, s2), key=lambda t: t[0])
+    return (1.0 if along >= 0 else -1.0) * np.array(ax)
 
 
 def _axis_depths(c1, h1, s1, c2, h2, s2):
-    """(overlap depth, unit axis pointing from rectangle 2 to 1) on each of the 4 separating
-    axes; a negative depth separates them."""
-    d = np.asarray(c1, np.float64) - np.asarray(c2, np.float64)
-    for h in (h1, h2):
-        for ax in ((math.cos(h), math.sin(h)), (-math.sin(h), math.cos(h))):
-            along = d[0] * ax[0] + d[1] * ax[1]
-            depth = _half_extent(h1, s1, ax) + _half_extent(h2, s2, ax) - abs(along)
-            yield depth, (1.0 if along >= 0 else -1.0) * np.array(ax)
+    """(overlap depth, unit axis, centre 1 - centre 2 projected on it) on each of the 4 separating
+    axes; a negative depth separates them. Hot: every step's contact test runs it."""
+    dx, dy = float(c1[0]) - float(c2[0]), float(c1[1]) - float(c2[1])
+    u1, u2 = (math.cos(h1), math.sin(h1)), (math.cos(h2), math.sin(h2))   # unit headings, once
+    for ux, uy in (u1, u2):
+        for ax in ((ux, uy), (-uy, ux)):
+            along = dx * ax[0] + dy * ax[1]
+            yield _half_extent(u1, s1, ax) + _half_extent(u2, s2, ax) - abs(along), ax, along
 
 
-def _half_extent(h, size, ax) -> float:
-    """Half the length of a rectangle of heading h and (length, width) `size` projected on ax."""
-    return (size[0] / 2 * abs(math.cos(h) * ax[0] + math.sin(h) * ax[1])
-            + size[1] / 2 * abs(-math.sin(h) * ax[0] + math.cos(h) * ax[1]))
+def _half_extent(u, size, ax) -> float:
+    """Half the length, projected on ax, of a rectangle with unit heading u and (length, width) `size`."""
+    return size[0] / 2 * abs(u[0] * ax[0] + u[1] * ax[1]) + size[1] / 2 * abs(-u[1] * ax[0] + u[0] * ax[1])
 
 
 def _collision_kind(o) -> str:
