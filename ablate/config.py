@@ -172,6 +172,11 @@ class SensorConfig:
     lidar_azimuths: int = opt(360, "LiDAR rays per channel over 360 degrees", ge=8)
     lidar_range: float = opt(50.0, "LiDAR maximum range in clear weather, metres", gt=0.0)
     lidar_height: float = opt(2.5, "LiDAR mount height above ground, metres", gt=0.0)
+    lidar_source: str = opt("points", "what fills the LiDAR BEV: points = the ray-cast LiDAR's histogram; "
+                            "privileged = the simulator's own map of the road (low bin) and of every "
+                            "static, pole, vehicle and pedestrian (high bin), a control that asks "
+                            "whether a model with perfect perception learns to drive",
+                            choices=("points", "privileged"), legacy="points")
 
 
 @dataclass

@@ -82,7 +82,7 @@ def dataset_spec(cfg) -> dict:
     """The config subset that determines the recorded data."""
     revision = suite_revision(cfg)
     return {"version": DATA_VERSION, **({"revision": revision} if revision else {}),
-            "sensors": C.to_dict(cfg.sensors),
+            "sensors": _section(cfg, "sensors", lambda m: True),
             "world": _section(cfg, "world", C.changes_dataset),
             "data": _section(cfg, "data", C.changes_dataset),
             "n_waypoints": int(cfg.model.n_waypoints),
@@ -116,7 +116,7 @@ def train_spec(cfg) -> dict:
     sampling = {k: v for k, v in _section(cfg, "data", lambda m: m["stage"] == "train").items()
                 if k not in augment}
     spec = {"fusion": cfg.fusion, "seed": int(cfg.seed), "model": _section(cfg, "model", lambda m: True),
-            "sensors": C.to_dict(cfg.sensors), "train": trainer, "data": dataset_key(cfg),
+            "sensors": _section(cfg, "sensors", lambda m: True), "train": trainer, "data": dataset_key(cfg),
             "augment": [getattr(cfg.data, k) for k in augment]}
     return {**spec, "sampling": sampling} if sampling else spec
 

@@ -71,6 +71,29 @@ def test_boxes_off_the_grid_leave_it_empty():
     assert not (occupancy_label(scene_with(Boxes.empty()), CAL) & 6).any()
 
 
+def test_the_privileged_lidar_is_the_label_in_the_bev_range():
+    """sensors.lidar_source=privileged: the rig's LiDAR bins are the label's road and its
+    statics and agents together, as 0 / 1, and the camera still renders."""
+    from ablate.sim.sensors import SensorRig
+    cfg = C.preset("quick", {"sensors": {"lidar_source": "privileged"}})
+    car, pole = (20.0, 5.0, 0.4, 4.5, 1.9, VEHICLE), (12.0, -6.1, 0.0, 0.2, 0.2, POLE)
+    scene = scene_with(boxes(car, pole))
+    obs = SensorRig(cfg.sensors, CAL).observe(scene, np.random.default_rng(0))
+    label = occupancy_label(scene, CAL)
+    assert obs["lidar"].shape == (2, *CAL.bev_hw) and set(np.unique(obs["lidar"])) == {0.0, 1.0}
+    np.testing.assert_array_equal(obs["lidar"][0] > 0, cells(label, 0))
+    np.testing.assert_array_equal(obs["lidar"][1] > 0, cells(label, 1) | cells(label, 2))
+    assert obs["camera"].shape == (3, *cfg.sensors.camera_hw) and obs["camera"].any()
+
+
+def test_the_privileged_lidar_has_its_own_dataset_and_the_default_keeps_the_old_key():
+    from ablate import identity
+    quick, privileged = C.preset("quick"), C.preset("quick", {"sensors": {"lidar_source": "privileged"}})
+    assert "lidar_source" not in identity.dataset_spec(quick)["sensors"]
+    assert "lidar_source" not in identity.train_spec(quick)["sensors"]
+    assert identity.dataset_key(privileged) != identity.dataset_key(quick)
+
+
 def test_the_targets_pool_every_bit_and_the_loss_is_their_cross_entropy():
     label = torch.zeros(2, 1, 8, 8, dtype=torch.uint8)
     label[0, 0, 0, 0] = 1 | 4                             # road and an agent in one cell

@@ -17,7 +17,7 @@ from ablate.sim.lidar import BEV_CLIP, BEV_SPLIT_Z, Lidar
 from ablate.sim.scene import Scene
 
 __all__ = ["BEV_CLIP", "BEV_SPLIT_Z", "DAYLIGHT_PARAMS", "WEATHER_PARAMS", "Camera", "Daylight", "Lidar",
-           "SensorRig", "Weather"]
+           "SensorRig", "Weather", "privileged_bev"]
 
 
 class SensorRig:
@@ -34,6 +34,8 @@ class SensorRig:
         """{"camera": uint8 [3,H,W], "lidar": float32 [2,Hb,Wb]} of one instant (the camera
         draws from rng first)."""
         cam = self.camera(scene, rng)
+        if self.cfg.lidar_source == "privileged":
+            return {"camera": cam, "lidar": privileged_bev(scene, self.calib)}
         return {"camera": cam, "lidar": self.bev(self.lidar_points(scene, rng))}
 
     def camera(self, scene: Scene, rng: np.random.Generator) -> np.ndarray:
@@ -47,3 +49,12 @@ class SensorRig:
     def bev(self, points: np.ndarray) -> np.ndarray:
         """[N,3] ego-frame points -> float32 [2,Hb,Wb] (see Lidar.bev)."""
         return self.lidar_sensor.bev(points)
+
+
+def privileged_bev(scene: Scene, calib) -> np.ndarray:
+    """float32 [2,Hb,Wb] in the LiDAR BEV's range: 1 where the cell lies on drivable road (low
+    bin) or on a static, pole, vehicle or pedestrian (high bin), from the scene itself."""
+    from ablate.occupancy import occupancy_label    # it reads fusions.head, which needs torch
+    bits = occupancy_label(scene, calib)[0]                                   # [Hb,Wb] uint8
+    road, things = bits & 1, (bits >> 1) & 3
+    return np.stack([road, things > 0]).astype(np.float32)
