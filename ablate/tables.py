@@ -26,6 +26,7 @@ one elsewhere, an agent error (`ablate.sim.scoring.route_ending`; `endings_table
 
 from __future__ import annotations
 
+import io
 import math
 import sys
 from pathlib import Path
@@ -396,6 +397,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--compare", default=None, metavar="REFERENCE",
                         help="also print seed-aware paired comparisons of every row against REFERENCE "
                              "(needs per-route records) to stderr")
+    parser.add_argument("--compare-output", default=None, metavar="FILE",
+                        help="write the --compare comparisons here, under a generated-by line, instead of "
+                             "to stderr")
     kind = parser.add_mutually_exclusive_group()
     kind.add_argument("--robustness", action="store_true",
                       help="DS per corruption per method: each run's clean evaluation and its corrupted "
@@ -446,6 +450,8 @@ def _table_text(args, sources, warnings) -> str:
 
 
 def _table(args) -> int:
+    if args.compare_output and not args.compare:
+        raise ValueError("--compare-output needs --compare REFERENCE")
     sources, warnings = default_sources(args.sources, "table"), []
     text = _table_text(args, sources, warnings)
     warn("table", warnings)
@@ -455,8 +461,13 @@ def _table(args) -> int:
     else:
         sys.stdout.write(text)
     if args.compare:
+        out = io.StringIO() if args.compare_output else sys.stderr
         print_comparisons(sources, args.suite, R.canonical_method(args.compare), _methods(args.rows),
-                          columns_for(args.suite, args.columns), allow_mixed=args.allow_mixed)
+                          columns_for(args.suite, args.columns), file=out, allow_mixed=args.allow_mixed)
+        if args.compare_output:
+            path, text = Path(args.compare_output), f"# {header_line(args._argv)}\n{out.getvalue()}"
+            write_text_atomic(ensure_dir(path.parent) / path.name, text)
+            print(f"wrote {args.compare_output}", file=sys.stderr)
     return 0
 
 
