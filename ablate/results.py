@@ -7,7 +7,9 @@ Two frames, used by `ablate.tables` and `ablate.plots`:
 * **routes frame** — one row per (run, suite, route): ``run, method, seed, suite, route_id,
   map_name, weather, daylight, length_m, completion, status, duration_s, DS, RC, IS``, the
   eight infraction *counts* (``OR`` = number of off-route episodes), ``off_route_m``,
-  ``km_driven``, ``ending`` (``ablate.sim.scoring.route_ending``; NaN for CARLA files), and per
+  ``km_driven``, ``ending`` (``ablate.sim.scoring.route_ending``; NaN for CARLA files),
+  ``lost_<loss>`` for each of ``ablate.sim.scoring.LOSSES`` (``ds_losses``: the DS points the
+  route loses to that factor of its score; NaN for CARLA files), and per
   ability (``ablate.sim.scoring.ABILITIES``) ``n_<ability>`` (scenario instances attempted) and
   ``ok_<ability>`` (of them passed); NaN for records made before scenario outcomes were recorded.
 
@@ -55,8 +57,8 @@ from scipy import stats
 from ablate import config as C
 from ablate.files import read_json, sha256_file
 from ablate.identity import LEGACY_SUITE_VERSION
-from ablate.sim.scoring import (ABILITIES, KINDS, MIN_KM, SUCCESS, RouteRecord, aggregate, off_route_m,
-                                route_ending, score_route)
+from ablate.sim.scoring import (ABILITIES, KINDS, LOSSES, MIN_KM, SUCCESS, RouteRecord, aggregate,
+                                ds_losses, off_route_m, route_ending, score_route)
 from fusions import registry
 
 SCORES = ("DS", "RC", "IS")
@@ -317,6 +319,7 @@ def route_row(rec: RouteRecord) -> dict:
     row["off_route_m"] = off_route_m(rec)
     row["km_driven"] = rec.km_driven
     row["ending"] = route_ending(rec)
+    row.update({f"lost_{k}": v for k, v in ds_losses(rec).items()})
     row.update(ability_counts(rec))
     return row
 
@@ -353,7 +356,8 @@ RUN_COLUMNS = ["run", "method", "fusion", "pos_enc", "sensor_enc", "seed", "suit
                *METRICS, "km_driven", "n_routes"]
 ROUTE_COLUMNS = ["run", "method", "seed", "suite", "route_id", "map_name", "weather", "daylight",
                  "length_m", "completion", "status", "duration_s", *SCORES, *KINDS, "off_route_m",
-                 "km_driven", "ending", *(f"{p}_{a}" for a in ABILITIES for p in ("n", "ok"))]
+                 "km_driven", "ending", *(f"lost_{k}" for k in LOSSES),
+                 *(f"{p}_{a}" for a in ABILITIES for p in ("n", "ok"))]
 
 
 def _frame(rows, columns) -> pd.DataFrame:

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from ablate import results as R
-from ablate.sim.scoring import ABILITIES, ENDINGS
+from ablate.sim.scoring import ABILITIES, ENDINGS, LOSSES
 
 # --------------------------------------------------------------------------- robustness
 CLEAN = "clean"
@@ -163,5 +163,24 @@ def ending_frame(res: R.Results, suite: str, rows=None) -> pd.DataFrame:
         mine = g[g["method"] == m]
         share = mine["ending"].value_counts(normalize=True) * 100.0
         out.append({"method": m, **{e: float(share.get(e, 0.0)) for e in ENDINGS},
+                    "n_routes": len(mine), "n_seeds": int(mine["seed"].nunique())})
+    return pd.DataFrame(out).set_index("method")
+
+
+# --------------------------------------------------------------------------- DS losses
+def loss_frame(res: R.Results, suite: str, rows=None) -> pd.DataFrame:
+    """Rows = methods with route records (table order), columns = `DS` and, per loss of `LOSSES`,
+    the mean over their routes (pooled over seeds and repeats) of the DS points it costs
+    (`ablate.sim.scoring.ds_losses`), `n_routes` and `n_seeds`."""
+    r = res.routes
+    g = r[(r["suite"] == suite) & r["lost_unfinished"].notna()] if len(r) else r
+    methods = [m for m in (rows or res.methods(suite)) if (g["method"] == m).any()]
+    if not methods:
+        raise ValueError(f"no route records on {suite!r} to tell where the DS goes")
+    out = []
+    for m in methods:
+        mine = g[g["method"] == m]
+        out.append({"method": m, "DS": float(mine["DS"].mean()),
+                    **{k: float(mine[f"lost_{k}"].mean()) for k in LOSSES},
                     "n_routes": len(mine), "n_seeds": int(mine["seed"].nunique())})
     return pd.DataFrame(out).set_index("method")

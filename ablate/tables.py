@@ -22,6 +22,10 @@ with the same seed-aware interval and the number of attempted instances (`abilit
 `--endings`: per method, the % of its routes (pooled over seeds) by how they end: completed,
 deviated, a time-out or Block within `PINNED_M` of a collision (by what the last such one hit),
 one elsewhere, an agent error (`ablate.sim.scoring.route_ending`; `endings_table`).
+
+`--ds-loss`: per method, its mean DS and the DS points each factor of the score costs it, the
+route held otherwise: each penalised infraction, off-route driving and the unfinished route
+(`ablate.sim.scoring.ds_losses`; `ds_loss_table`).
 """
 
 from __future__ import annotations
@@ -36,9 +40,10 @@ import pandas as pd
 from ablate import results as R
 from ablate import stats as S
 from ablate.files import ensure_dir, write_text_atomic
-from ablate.summary import CLEAN, ability_frame, ending_frame, robustness_frame, robustness_results
+from ablate.summary import (CLEAN, ability_frame, ending_frame, loss_frame, robustness_frame,
+                            robustness_results)
 from ablate.report import add_source_arguments, default_sources, header_line, parse_labels, run_command, warn
-from ablate.sim.scoring import ABILITIES, ABILITY_NAMES, ENDING_NAMES, ENDINGS, PINNED_M
+from ablate.sim.scoring import ABILITIES, ABILITY_NAMES, ENDING_NAMES, ENDINGS, LOSS_NAMES, LOSSES, PINNED_M
 from fusions.registry import list_fusions
 
 CAPTIONS = {"longest6": "Longest6 Benchmark Results", "town05long": "Town05 Long Benchmark Results"}
@@ -370,6 +375,31 @@ def endings_table(sources, suite="longest6", *, fmt="markdown", rows=None, label
                           header_comment=header_comment)
 
 
+# --------------------------------------------------------------------------- DS losses
+def render_ds_loss(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1, labels=None,
+                   header_comment=None) -> str:
+    """Markdown or LaTeX of the DS-loss table (cells: mean DS points lost per route)."""
+    md = fmt == "markdown"
+    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
+            + [R.fmt(float(frame.at[m, k]), digits) for k in ("DS", *LOSSES)]
+            + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
+    names = ["DS"] + [LOSS_NAMES[k] for k in LOSSES] + ["routes (seeds)"]
+    note = (f"on {suite}, per route, the DS points each factor of the score costs "
+            "(its DS with that factor lifted, the rest held, minus its DS), mean over each method's "
+            "routes pooled over seeds; the factors multiply, so the losses overlap")
+    if md:
+        return _robust_markdown(names, body, note, False, header_comment, "Where the DS goes")
+    return _robust_latex(names, body, note, False, header_comment, "Where the DS goes", "tab:ds_loss")
+
+
+def ds_loss_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
+                  header_comment=None, allow_mixed=False, warnings=None) -> str:
+    """Load sources and render what each method's DS is lost to (`ablate table --ds-loss`)."""
+    res = _load_suite(sources, suite, allow_mixed, warnings)
+    return render_ds_loss(loss_frame(res, suite, rows), suite, fmt=fmt, digits=digits, labels=labels,
+                          header_comment=header_comment)
+
+
 def add_arguments(parser) -> None:
     add_source_arguments(parser, "results dirs / run dirs, summary .csv files, CARLA .json files")
     parser.add_argument("--suite", default="longest6", help="suite to tabulate (default: longest6)")
@@ -410,6 +440,9 @@ def add_arguments(parser) -> None:
     kind.add_argument("--endings", action="store_true",
                       help="%% of each method's routes by how they end: completed, deviated, a time-out or "
                            "Block beside what the ego hit last, or elsewhere (needs per-route records)")
+    kind.add_argument("--ds-loss", action="store_true",
+                      help="per method, the DS points each penalised infraction, off-route driving and "
+                           "the unfinished route cost (needs per-route records)")
     parser.add_argument("-o", "--output", default=None, help="write here instead of stdout")
 
 
@@ -434,6 +467,10 @@ def _table_text(args, sources, warnings) -> str:
                                header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "endings", False):
         return endings_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+                             labels=parse_labels(args.label), digits=_share_digits(args.digits),
+                             header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
+    if getattr(args, "ds_loss", False):
+        return ds_loss_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                              labels=parse_labels(args.label), digits=_share_digits(args.digits),
                              header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "robustness", False):

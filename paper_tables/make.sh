@@ -10,6 +10,7 @@ python -m ablate table "${SOURCES[@]}" --suite town05long -o paper_tables/table2
 python -m ablate table "${SOURCES[@]}" --suite town05long --format markdown -o paper_tables/table2_town05long.md
 python -m ablate table "${SOURCES[@]}" --abilities --format markdown -o paper_tables/abilities_longest6.md
 python -m ablate table "${SOURCES[@]}" --endings --format markdown -o paper_tables/endings_longest6.md
+python -m ablate table "${SOURCES[@]}" --ds-loss --format markdown -o paper_tables/ds_loss_longest6.md
 # the seed-aware paired tests against Ours the README's claims quote
 python -m ablate table "${SOURCES[@]}" --compare spatial --compare-output paper_tables/compare_longest6.txt -o /dev/null
 python -m ablate table "${SOURCES[@]}" --suite town05long --compare spatial \

@@ -16,8 +16,9 @@ SOURCES = [ROOT / p for p in re.search(r"^SOURCES=\((.*)\)$", (ROOT / "paper_tab
 TABLES = [("table1_longest6.tex", "longest6", "latex"), ("table1_longest6.md", "longest6", "markdown"),
           ("table2_town05long.tex", "town05long", "latex"),
           ("table2_town05long.md", "town05long", "markdown"),
-          ("abilities_longest6.md", "longest6", "abilities"), ("endings_longest6.md", "longest6", "endings")]
-MAKERS = {"abilities": T.abilities_table, "endings": T.endings_table}
+          ("abilities_longest6.md", "longest6", "abilities"), ("endings_longest6.md", "longest6", "endings"),
+          ("ds_loss_longest6.md", "longest6", "ds_loss")]
+MAKERS = {"abilities": T.abilities_table, "endings": T.endings_table, "ds_loss": T.ds_loss_table}
 
 
 def below_header(text: str) -> str:

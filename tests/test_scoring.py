@@ -7,7 +7,7 @@ import pytest
 
 from ablate.sim.scoring import (ENDING_NAMES, ENDINGS, KINDS, PINNED_M, AgentBlockedTest, Event, EventLog,
                                 InRouteTest, LeaderboardEventLog, OutsideRouteLanesTest, ProgressBlockTest,
-                                RouteRecord, aggregate, route_ending, score_route)
+                                RouteRecord, aggregate, ds_losses, route_ending, score_route)
 
 
 def rec(completion=1.0, length_m=1000.0, events=(), off_route_m=0.0, status="Completed", rid=0):
@@ -31,6 +31,19 @@ def test_each_collision_and_red_penalty(kind, penalty):
     assert s["DS"] == pytest.approx(100 * penalty)
     s2 = score_route(rec(events=[ev(kind), ev(kind, t=10)]))
     assert s2["IS"] == pytest.approx(penalty ** 2)
+
+
+def test_ds_losses_lift_one_factor_at_a_time():
+    # RC 50 %, one vehicle and one red light, 10 % off-route: DS = 50 x 0.6 x 0.7 x 0.9 = 18.9
+    r = rec(completion=0.5, off_route_m=50.0, events=[ev("Veh"), ev("Red", t=5), ev("OR", value=50.0)],
+            status="Failed - Block")
+    lost = ds_losses(r)
+    ds = score_route(r)["DS"]
+    assert ds == pytest.approx(18.9)
+    assert lost == pytest.approx({"Ped": 0.0, "Veh": 50 * 0.7 * 0.9 - ds, "Stat": 0.0,
+                                  "Red": 50 * 0.6 * 0.9 - ds, "OR": 50 * 0.6 * 0.7 - ds,
+                                  "unfinished": 100 * 0.6 * 0.7 * 0.9 - ds})
+    assert ds_losses(rec()) == pytest.approx(dict.fromkeys(lost, 0.0))   # a clean, finished route
 
 
 @pytest.mark.parametrize("kind", ["Dev", "TO", "Block"])

@@ -184,6 +184,22 @@ def test_table_endings_shares_every_route_once(tmp_path, capsys):
     assert "\\label{tab:endings}" in capsys.readouterr().out
 
 
+def test_table_ds_loss_is_the_mean_route_loss(tmp_path, capsys):
+    from ablate import results as R
+    from ablate.summary import loss_frame
+    root = make_results(tmp_path)
+    assert main(["table", str(root), "--ds-loss", "--format", "markdown", "--no-header"]) == 0
+    assert "| Method | DS | Ped | Veh | Stat | Red | OR | Unfinished route |" in capsys.readouterr().out
+    res = R.load_sources([root], suite="longest6")
+    frame = loss_frame(res, "longest6")
+    routes = res.routes[res.routes["suite"] == "longest6"].groupby("method")
+    # completing every route at its own infractions gives 100 x IS
+    finished = (100 * routes["IS"].mean()).to_dict()
+    assert (frame["DS"] + frame["unfinished"]).to_dict() == pytest.approx(finished)
+    assert main(["table", str(root), "--ds-loss", "--no-header"]) == 0
+    assert "\\label{tab:ds_loss}" in capsys.readouterr().out
+
+
 def test_plot_endings_stacks_every_route(tmp_path, monkeypatch):
     from ablate import plots as P
     from ablate import results as R

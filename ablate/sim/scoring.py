@@ -54,6 +54,11 @@ ENDING_NAMES = {"completed": "Completed", "deviated": "Dev", "at_static": "TO/Bl
                 "no_contact": "TO/Block elsewhere", "error": "Agent error"}
 #: Column names of the infraction rates, in the order of the paper's Table I.
 RATE_KEYS = KINDS
+#: What a route's DS is lost to (`ds_losses`): each penalised infraction, off-route driving and
+#: the part of the route not driven.
+LOSSES = (*PENALTIES, "OR", "unfinished")
+LOSS_NAMES = {"Ped": "Ped", "Veh": "Veh", "Stat": "Stat", "Red": "Red", "OR": "OR",
+              "unfinished": "Unfinished route"}
 
 
 @dataclass
@@ -455,6 +460,19 @@ def score_route(rec: RouteRecord) -> dict:
         is_ *= PENALTIES.get(e.kind, 1.0)
     is_ *= 1.0 - off_route_pct(rec) / 100.0
     return {"DS": max(rc * is_, 0.0), "RC": rc, "IS": is_}
+
+
+def ds_losses(rec: RouteRecord) -> dict:
+    """{loss: DS points} of one route, for each of LOSSES: its DS with that one factor of the
+    score lifted (a kind's penalties, the off-route factor, or RC set to 100), the others
+    held, minus its DS. The factors multiply, so the losses overlap and do not sum to 100 - DS."""
+    rc = 100.0 * float(np.clip(rec.completion, 0.0, 1.0))
+    factor = {k: p ** rec.count(k) for k, p in PENALTIES.items()}
+    factor["OR"] = 1.0 - off_route_pct(rec) / 100.0
+    is_ = float(np.prod(list(factor.values())))
+    lost = {k: rc * float(np.prod([v for j, v in factor.items() if j != k])) - rc * is_ for k in factor}
+    lost["unfinished"] = (100.0 - rc) * is_
+    return lost
 
 
 _STATUS_ENDINGS = {"Completed": "completed", "Failed - Dev": "deviated"}
