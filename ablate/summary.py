@@ -149,38 +149,34 @@ def ability_frame(res: R.Results, suite: str, rows=None, confidence=0.95, n_resa
     return pd.DataFrame(out).set_index("method")
 
 
-# --------------------------------------------------------------------------- endings
+# --------------------------------------------------------------------------- endings, DS losses
+def _route_means(res: R.Results, suite: str, rows, needed: str, what: str, means) -> pd.DataFrame:
+    """Rows = methods with route records on `suite` that have `needed` (table order), columns =
+    `means(routes of the method)` (pooled over seeds and repeats), `n_routes` and `n_seeds`."""
+    r = res.routes
+    g = r[(r["suite"] == suite) & r[needed].notna()] if len(r) else r
+    methods = [m for m in (rows or res.methods(suite)) if (g["method"] == m).any()]
+    if not methods:
+        raise ValueError(f"no route records on {suite!r} to tell {what}")
+    out = []
+    for m in methods:
+        mine = g[g["method"] == m]
+        out.append({"method": m, **means(mine), "n_routes": len(mine),
+                    "n_seeds": int(mine["seed"].nunique())})
+    return pd.DataFrame(out).set_index("method")
+
+
 def ending_frame(res: R.Results, suite: str, rows=None) -> pd.DataFrame:
-    """Rows = methods with route records (table order), columns = the % of their routes (pooled
-    over seeds and repeats) per ending of `ENDINGS`, `n_routes` and `n_seeds`."""
-    r = res.routes
-    g = r[(r["suite"] == suite) & r["ending"].notna()] if len(r) else r
-    methods = [m for m in (rows or res.methods(suite)) if (g["method"] == m).any()]
-    if not methods:
-        raise ValueError(f"no route records on {suite!r} to tell how the routes end")
-    out = []
-    for m in methods:
-        mine = g[g["method"] == m]
+    """Per method, the % of its routes per ending of `ENDINGS` (`_route_means`)."""
+    def shares(mine):
         share = mine["ending"].value_counts(normalize=True) * 100.0
-        out.append({"method": m, **{e: float(share.get(e, 0.0)) for e in ENDINGS},
-                    "n_routes": len(mine), "n_seeds": int(mine["seed"].nunique())})
-    return pd.DataFrame(out).set_index("method")
+        return {e: float(share.get(e, 0.0)) for e in ENDINGS}
+    return _route_means(res, suite, rows, "ending", "how the routes end", shares)
 
 
-# --------------------------------------------------------------------------- DS losses
 def loss_frame(res: R.Results, suite: str, rows=None) -> pd.DataFrame:
-    """Rows = methods with route records (table order), columns = `DS` and, per loss of `LOSSES`,
-    the mean over their routes (pooled over seeds and repeats) of the DS points it costs
-    (`ablate.sim.scoring.ds_losses`), `n_routes` and `n_seeds`."""
-    r = res.routes
-    g = r[(r["suite"] == suite) & r["lost_unfinished"].notna()] if len(r) else r
-    methods = [m for m in (rows or res.methods(suite)) if (g["method"] == m).any()]
-    if not methods:
-        raise ValueError(f"no route records on {suite!r} to tell where the DS goes")
-    out = []
-    for m in methods:
-        mine = g[g["method"] == m]
-        out.append({"method": m, "DS": float(mine["DS"].mean()),
-                    **{k: float(mine[f"lost_{k}"].mean()) for k in LOSSES},
-                    "n_routes": len(mine), "n_seeds": int(mine["seed"].nunique())})
-    return pd.DataFrame(out).set_index("method")
+    """Per method, its mean `DS` and, per loss of `LOSSES`, the mean DS points it costs a route
+    (`ablate.sim.scoring.ds_losses`; `_route_means`)."""
+    def losses(mine):
+        return {"DS": float(mine["DS"].mean()), **{k: float(mine[f"lost_{k}"].mean()) for k in LOSSES}}
+    return _route_means(res, suite, rows, "lost_unfinished", "where the DS goes", losses)

@@ -349,22 +349,30 @@ def abilities_table(sources, suite="longest6", *, fmt="markdown", rows=None, lab
                             header_comment=header_comment)
 
 
-# --------------------------------------------------------------------------- endings
+# --------------------------------------------------------------------------- endings, DS losses
+def _render_route_means(frame: pd.DataFrame, columns: list, names: list, note: str, title: str,
+                        tex_label: str, fmt: str, digits: int, labels, header_comment) -> str:
+    """Markdown or LaTeX of a table of per-route means (`columns` of `frame`) with a last column
+    of the routes (seeds) pooled in each row."""
+    md = fmt == "markdown"
+    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
+            + [R.fmt(float(frame.at[m, c]), digits) for c in columns]
+            + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
+    names = [*names, "routes (seeds)"]
+    if md:
+        return _robust_markdown(names, body, note, False, header_comment, title)
+    return _robust_latex(names, body, note, False, header_comment, title, tex_label)
+
+
 def render_endings(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1, labels=None,
                    header_comment=None) -> str:
     """Markdown or LaTeX of the ending table (cells: % of the routes; the agent-error column
     only when a route has one)."""
-    md = fmt == "markdown"
     kinds = [e for e in ENDINGS if e != "error" or frame["error"].any()]
-    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
-            + [R.fmt(float(frame.at[m, e]), digits) for e in kinds]
-            + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
-    names = [ENDING_NAMES[e] for e in kinds] + ["routes (seeds)"]
     note = (f"how the routes end on {suite}, % of each method's routes pooled over seeds; a time-out "
             f"or Block within {PINNED_M:g} m of a collision ends beside what the ego hit")
-    if md:
-        return _robust_markdown(names, body, note, False, header_comment, "Endings")
-    return _robust_latex(names, body, note, False, header_comment, "Endings", "tab:endings")
+    return _render_route_means(frame, kinds, [ENDING_NAMES[e] for e in kinds], note, "Endings",
+                               "tab:endings", fmt, digits, labels, header_comment)
 
 
 def endings_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
@@ -375,21 +383,14 @@ def endings_table(sources, suite="longest6", *, fmt="markdown", rows=None, label
                           header_comment=header_comment)
 
 
-# --------------------------------------------------------------------------- DS losses
 def render_ds_loss(frame: pd.DataFrame, suite: str, *, fmt="markdown", digits=1, labels=None,
                    header_comment=None) -> str:
     """Markdown or LaTeX of the DS-loss table (cells: mean DS points lost per route)."""
-    md = fmt == "markdown"
-    body = [[R.method_label(m, labels) if md else tex_escape(R.method_label(m, labels))]
-            + [R.fmt(float(frame.at[m, k]), digits) for k in ("DS", *LOSSES)]
-            + [f"{int(frame.at[m, 'n_routes'])} ({int(frame.at[m, 'n_seeds'])})"] for m in frame.index]
-    names = ["DS"] + [LOSS_NAMES[k] for k in LOSSES] + ["routes (seeds)"]
     note = (f"on {suite}, per route, the DS points each factor of the score costs "
             "(its DS with that factor lifted, the rest held, minus its DS), mean over each method's "
             "routes pooled over seeds; the factors multiply, so the losses overlap")
-    if md:
-        return _robust_markdown(names, body, note, False, header_comment, "Where the DS goes")
-    return _robust_latex(names, body, note, False, header_comment, "Where the DS goes", "tab:ds_loss")
+    return _render_route_means(frame, ["DS", *LOSSES], ["DS"] + [LOSS_NAMES[k] for k in LOSSES], note,
+                               "Where the DS goes", "tab:ds_loss", fmt, digits, labels, header_comment)
 
 
 def ds_loss_table(sources, suite="longest6", *, fmt="markdown", rows=None, labels=None, digits=1,
