@@ -38,8 +38,13 @@ def temp_path(path: Path) -> Path:
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "w"):
     """`with atomic_write(p) as f:` writes f to a temp file, then fsyncs and renames it to p.
-    On any error the temp file is removed and p is left as it was."""
+    On any error the temp file is removed and p is left as it was. A p that exists and is not a
+    regular file (a device such as /dev/null, a FIFO) is written in place."""
     path = Path(path)
+    if path.exists() and not path.is_file():      # /dev/null, a FIFO: a rename would replace the node
+        with _direct_write(path, mode) as f:
+            yield f
+        return
     tmp = temp_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -54,6 +59,15 @@ def atomic_write(path, mode: str = "w"):
     except BaseException:
         _discard(tmp)
         raise
+
+
+@contextlib.contextmanager
+def _direct_write(path: Path, mode: str):
+    try:
+        with open(path, mode) as f:
+            yield f
+    except OSError as e:
+        raise FileError(_os_message(path, e)) from e
 
 
 def _discard(tmp: Path) -> None:

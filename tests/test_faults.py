@@ -149,6 +149,21 @@ def test_a_read_only_directory_that_exists_is_a_message(tmp_path, monkeypatch):
         files.write_text_atomic(target, "x")
 
 
+def test_a_table_written_to_a_fifo_is_written_in_place(tmp_path):
+    # `-o /dev/null` (paper_tables/make.sh): a rename over a device or a FIFO would replace the
+    # node itself with a regular file, so such a target is written in place
+    import threading
+    fifo = tmp_path / "out"
+    os.mkfifo(fifo)
+    got = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    files.write_text_atomic(fifo, "table")
+    reader.join(timeout=10)
+    assert got == ["table"] and fifo.is_fifo()
+    assert not list(tmp_path.glob(".*tmp*")), "a temp file was left behind"
+
+
 def test_a_data_directory_under_a_regular_file_is_a_message(tmp_path):
     (tmp_path / "plain").write_text("")
     r = ablate("collect", "--preset", "tiny", "--data-dir", str(tmp_path / "plain" / "d"), "--no-progress")
