@@ -466,14 +466,11 @@ def _table_text(args, sources, warnings) -> str:
                                labels=parse_labels(args.label), digits=_share_digits(args.digits),
                                confidence=args.confidence, n_resamples=args.n_resamples,
                                header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
-    if getattr(args, "endings", False):
-        return endings_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
-                             labels=parse_labels(args.label), digits=_share_digits(args.digits),
-                             header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
-    if getattr(args, "ds_loss", False):
-        return ds_loss_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
-                             labels=parse_labels(args.label), digits=_share_digits(args.digits),
-                             header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
+    for flag, route_table in (("endings", endings_table), ("ds_loss", ds_loss_table)):
+        if getattr(args, flag, False):
+            return route_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
+                               labels=parse_labels(args.label), digits=_share_digits(args.digits),
+                               header_comment=header, allow_mixed=args.allow_mixed, warnings=warnings)
     if getattr(args, "robustness", False):
         return robustness_table(sources, args.suite, fmt=args.fmt, rows=_methods(args.rows),
                                 labels=parse_labels(args.label), digits=args.digits,
