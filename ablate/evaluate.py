@@ -336,15 +336,21 @@ def eval_key(cfg, agent_spec, suite: str) -> str:
     return evaluation_key(cfg, who, suite)
 
 
-def evaluated(out_dir, cfg, agent_spec, suite: str) -> bool:
-    """out_dir already holds this suite's evaluation with cfg's settings: its metrics.json
-    records the suite under the same key, and its routes file exists."""
+def evaluation(out_dir, cfg, agent_spec, suite: str) -> dict | None:
+    """This suite's metrics if out_dir already holds its evaluation with cfg's settings (its
+    metrics.json records the suite under the same key, and its routes file exists), else None."""
     out_dir = Path(out_dir)
     if not (out_dir / "metrics.json").exists():
-        return False
+        return None
     m = read_json(out_dir / "metrics.json", "run metrics")
-    return ((m.get("evaluations") or {}).get(suite, {}).get("key") == eval_key(cfg, agent_spec, suite)
+    done = ((m.get("evaluations") or {}).get(suite, {}).get("key") == eval_key(cfg, agent_spec, suite)
             and suite in (m.get("suites") or {}) and (out_dir / "routes" / f"{suite}.jsonl").exists())
+    return m["suites"][suite] if done else None
+
+
+def evaluated(out_dir, cfg, agent_spec, suite: str) -> bool:
+    """out_dir already holds this suite's evaluation with cfg's settings."""
+    return evaluation(out_dir, cfg, agent_spec, suite) is not None
 
 
 def merge_metrics(out_dir, update: dict, current: dict | None = None) -> dict:

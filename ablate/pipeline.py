@@ -24,7 +24,7 @@ from fusions.encodings import POS_ENCODINGS
 from ablate import checkpoint as ck
 from ablate import config as C
 from ablate import data, dataset, evaluate as ev, train as tr
-from ablate.files import FileError, ensure_dir, read_json, sweep_temp_files, write_json_atomic
+from ablate.files import FileError, ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage,
                              model_differences, read_stages, resolve_encodings, run_config, run_name,
                              train_hash)
@@ -83,9 +83,10 @@ def _evaluate(cfg, run_dir: Path, suite: str, stages: dict, progress: bool, log)
     ckpt, out = ck.kept_checkpoint(run_dir, cfg.train.keep), evaluation_dir(run_dir, cfg)
     key = ev.eval_key(cfg, ckpt, suite)
     marker = f"evaluate:{suite}" if out == run_dir else f"evaluate:{out.name}:{suite}"
-    if stages.get(marker, {}).get("key") == key and ev.evaluated(out, cfg, ckpt, suite):
+    done = ev.evaluation(out, cfg, ckpt, suite) if stages.get(marker, {}).get("key") == key else None
+    if done is not None:
         log(f"[{run_dir.name}] evaluate {suite}: done")
-        return read_json(out / "metrics.json", "run metrics")["suites"][suite], stages[marker]["s"]
+        return done, stages[marker]["s"]
     log(f"[{run_dir.name}] evaluate {suite}" + ("" if out == run_dir else f" into {out}"))
     if out != run_dir:
         write_json_atomic(ensure_dir(out) / "config.json", C.to_dict(cfg))
