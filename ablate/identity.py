@@ -40,6 +40,8 @@ LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
 REFERENCE_RESULTS = "results"
 #: Committed output directories: changes there are results, not code.
 OUTPUT_DIRS = (REFERENCE_RESULTS, "paper_tables")
+# prose: its edits change no result, so they leave a revision clean
+PROSE = ("docs", "*.md")
 
 
 def suite_revision(cfg) -> int:
@@ -287,14 +289,15 @@ def code_hash() -> str:
     return h.hexdigest()[:12]
 
 
-def git_revision() -> str:
-    """The code revision: HEAD, with `-dirty` when tracked code (not results) has edits."""
-    root = Path(__file__).resolve().parent.parent
+def git_revision(root: Path | None = None) -> str:
+    """The code revision of the checkout at `root` (this package's by default): HEAD, with
+    `-dirty` when tracked code (not results or prose) has edits."""
+    root = root or Path(__file__).resolve().parent.parent
     try:
         rev = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root, capture_output=True,
                              text=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-                                *(f":(exclude){d}" for d in OUTPUT_DIRS)], cwd=root,
+                                *(f":(exclude){d}" for d in OUTPUT_DIRS + PROSE)], cwd=root,
                                capture_output=True, text=True, timeout=10).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"

@@ -2,6 +2,7 @@
 skipping by config, run names, and clear errors for bad flags."""
 
 import json
+import subprocess
 
 import pytest
 
@@ -79,6 +80,21 @@ def test_run_name_is_readable_and_hashes_only_result_fields():
     assert identity.run_name(other).startswith("spatial-pe_sinusoidal-se_off-quick-v2-s0-")
     assert identity.run_name(other) != identity.run_name(cfg)
 
+
+def test_git_revision_is_dirty_for_code_edits_only(tmp_path):
+    def git(*a):
+        return subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)
+    for f in ("ablate/x.py", "README.md", "docs/a.md", "results/r.json", "paper_tables/t.md"):
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f).write_text("0")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    for f in ("README.md", "docs/a.md", "results/r.json", "paper_tables/t.md"):
+        (tmp_path / f).write_text("1")
+    assert not identity.git_revision(tmp_path).endswith("-dirty")
+    (tmp_path / "ablate/x.py").write_text("1")
+    assert identity.git_revision(tmp_path).endswith("-dirty")
 
 def test_a_run_directory_of_another_model_under_the_same_name_is_left_untouched(tmp_path):
     from ablate import pipeline
