@@ -40,7 +40,7 @@ LEGACY_SUITE_VERSION = C.LEGACY_SUITE_VERSION
 REFERENCE_RESULTS = "results"
 #: Committed output directories: changes there are results, not code.
 OUTPUT_DIRS = (REFERENCE_RESULTS, "paper_tables")
-# prose: its edits change no result, so they leave a revision clean
+#: Prose: its edits change no result, so they leave a revision clean.
 PROSE = ("docs", "*.md")
 
 

@@ -96,6 +96,7 @@ def test_git_revision_is_dirty_for_code_edits_only(tmp_path):
     (tmp_path / "ablate/x.py").write_text("1")
     assert identity.git_revision(tmp_path).endswith("-dirty")
 
+
 def test_a_run_directory_of_another_model_under_the_same_name_is_left_untouched(tmp_path):
     from ablate import pipeline
     cfg = C.preset("tiny", {"results_dir": str(tmp_path), "data": {"data_dir": str(tmp_path / "data")}})
