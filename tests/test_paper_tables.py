@@ -84,3 +84,39 @@ def test_the_readme_claims_quote_the_committed_comparisons():
 def test_the_readme_shows_the_committed_tables(name):
     table = below_header((ROOT / "paper_tables" / name).read_text()).strip()
     assert table in (ROOT / "README.md").read_text(), f"README.md does not show paper_tables/{name}"
+
+
+def _history():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("history", ROOT / "paper_tables" / "history.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_history_keeps_the_verdicts_that_moved():
+    H = _history()
+    def rec(diff, p, holm):
+        return (diff, "-9", "+9", p, holm)
+    history = {1: {("A", "DS"): rec("-8.0", "0.015", "0.120"), ("B", "TO"): rec("+3.0", "0.000", "0.000"),
+                   ("C", "Red"): rec("-0.8", "0.006", "0.048")},
+               2: {("A", "DS"): rec("-4.0", "0.280", "1.000"), ("B", "TO"): rec("+3.1", "0.000", "0.000"),
+                   ("C", "Red"): rec("-0.8", "0.006", "0.071")}}
+    keys = H.moved(history)
+    assert keys == [("A", "DS"), ("C", "Red")]
+    table = H.markdown(history, keys, "abc")
+    assert "| C Red | **-0.8 (0.006 / 0.048)** | -0.8 (0.006 / 0.071) |" in table
+    assert "B TO" not in table
+
+
+def test_the_committed_history_ends_at_the_committed_comparison():
+    """The last column of paper_tables/history_longest6.md is the test on all of results/."""
+    text = (ROOT / "paper_tables" / "history_longest6.md").read_text()
+    cell = r"\*{0,2}([+-]\d+\.\d+) \((\d\.\d+) / (\d\.\d+)\)\*{0,2}"
+    last = re.compile(rf"^\| (.+?) (\w+) \| .* \| {cell} \|$", re.M)
+    compare = {(m.group(1), m.group(2)): m.groups()[2:] for m in last.finditer(text)}
+    assert compare, "paper_tables/history_longest6.md lists no verdict: run paper_tables/history.py"
+    records = _history().records((ROOT / "paper_tables" / "compare_longest6.txt").read_text())
+    for key, (diff, p, holm) in compare.items():
+        d, _, _, p_all, holm_all = records[key]
+        assert (diff, p, holm) == (d, f"{float(p_all):.3f}", f"{float(holm_all):.3f}"), key
