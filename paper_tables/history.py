@@ -24,6 +24,7 @@ from refresh_claims import records  # noqa: E402
 EXPERT = ROOT / "results" / "expert-quick" / "eval"
 OUT = ROOT / "paper_tables" / "history_longest6"
 ALPHA = 0.05
+FLOOR = 0.001               # the comparisons print p to 3 decimals: 0.000 is drawn as < 0.001
 
 
 def runs_by_seed(results: Path) -> dict[int, list[Path]]:
@@ -77,6 +78,7 @@ def markdown(history: dict[int, dict], keys: list, revision: str) -> str:
 def plot(history: dict[int, dict], keys: list, path: Path) -> None:
     """p and holm against the seed count, one panel per (row, metric), log scale, 0.05 marked."""
     import matplotlib
+    import matplotlib.ticker
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     counts = sorted(history)
@@ -85,18 +87,21 @@ def plot(history: dict[int, dict], keys: list, path: Path) -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 2.6 * rows), sharex=True, squeeze=False)
     for ax, key in zip(axes.flat, keys):
         for i, name, style in ((3, "p", "--"), (4, "holm", "-")):
-            ax.plot([k + 1 for k in counts], [float(history[k][key][i]) for k in counts], style,
-                    marker=".", label=name)
+            ax.plot([k + 1 for k in counts], [max(float(history[k][key][i]), FLOOR) for k in counts],
+                    style, marker=".", label=name)
         ax.axhline(ALPHA, color="grey", lw=0.8)
         ax.set_yscale("log")
+        ax.set_ylim(FLOOR / 1.5, 1.5)
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         ax.set_title(" ".join(key), fontsize=9)
     for ax in axes.flat[len(keys):]:
         ax.axis("off")
     for ax in axes[-1]:
         ax.set_xlabel("training seeds")
     axes[0][0].legend(fontsize=8)
-    fig.suptitle("p and Holm-adjusted p against Ours on longest6 as seeds came in (grey: 0.05)")
-    fig.tight_layout()
+    fig.suptitle("p and Holm-adjusted p against Ours on longest6 as seeds came in "
+                 "(grey: 0.05; floor: < 0.001)")
+    fig.tight_layout(rect=(0, 0, 1, 0.98))
     for ext in ("png", "pdf"):
         fig.savefig(path.with_suffix(f".{ext}"), dpi=120)
 
