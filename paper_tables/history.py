@@ -2,7 +2,7 @@
 `ablate table --compare spatial` on longest6, rerun on seeds 0-1, 0-2, ... of results/, and every
 trained row and metric whose plain p or Holm-adjusted p fell on both sides of 0.05.
 
-    python paper_tables/history.py        # writes paper_tables/history_longest6.{md,png}
+    python paper_tables/history.py        # writes paper_tables/history_longest6.{md,png,pdf}
 
 A verdict that moves with a seed is not one the study supports; the README's "Differences that
 did not hold" cite this table.
@@ -25,6 +25,7 @@ EXPERT = ROOT / "results" / "expert-quick" / "eval"
 OUT = ROOT / "paper_tables" / "history_longest6"
 ALPHA = 0.05
 FLOOR = 0.001               # the comparisons print p to 3 decimals: 0.000 is drawn as < 0.001
+P, HOLM = 3, 4              # positions in a record (diff, lo, hi, p, holm)
 
 
 def runs_by_seed(results: Path) -> dict[int, list[Path]]:
@@ -53,7 +54,7 @@ def moved(history: dict[int, dict]) -> list[tuple[str, str]]:
 
     def sides(key, i):
         return {float(h[key][i]) <= ALPHA for h in history.values()}
-    return [k for k in keys if len(sides(k, 3)) == 2 or len(sides(k, 4)) == 2]
+    return [k for k in keys if len(sides(k, P)) == 2 or len(sides(k, HOLM)) == 2]
 
 
 def markdown(history: dict[int, dict], keys: list, revision: str) -> str:
@@ -86,7 +87,7 @@ def plot(history: dict[int, dict], keys: list, path: Path) -> None:
     rows = -(-len(keys) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 2.6 * rows), sharex=True, squeeze=False)
     for ax, key in zip(axes.flat, keys):
-        for i, name, style in ((3, "p", "--"), (4, "holm", "-")):
+        for i, name, style in ((P, "p", "--"), (HOLM, "holm", "-")):
             ax.plot([k + 1 for k in counts], [max(float(history[k][key][i]), FLOOR) for k in counts],
                     style, marker=".", label=name)
         ax.axhline(ALPHA, color="grey", lw=0.8)
