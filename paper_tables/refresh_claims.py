@@ -54,13 +54,17 @@ def pretty(p: str) -> tuple[str, str]:
 
 
 def rewrite(m: re.Match, old: dict, new: dict, crossed: list) -> str:
-    """The claim with its figures replaced one by one, the words and line breaks between kept."""
-    key = by_figures(old).get((m.group(1), m.group(3), m.group(4)))    # (comparison file, row, metric)
+    """The claim with its figures replaced one by one, the words and line breaks between kept.
+    A claim that already quotes one row of the new comparisons keeps that row, so a second run
+    changes nothing (an old figure of one row can equal a new figure of another)."""
+    figures = (m.group(1), m.group(3), m.group(4))
+    key = by_figures(new).get(figures) or by_figures(old).get(figures)    # (comparison file, row, metric)
     if key is None or key not in new:
         print(f"left alone (not one row's figures): {' '.join(m.group(0).split())}", file=sys.stderr)
         return m.group(0)
     d, lo, hi, p, holm = new[key]
-    for name, a, b in (("p", old[key][3], p), ("holm", old[key][4], holm)):
+    before = old.get(key, new[key])
+    for name, a, b in (("p", before[3], p), ("holm", before[4], holm)):
         if (float(a) < 0.05) != (float(b) < 0.05):
             crossed.append(f"{' '.join(key)}: {name} {a} -> {b}")
     (p_rel, p_val), (h_rel, h_val) = pretty(p), pretty(holm)
