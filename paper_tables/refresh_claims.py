@@ -53,12 +53,10 @@ def pretty(p: str) -> tuple[str, str]:
     return "=", f"{v:.3f}" if v < 0.1 else f"{v:.2f}"
 
 
-def rewrite(m: re.Match, old: dict, new: dict, crossed: list) -> str:
+def rewrite(m: re.Match, old: dict, new: dict, rows: dict, crossed: list) -> str:
     """The claim with its figures replaced one by one, the words and line breaks between kept.
-    A claim that already quotes one row of the new comparisons keeps that row, so a second run
-    changes nothing (an old figure of one row can equal a new figure of another)."""
-    figures = (m.group(1), m.group(3), m.group(4))
-    key = by_figures(new).get(figures) or by_figures(old).get(figures)    # (comparison file, row, metric)
+    `rows` maps figures to their (comparison file, row, metric) key."""
+    key = rows.get((m.group(1), m.group(3), m.group(4)))
     if key is None or key not in new:
         print(f"left alone (not one row's figures): {' '.join(m.group(0).split())}", file=sys.stderr)
         return m.group(0)
@@ -90,7 +88,10 @@ def main() -> int:
     readme = (ROOT / "README.md").read_text()
     a, b = readme.index(START), readme.index(END)
     crossed: list = []
-    block = CLAIM.sub(lambda m: rewrite(m, old, new, crossed), readme[a:b])
+    # a claim that already quotes one row of the new comparisons keeps that row, so a second run
+    # changes nothing (an old figure of one row can equal a new figure of another)
+    rows = by_figures(old) | by_figures(new)
+    block = CLAIM.sub(lambda m: rewrite(m, old, new, rows, crossed), readme[a:b])
     (ROOT / "README.md").write_text(readme[:a] + block + readme[b:])
     for line in crossed:
         print(f"crossed 0.05, check the prose: {line}")
