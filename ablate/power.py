@@ -19,8 +19,8 @@ import numpy as np
 
 from ablate import stats as S
 
-GRID_SEEDS = (2, 3, 5, 8, 10, 20, 25)   # 25: the reference study (ablate.sweep.REFERENCE_SEEDS)
-STUDY_SEEDS = GRID_SEEDS[-1]            # each comparison is also projected to the study's seeds
+GRID_SEEDS = (2, 3, 5, 8, 10, 12, 20, 25)
+STUDY_SEEDS = 12    # the reference study's (ablate.sweep.REFERENCE_SEEDS): each comparison is projected to it
 
 
 def add_arguments(parser) -> None:
@@ -38,8 +38,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--routes", default="",
                         help="route counts to project the grid and --delta to, besides the suite's own, "
                              "e.g. 54,72: a suite of that many routes like these")
-    parser.add_argument("--max-seeds", type=int, default=STUDY_SEEDS,
-                        help=f"most seeds --delta considers (default {STUDY_SEEDS})")
+    parser.add_argument("--max-seeds", type=int, default=max(GRID_SEEDS),
+                        help=f"most seeds --delta considers (default {max(GRID_SEEDS)})")
     parser.add_argument("--repeat-share", type=float, default=0.0,
                         help="without repeat data: share of the residual taken as evaluation noise "
                              "(default 0: repeats assumed not to help)")

@@ -114,10 +114,13 @@ def expand(base, fusions=("spatial",), pos_encs=("default",), sensor_encs=("defa
     return cfgs
 
 
-#: The reference study's design (results/README.md, "Design"): every trained row with these
-#: training seeds and one evaluation of each suite (repeats would buy less than seeds: the
-#: training-seed variance dominates a paired difference, and a repeat costs more than a training).
-REFERENCE_SEEDS = tuple(range(25))
+#: The reference study's design (results/README.md, "Design"), chosen with `ablate power` on the
+#: 25 x 36 study before it: every trained row with these training seeds and one evaluation of each
+#: suite, on a longest6 of REFERENCE_SET's route count (its first 36 routes are longest6's own).
+#: The route x method interaction, which seeds do not average, is what routes buy down.
+REFERENCE_SEEDS = tuple(range(12))
+#: The config fields the design sets under any --set of the command line.
+REFERENCE_SET = {"world": {"longest6_routes": 108}}
 #: The expert's reference rows: complete, and acting on one sensor (`eval.blind` names the one it
 #: goes without); repeated, as they have no training seeds.
 REFERENCE_EXPERTS = ("none", "camera", "lidar")
@@ -449,7 +452,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--reference", action="store_true",
                         help=f"the reference study: the paper's fusions, spatial w/o sensor enc. and w/o "
                              f"pos. enc., camera_only and lidar_only, each with seeds "
-                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]} (run seed by seed), after the "
+                             f"{REFERENCE_SEEDS[0]}-{REFERENCE_SEEDS[-1]} (run seed by seed) on a longest6 "
+                             f"of {REFERENCE_SET['world']['longest6_routes']} routes, after the "
                              f"expert complete and blinded to each sensor ({EXPERT_REPEATS} repeats); "
                              "ignores the axes above except --seeds")
     parser.add_argument("--results-dir", default=None,
@@ -471,12 +475,15 @@ def add_arguments(parser) -> None:
 
 
 def base_config(args):
-    """The sweep's base config; the reference study writes to REFERENCE_RESULTS unless
-    --results-dir or --set results_dir=... says where."""
+    """The sweep's base config. The reference study takes its design (REFERENCE_SET) under the
+    command's --set and writes to REFERENCE_RESULTS unless --results-dir or --set results_dir=...
+    says where."""
+    given = C.parse_set(args.overrides)
+    extra = C.merge(REFERENCE_SET, given) if args.reference else {}
     where = args.results_dir
-    if where is None and args.reference and "results_dir" not in C.parse_set(args.overrides):
+    if where is None and args.reference and "results_dir" not in given:
         where = REFERENCE_RESULTS
-    return C.from_args(args, **({"results_dir": where} if where else {}))
+    return C.from_args(args, **C.merge(extra, {"results_dir": where} if where else {}))
 
 
 def reference_seeds(text) -> list[int]:
