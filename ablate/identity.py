@@ -249,15 +249,18 @@ def evaluation_key(cfg, agent: str, suite: str) -> str:
 
 
 def is_finished(cfg, rd: Path | None = None) -> bool:
-    """metrics.json exists, holds every suite the config evaluates, and its model was trained
-    under the config's current training hash."""
+    """The run's model was trained under the config's training hash, and the evaluation with the
+    config's settings (the run's own, or `eval/<settings>/` for others) holds every suite the
+    config evaluates: a run driven on other routes is not finished for this config."""
     rd = Path(rd or run_dir(cfg))
+    out = evaluation_dir(rd, cfg)
     try:
         m = read_json(rd / "metrics.json", "run metrics")
+        e = m if out == rd else read_json(out / "metrics.json", "evaluation metrics")
     except FileError:
         return False
     return (m.get("train_hash") == train_hash(cfg)
-            and all(s in (m.get("suites") or {}) for s in cfg.eval.suites))
+            and all(s in (e.get("suites") or {}) for s in cfg.eval.suites))
 
 
 def read_stages(run: Path) -> dict:

@@ -39,7 +39,8 @@ from pathlib import Path
 
 from ablate import config as C
 from ablate.files import ensure_dir, write_json_atomic, write_text_atomic
-from ablate.identity import REFERENCE_RESULTS, dataset_key, expert_dir, is_finished, run_dir
+from ablate.identity import (REFERENCE_RESULTS, dataset_key, evaluation_name, expert_dir, is_finished,
+                             run_config, run_dir)
 from fusions import registry
 
 #: Default unit of work and dataset collector; tests and labs may replace them.
@@ -506,9 +507,23 @@ def build_configs(args, base=None) -> list:
                   parse_seeds("0" if args.seeds is None else args.seeds), parse_grid(args.grid))
 
 
+def refuse_another_design(cfgs) -> None:
+    """The reference study never drives into the runs of a study of another design: their
+    committed records have no checkpoints, so the models would be trained again over them."""
+    for cfg in cfgs:
+        old = run_config(run_dir(cfg))
+        other = None if old is None else evaluation_name(cfg, old)
+        if other is not None:
+            raise C.ConfigError(f"{run_dir(cfg)} holds a run of a study of another design (its evaluation "
+                                f"settings differ from this one's: {other}); nothing was written. "
+                                "Run this design with --results-dir DIR")
+
+
 def main(args) -> int:
     base = base_config(args)
     cfgs = build_configs(args, base)
+    if args.reference:
+        refuse_another_design(cfgs)
     experts = reference_experts(base) if args.reference else []
     if args.dry_run:
         for cfg in cfgs:

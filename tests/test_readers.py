@@ -298,6 +298,15 @@ def test_each_committed_run_is_finished_under_its_own_config():
         assert identity.is_finished(identity.run_config(rd), rd), rd.name
 
 
+def test_a_committed_run_is_not_finished_for_another_suite_size():
+    from ablate import identity
+    rd = next(d for d in sorted((REPO / "results").iterdir()) if d.name.startswith("late-"))
+    cfg = identity.run_config(rd)
+    routes = cfg.world.longest6_routes
+    more = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"world": {"longest6_routes": routes + 36}}))
+    assert identity.is_finished(cfg, rd) and not identity.is_finished(more, rd)
+
+
 def test_a_v1_study_run_is_finished_under_its_own_config():
     # fields added since (train.val_min_routes, data.standstill_keep, ...) read as their legacy
     # value and stay out of the training hash there: `ablate run --config <run>/config.json`

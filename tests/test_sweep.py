@@ -141,6 +141,20 @@ def test_the_reference_study_writes_to_results_unless_told_where():
     assert where("--set", "results_dir=elsewhere") == "elsewhere"
 
 
+def test_the_reference_study_refuses_the_runs_of_another_design(tmp_path, capsys):
+    from ablate.cli import build_parser, main
+    argv = ["sweep", "--reference", "--preset", "tiny", "--results-dir", str(tmp_path), "--seeds", "0"]
+    cfg = S.build_configs(build_parser(argv).parse_args(argv))[0]
+    S.run_dir(cfg).mkdir(parents=True)                  # a run of the same name, driven on 6 routes
+    other = C.merge(C.to_dict(cfg), {"world": {"longest6_routes": 6}})
+    (S.run_dir(cfg) / "config.json").write_text(json.dumps(other))
+    before = sorted(tmp_path.rglob("*"))
+    assert main([*argv, "--dry-run"]) == 2 and main(argv) == 2
+    err = capsys.readouterr().err
+    assert "another design" in err and "longest6_routes=" in err and "--results-dir" in err
+    assert sorted(tmp_path.rglob("*")) == before                                  # nothing written
+
+
 def test_failure_isolation_resume_and_skip(tmp_path):
     b = base(tmp_path)
     (tmp_path / "results").mkdir()
