@@ -253,11 +253,11 @@ def is_finished(cfg, rd: Path | None = None) -> bool:
     config's settings (the run's own, or `eval/<settings>/` for others) holds every suite the
     config evaluates: a run driven on other routes is not finished for this config."""
     rd = Path(rd or run_dir(cfg))
-    out = evaluation_dir(rd, cfg)
     try:
         m = read_json(rd / "metrics.json", "run metrics")
+        out = evaluation_dir(rd, cfg)
         e = m if out == rd else read_json(out / "metrics.json", "evaluation metrics")
-    except FileError:
+    except (FileError, C.ConfigError):      # its config.json unreadable: the run says why when run
         return False
     return (m.get("train_hash") == train_hash(cfg)
             and all(s in (e.get("suites") or {}) for s in cfg.eval.suites))

@@ -8,7 +8,8 @@ module-level ``RUNNER``), which itself skips finished stages and resumes interru
 
 * The training dataset of each distinct data config is collected once, in the driver,
   before any run starts (``ablate.data.collect``), so parallel runs share it.
-* A run whose ``metrics.json`` already holds every suite of ``cfg.eval.suites``, for a model
+* A run whose evaluation with the config's settings (its own ``metrics.json``, or
+  ``eval/<settings>/`` for other settings) holds every suite of ``cfg.eval.suites``, for a model
   trained under the config's training hash, is skipped. A run directory left by another config of
   the same name (e.g. after a preset revision) is not: ``ablate run`` retrains it, or, if it still
   holds that config's checkpoint, fails naming it, and the sweep records the failure.
@@ -508,15 +509,20 @@ def build_configs(args, base=None) -> list:
 
 
 def refuse_another_design(cfgs) -> None:
-    """The reference study never drives into the runs of a study of another design: their
-    committed records have no checkpoints, so the models would be trained again over them."""
+    """The reference study writes whole runs of its own design: it never drives into runs of the
+    same names evaluated with other settings (another study's, whose committed records have no
+    checkpoints, so their models would be trained again over them)."""
     for cfg in cfgs:
-        old = run_config(run_dir(cfg))
+        try:
+            old = run_config(run_dir(cfg))
+        except C.ConfigError as e:
+            raise C.ConfigError(f"{run_dir(cfg)}: cannot tell which design its run is of ({e}); nothing "
+                                "was written. Run this design with --results-dir DIR") from None
         other = None if old is None else evaluation_name(cfg, old)
         if other is not None:
-            raise C.ConfigError(f"{run_dir(cfg)} holds a run of a study of another design (its evaluation "
-                                f"settings differ from this one's: {other}); nothing was written. "
-                                "Run this design with --results-dir DIR")
+            raise C.ConfigError(f"{run_dir(cfg)} holds a run of another design, evaluated with other "
+                                f"settings than this one's ({other}); nothing was written. Run this "
+                                "design with --results-dir DIR")
 
 
 def main(args) -> int:

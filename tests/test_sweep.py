@@ -141,6 +141,32 @@ def test_the_reference_study_writes_to_results_unless_told_where():
     assert where("--set", "results_dir=elsewhere") == "elsewhere"
 
 
+def test_the_reference_design_sets_its_suite_under_the_command_line():
+    from ablate.cli import build_parser
+
+    def routes(*extra, reference=("--reference",)):
+        argv = ["sweep", *reference, "--preset", "tiny", *extra]
+        return S.base_config(build_parser(argv).parse_args(argv)).world.longest6_routes
+
+    assert routes() == S.REFERENCE_SET["world"]["longest6_routes"]
+    assert routes("--set", "world.longest6_routes=12") == 12                    # --set wins
+    assert routes(reference=()) == C.preset("tiny").world.longest6_routes      # not outside the study
+
+
+def test_a_run_is_finished_for_other_settings_once_their_evaluation_is(tmp_path):
+    cfg = S.expand(base(tmp_path), ["late"], seeds=[0])[0]
+    fake_runner(cfg)
+    rd = S.run_dir(cfg)
+    more = C.from_dict(C.RunConfig, C.merge(C.to_dict(cfg), {"world": {"longest6_routes": 12}}))
+    assert S.is_finished(cfg) and not S.is_finished(more)
+    out = evaluation_dir(rd, more)
+    out.mkdir(parents=True)
+    (out / "metrics.json").write_text(json.dumps({"suites": {s: {"DS": 1.0} for s in more.eval.suites}}))
+    assert S.is_finished(more)
+    (rd / "config.json").write_text("{not json")                # unreadable: not finished, no raise
+    assert not S.is_finished(more)
+
+
 def test_the_reference_study_refuses_the_runs_of_another_design(tmp_path, capsys):
     from ablate.cli import build_parser, main
     argv = ["sweep", "--reference", "--preset", "tiny", "--results-dir", str(tmp_path), "--seeds", "0"]
