@@ -6,6 +6,7 @@ validation loss, what is evaluated unless `train.keep = "last"`), curves.csv,
 routes/<suite>.jsonl, metrics.json and stages.json (the stage markers: a stage is skipped when
 its marker's key matches the current config: collect <- the dataset key, train <- the training
 hash and a complete checkpoint, evaluate:<suite> <- the checkpoint's sha256 + the agent/world/seed config).
+A run kept without its checkpoint (as results are committed) answers from its records only.
 
 `run_name(cfg)` = `<fusion>-pe_<pos_enc>-se_<on|off>-<preset>-s<seed>`, with `-<hash>` appended
 when any result-relevant field differs from the preset (device, worker counts and directories
@@ -24,7 +25,7 @@ from fusions.encodings import POS_ENCODINGS
 from ablate import checkpoint as ck
 from ablate import config as C
 from ablate import data, dataset, evaluate as ev, train as tr
-from ablate.files import FileError, ensure_dir, sweep_temp_files, write_json_atomic
+from ablate.files import FileError, ensure_dir, read_json, sweep_temp_files, write_json_atomic
 from ablate.identity import (code_hash, dataset_key, evaluation_dir, git_revision, mark_stage,
                              model_differences, read_stages, resolve_encodings, run_config, run_name,
                              train_hash)
@@ -106,6 +107,29 @@ def kept_record(run_dir: Path, cfg) -> dict:
                                 "epochs": side.get("epochs"), "val_loss": side.get("val_loss")}}
 
 
+def model_removed(run_dir: Path, cfg) -> bool:
+    """The checkpoint evaluation drives was removed after training (results are kept without
+    checkpoints): its sidecar is there, the .pt is not. A broken training leaves no such pair."""
+    ckpt = ck.kept_checkpoint(run_dir, cfg.train.keep)
+    return ckpt.with_suffix(".json").exists() and not ckpt.exists()
+
+
+def recorded_only(cfg, run_dir: Path, suites: list[str], log) -> dict:
+    """The recorded evaluations of a run whose checkpoint is gone. Training it again in place
+    would overwrite the curves and scores of the model it no longer has, so anything not
+    recorded is refused, before any stage writes."""
+    ckpt, out = ck.kept_checkpoint(run_dir, cfg.train.keep), evaluation_dir(run_dir, cfg)
+    results = {s: ev.evaluation(out, cfg, ckpt, s) for s in suites}
+    missing = [s for s, r in results.items() if r is None]
+    if missing:
+        raise ck.CheckpointError(
+            f"{run_dir} holds a trained run without its checkpoint {ckpt.name}, and no evaluation "
+            f"of {', '.join(missing)} with these settings; training it again here would overwrite its "
+            "records. Nothing was written; use --set results_dir=DIR to train and evaluate it anew there")
+    log(f"[{run_dir.name}] finished: its evaluations are recorded, its checkpoint is not kept")
+    return results
+
+
 def refuse_another_model(run_dir: Path, cfg) -> None:
     """Stop before any stage writes when `run_dir` holds a run of another model under the same
     name (a default changed since it was made): its markers and checkpoint stay as they are."""
@@ -116,6 +140,21 @@ def refuse_another_model(run_dir: Path, cfg) -> None:
     raise C.ConfigError(f"{run_dir} holds a run of another model with this name: "
                         f"{'; '.join(fields) or 'its dataset revision'} differ. Nothing was written; "
                         "use another --set results_dir=DIR, or set those fields to the run's values")
+
+
+def _record(cfg, run_dir: Path, stages_before: dict, timings: dict) -> dict:
+    """Write the run's identity and timings into metrics.json, unless this call redid no stage:
+    then the records stay those of the revision that made them. Returns the timings kept."""
+    path = run_dir / "metrics.json"
+    recorded = read_json(path, "run metrics") if path.exists() else {}
+    if read_stages(run_dir) == stages_before and recorded.get("train_hash") == train_hash(cfg):
+        return recorded.get("timings", timings)
+    ev.merge_metrics(run_dir, {
+        "run": run_dir.name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
+        "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
+        "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg),
+        "train_hash": train_hash(cfg), **kept_record(run_dir, cfg), "timings": timings})
+    return timings
 
 
 def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -> Path:
@@ -134,6 +173,9 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
         write_json_atomic(run_dir / "config.json", C.to_dict(cfg))
     refuse_another_model(run_dir, cfg)
     stages = read_stages(run_dir)
+    if stages.get("train", {}).get("key") == train_hash(cfg) and model_removed(run_dir, cfg):
+        print(ev.summary_table(recorded_only(cfg, run_dir, suites, log), title=name), flush=True)
+        return run_dir
     t_all = time.time()
     collect_s = _collect(cfg, run_dir, stages, progress, log)
     timings = {} if collect_s is None else {"collect_s": collect_s}
@@ -145,12 +187,7 @@ def run(cfg, progress: bool = True, suites: list[str] | None = None, log=None) -
     timings["evaluate_s"] = round(eval_s, 2)
     timings["total_s"] = round(timings.get("collect_s", 0.0) + timings["train_s"] + eval_s, 2)
     timings["this_invocation_s"] = round(time.time() - t_all, 2)
-    ev.merge_metrics(run_dir, {
-        "run": name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
-        "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
-        "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg),
-        "train_hash": train_hash(cfg),
-        **kept_record(run_dir, cfg), "timings": timings})
+    timings = _record(cfg, run_dir, stages, timings)
     print(ev.summary_table(results, title=f"{name}"), flush=True)
     reused = "" if collect_s is not None else "dataset reused, "
     print("timings: " + reused + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()), flush=True)

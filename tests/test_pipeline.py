@@ -2,6 +2,7 @@
 skipping by config, run names, and clear errors for bad flags."""
 
 import json
+import shutil
 import subprocess
 
 import pytest
@@ -47,13 +48,40 @@ def test_run_end_to_end_writes_the_run_directory(smoke):
     assert "DS" in r.stdout and "longest6" in r.stdout          # the summary table
 
 
+def snapshot(run_dir):
+    return {p.relative_to(run_dir): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+
+
 @pytest.mark.slow
-def test_rerun_skips_every_stage(smoke):
+def test_rerun_skips_every_stage_and_keeps_the_records(smoke):
     tmp, dirs, _ = smoke
+    run = next((tmp / "results").glob("spatial-*"))
+    before = snapshot(run)
     r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *dirs)
     assert r.returncode == 0, r.stderr[-2000:]
     for stage in ("collect: done", "train: done", "evaluate longest6: done"):
         assert stage in r.stderr
+    assert snapshot(run) == before          # git_rev and timings stay those of the run that made them
+
+
+@pytest.mark.slow
+def test_a_run_kept_without_its_checkpoint_answers_from_its_records_and_is_never_retrained(smoke, tmp_path):
+    tmp, dirs, _ = smoke
+    made, kept = next((tmp / "results").glob("spatial-*")), tmp_path / "results"
+    run = shutil.copytree(made, kept / made.name)
+    for pt in run.glob("*.pt"):
+        pt.unlink()                                    # as results are committed
+    before = snapshot(run)
+    here = ["--results-dir", str(kept), "--data-dir", str(tmp / "data")]
+    r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *here)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "its evaluations are recorded" in r.stderr and "DS" in r.stdout
+    other_routes = ["--set", "world.longest6_routes=1"]
+    r = ablate("run", "--fusion", "spatial", "--no-sensor-enc", *SMALL, *other_routes, *here)
+    assert r.returncode == 1
+    assert f"{run} holds a trained run without its checkpoint" in r.stderr, r.stderr[-2000:]
+    assert "no evaluation of longest6 with these settings" in r.stderr
+    assert snapshot(run) == before
 
 
 @pytest.mark.slow
