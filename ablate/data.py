@@ -46,6 +46,7 @@ from ablate.dataset import DataError, load_manifest, verify_shard, write_manifes
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import as_collected, dataset_dir, dataset_spec
 from ablate.sim.sensors import BEV_CLIP
+from ablate.sim.suites import collection_seed
 
 # ---------------------------------------------------------------------------------------------
 # collection of one route (runs in a worker process)
@@ -91,11 +92,6 @@ def _pose(info) -> tuple[float, float, float]:
 
 
 STUCK_MARGIN_S = 2.0     # frames this long after the last progress of a blocked route are kept
-
-
-def collection_seed(rid: int) -> int:
-    """The traffic seed of training route `rid` when data is collected on it (expert or on-policy)."""
-    return 1000 + int(rid)
 
 
 def collect_route(cfg, route, root: Path, seed: int | None = None) -> dict:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ablate.sim.scene import GREEN, RED, YELLOW
+from ablate.sim.suites import collection_seed
 
 GO_SPEED = 1.0                          # m/s: a plan (or label) faster than this moves on
 STOPPED_SPEED = 0.5                     # m/s: an ego slower than this stands at the light
@@ -50,7 +51,6 @@ def next_light_tags(cfg, route, sensors: bool = False) -> dict:
     """{control step: (metres to the next signalised stop line, its state)} of the expert's
     drive of training route `route` as collected; steps with no such line ahead are absent.
     `sensors` renders as collection did, to show that it changes nothing (tests)."""
-    from ablate.data import collection_seed
     from ablate.sim.env import DrivingEnv
     from ablate.sim.expert import Expert
     seed = collection_seed(route.index)

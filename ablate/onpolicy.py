@@ -29,10 +29,11 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import _frame, _pose, _route_done, collection_seed, frame_labels, future_waypoints
+from ablate.data import _frame, _pose, _route_done, frame_labels, future_waypoints
 from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import as_collected, dataset_dir, dataset_key, short_hash
+from ablate.sim.suites import collection_seed
 
 ONPOLICY_VERSION = 1
 

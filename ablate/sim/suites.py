@@ -47,6 +47,11 @@ class RouteSpec:
         return f"{self.suite}_{self.index:03d}"
 
 
+def collection_seed(rid: int) -> int:
+    """The traffic seed of training route `rid` when data is collected on it (expert or on-policy)."""
+    return 1000 + int(rid)
+
+
 def get_suite(name: str, world_cfg, route_seed: int = 0) -> list[RouteSpec]:
     """The routes of suite `name` for a WorldConfig (counts/lengths scale with the preset).
     `route_seed` N > 0 gives the evaluation suites fresh routes, traffic, weathers and
