@@ -153,7 +153,7 @@ def _record(cfg, run_dir: Path, stages_before: dict, timings: dict) -> dict:
         "run": run_dir.name, "fusion": cfg.fusion, "pos_enc": cfg.model.pos_enc,
         "sensor_enc": cfg.model.sensor_enc, "seed": cfg.seed, "preset": cfg.preset,
         "git_rev": git_revision(), "code_hash": code_hash(), "dataset": dataset_key(cfg),
-        "train_hash": train_hash(cfg), **kept_record(run_dir, cfg), "timings": timings})
+        "train_hash": train_hash(cfg), **kept_record(run_dir, cfg), "timings": timings}, current=recorded)
     return timings
 
 

@@ -66,7 +66,7 @@ def test_rerun_skips_every_stage_and_keeps_the_records(smoke):
 
 @pytest.mark.slow
 def test_a_run_kept_without_its_checkpoint_answers_from_its_records_and_is_never_retrained(smoke, tmp_path):
-    tmp, dirs, _ = smoke
+    tmp, _, _ = smoke
     made, kept = next((tmp / "results").glob("spatial-*")), tmp_path / "results"
     run = shutil.copytree(made, kept / made.name)
     for pt in run.glob("*.pt"):
