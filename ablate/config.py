@@ -248,6 +248,11 @@ class DataConfig:
                                   "more than 15 deg off the heading, >= 1 m away) against 1 for the rest: "
                                   "each epoch then draws as many frames as it has, with replacement, from "
                                   "the seed; 1.0 = every frame once", stage="train", legacy=1.0, ge=1.0)
+    static_weight: float = opt(1.0, "sampling weight of a training frame whose occupancy label has a "
+                                    "static or pole within 20 m ahead and 2 m of the ego's axis (needs "
+                                    "data.bev_labels), drawn as turn_weight draws; a frame that is both "
+                                    "gets the product; 1.0 = every frame once", stage="train", legacy=1.0,
+                               ge=1.0)
     extra: list = opt([], "extra datasets (names under data_dir, e.g. onpolicy-<key> from `ablate collect "
                           "--from-run`) whose frames of the training routes join the training split",
                       stage="train", legacy=[])

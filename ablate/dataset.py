@@ -110,7 +110,7 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
     frames stands still (speed 0, waypoints at the origin); `light` adds random light labels
     (-1..2, as data.light_labels records), `path` > 0 that many path points along each frame's
     arc (as model.path_points records), `bev` random occupancy bitmasks (as data.bev_labels
-    records). Returns root."""
+    records; every other frame has no static). Returns root."""
     root = Path(root)
     (root / "shards").mkdir(parents=True, exist_ok=True)
     (root / "routes").mkdir(parents=True, exist_ok=True)
@@ -139,6 +139,7 @@ def synthetic_dataset(cfg, root, routes: int = 2, frames: int = 16, seed: int = 
         if bev:
             bits = np.random.default_rng([seed, r, 97])
             arrays["bev"] = bits.integers(0, 8, (n, 1, hb, wb), dtype=np.uint8)
+            arrays["bev"][1::2] &= np.uint8(0b101)             # every other frame without a static
         if path:
             arrays["path"] = arc_points(curv, np.broadcast_to(np.arange(1.0, path + 1), (n, path)))
         if repeat > 1:
@@ -475,6 +476,8 @@ def run_split(manifest: dict, train_cfg) -> tuple[list[int], list[int]]:
 STANDSTILL_MPS = 0.1       # a frame slower than this stands still (standstill_keep)
 
 
+STATIC_AHEAD_M = 20.0      # static_corridor: how far ahead a static counts (static_weight)
+STATIC_HALF_WIDTH_M = 2.0  # ... and how far to either side of the ego's axis
 TURN_DEG = 15.0            # a label whose last waypoint lies farther off the heading is a turn (turn_weight)
 TURN_MIN_M = 1.0           # ... and at least this far away (a standing label's bearing is noise)
 
@@ -486,13 +489,36 @@ def turning(waypoints: np.ndarray) -> np.ndarray:
     return far & (np.degrees(np.abs(np.arctan2(last[:, 1], last[:, 0]))) > TURN_DEG)
 
 
-def weighted_draw(frames: np.ndarray, turns: np.ndarray, weight: float, seed: int, epoch: int) -> np.ndarray:
-    """len(frames) indices drawn with replacement from `frames`, a turning one (`turns`, indexed
-    by frame) `weight` times as likely as any other, from (seed, epoch). Sharp turns are ~1% of
-    the expert's moving frames (bearing > 30 deg), too few for an L1 fit to follow them."""
-    if weight == 1.0:
+def static_ahead(bev: np.ndarray, corridor: np.ndarray) -> np.ndarray:
+    """[N] bool: occupancy labels [N,1,Hb,Wb] (`data.bev_labels`) with a static or pole in the
+    `corridor` cells ([Hb,Wb] bool, `static_corridor`): the frames where the expert passes one."""
+    from fusions.head import BEV_CLASSES
+    bit = np.uint8(1 << BEV_CLASSES.index("static"))
+    return ((np.asarray(bev)[:, 0][:, corridor] & bit) != 0).any(1)
+
+
+def static_corridor(calib) -> np.ndarray:
+    """[Hb,Wb] bool: the BEV cells from the ego's front bumper (x = 2.3 m) to STATIC_AHEAD_M ahead,
+    within STATIC_HALF_WIDTH_M of its axis: a lane's width and the 20 m a swerve starts in."""
+    c = calib.bev_cell_centres()                                                  # [Hb,Wb,2]
+    return (c[..., 0] > 2.3) & (c[..., 0] < STATIC_AHEAD_M) & (np.abs(c[..., 1]) < STATIC_HALF_WIDTH_M)
+
+
+def frame_weights(turns=None, turn_weight: float = 1.0, statics=None, static_weight: float = 1.0):
+    """[N] sampling weight of each frame (turns and statics are [N] bool masks, or None), or None
+    when every weight is 1: a frame that is both a turn and passes a static gets the product."""
+    parts = [np.where(m, float(w), 1.0) for m, w in ((turns, turn_weight), (statics, static_weight))
+             if m is not None and w != 1.0]
+    return np.prod(parts, axis=0) if parts else None
+
+
+def weighted_draw(frames: np.ndarray, weights, seed: int, epoch: int) -> np.ndarray:
+    """len(frames) indices drawn with replacement from `frames`, each as likely as its weight
+    (`weights`, indexed by frame; None = every frame once), from (seed, epoch). Sharp turns are ~1%
+    of the expert's moving frames (bearing > 30 deg), too few for an L1 fit to follow them."""
+    if weights is None:
         return frames
-    w = np.where(turns[frames], float(weight), 1.0)
+    w = np.asarray(weights, np.float64)[frames]
     rng = np.random.default_rng([int(seed), int(epoch), 7373])
     return np.sort(rng.choice(frames, size=len(frames), replace=True, p=w / w.sum()))
 

@@ -28,7 +28,8 @@ from ablate import config as C
 from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_model, load_checkpoint,
                                read_sidecar, save_checkpoint)
 from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, run_split,
-                            standstill_subsample, turning, weighted_draw)
+                            standstill_subsample, static_ahead, static_corridor,
+                            turning, frame_weights, weighted_draw)
 from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.occupancy import occupancy_loss
@@ -367,21 +368,31 @@ class Trainer:
             raise DataError(f"the training frames of {root} (and data.extra) carry no path labels, which "
                             "model.path_points needs; collect them with the same model.path_points")
         self.speeds = self.train_ds.speeds() if cfg.data.standstill_keep < 1.0 else None
-        self.turns = turning(self.train_ds.column("waypoints")) if cfg.data.turn_weight != 1.0 else None
+        self.weights = self._frame_weights(calib)
         n, bs = len(self.frames(0)), int(cfg.train.batch_size)
         self.drop_last = n > bs and n % bs == 1     # avoid a batch of one (BatchNorm)
         self.steps_per_epoch = n // bs if self.drop_last else math.ceil(n / bs)
 
+    def _frame_weights(self, calib):
+        """[N] sampling weights of the training frames (`data.turn_weight`, `data.static_weight`),
+        or None when every frame counts once."""
+        data, ds = self.cfg.data, self.train_ds
+        if data.static_weight != 1.0 and "bev" not in ds.optional:
+            raise DataError(f"the training frames of {ds.root} (and data.extra) carry no occupancy labels, "
+                            "which data.static_weight needs; collect them with data.bev_labels=true")
+        turns = turning(ds.column("waypoints")) if data.turn_weight != 1.0 else None
+        statics = (static_ahead(ds.column("bev"), static_corridor(calib))
+                   if data.static_weight != 1.0 else None)
+        return frame_weights(turns, data.turn_weight, statics, data.static_weight)
+
     def frames(self, epoch: int) -> np.ndarray:
         """The training frames of an epoch: all, or with standstill frames subsampled
-        (`data.standstill_keep`), then turns drawn more often (`data.turn_weight`); training split
-        only, the same count every epoch."""
+        (`data.standstill_keep`), then turns and frames passing a static drawn more often
+        (`data.turn_weight`, `data.static_weight`); training split only, the same count every epoch."""
         data, seed = self.cfg.data, int(self.cfg.seed)
         frames = (np.arange(len(self.train_ds)) if self.speeds is None
                   else standstill_subsample(self.speeds, data.standstill_keep, seed, epoch))
-        if self.turns is None:
-            return frames
-        return weighted_draw(frames, self.turns, data.turn_weight, seed, epoch)
+        return weighted_draw(frames, self.weights, seed, epoch)
 
     def _loader(self, ds, order=None, drop_last: bool = False):
         """Whole batches of `order` (default: the dataset's order) from `ShardDataset.batch`,

@@ -57,11 +57,34 @@ def test_a_turn_is_a_label_ending_more_than_15_degrees_off_the_heading():
 
 def test_turn_weighting_draws_turns_more_often_and_keeps_the_epoch_length():
     frames, turns = np.arange(1000), np.arange(1000) < 100          # 10% turns
-    assert np.array_equal(dataset.weighted_draw(frames, turns, 1.0, 0, 0), frames)
-    a = dataset.weighted_draw(frames, turns, 4.0, 0, 0)
-    assert len(a) == 1000 and np.array_equal(a, dataset.weighted_draw(frames, turns, 4.0, 0, 0))
+    assert dataset.frame_weights(turns, 1.0) is None
+    assert np.array_equal(dataset.weighted_draw(frames, None, 0, 0), frames)
+    w = dataset.frame_weights(turns, 4.0)
+    a = dataset.weighted_draw(frames, w, 0, 0)
+    assert len(a) == 1000 and np.array_equal(a, dataset.weighted_draw(frames, w, 0, 0))
     assert 0.25 < turns[a].mean() < 0.38                             # expected 400 / 1300 = 0.31
-    assert not np.array_equal(a, dataset.weighted_draw(frames, turns, 4.0, 0, 1))    # per epoch
+    assert not np.array_equal(a, dataset.weighted_draw(frames, w, 0, 1))    # per epoch
+
+
+def test_a_frame_both_turning_and_passing_a_static_weighs_the_product():
+    turns, statics = np.array([True, True, False, False]), np.array([True, False, True, False])
+    assert dataset.frame_weights(turns, 4.0, statics, 3.0).tolist() == [12.0, 4.0, 3.0, 1.0]
+    assert dataset.frame_weights(turns, 1.0, statics, 3.0).tolist() == [3.0, 1.0, 3.0, 1.0]
+
+
+def test_a_static_counts_in_the_corridor_ahead_only():
+    from fusions.calibration import Calibration
+    from fusions.head import BEV_CLASSES
+    cal = Calibration.from_sensor_config(C.preset("tiny", {}).sensors)
+    corridor = dataset.static_corridor(cal)
+    static, agent = 1 << BEV_CLASSES.index("static"), 1 << BEV_CLASSES.index("agent")
+    bev = np.ones((4, 1, *cal.bev_hw), np.uint8)                     # road everywhere
+    for i, (xy, bit) in enumerate([((10.0, 0.5), static), ((10.0, 6.0), static),
+                                   ((-5.0, 0.0), static), ((10.0, 0.0), agent)]):
+        r, c = cal.ego_to_bev(np.array([xy]))[0]
+        bev[i, 0, r, c] |= bit
+    # ahead in the lane; beside it; behind the ego; a vehicle ahead, not a static
+    assert dataset.static_ahead(bev, corridor).tolist() == [True, False, False, False]
 
 
 def test_the_trainer_weights_turns_of_the_training_split(tmp_path):
@@ -73,6 +96,23 @@ def test_the_trainer_weights_turns_of_the_training_split(tmp_path):
     assert len(t.frames(0)) == len(t.train_ds) and turns[t.frames(0)].mean() > turns.mean()
     assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path))
     assert train.train(cfg, ds, tmp_path / "run", progress=False).exists()
+
+
+def test_static_weighting_needs_occupancy_labels_and_draws_their_frames_more_often(tmp_path):
+    cfg = tiny_cfg(tmp_path, data_over={"static_weight": 5.0})
+    plain = dataset.synthetic_dataset(cfg, tmp_path / "plain", routes=3, frames=32)
+    with pytest.raises(dataset.DataError, match="data.bev_labels"):
+        train.Trainer(cfg, plain, tmp_path / "run0", progress=False)
+    ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=32, bev=True)
+    t = train.Trainer(cfg, ds, tmp_path / "run", progress=False)
+    from fusions.calibration import Calibration
+    corridor = dataset.static_corridor(Calibration.from_sensor_config(cfg.sensors))
+    passing = dataset.static_ahead(t.train_ds.column("bev"), corridor)
+    assert 0 < passing.sum() < len(passing)
+    np.testing.assert_array_equal(t.weights, np.where(passing, 5.0, 1.0))
+    drawn = t.frames(0)
+    assert len(drawn) == len(t.train_ds) and passing[drawn].mean() > passing.mean()
+    assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path))
 
 
 # ---------------------------------------------------------------------------------------------
