@@ -508,6 +508,9 @@ def _check_across_fields(cfg: RunConfig) -> None:
     if cfg.model.aux_bev > 0 and not cfg.data.bev_labels:
         raise ConfigError("config key 'model.aux_bev': the BEV loss needs frames with occupancy labels; "
                           "set data.bev_labels=true as well (its dataset is collected apart)")
+    if cfg.data.static_weight != 1.0 and not cfg.data.bev_labels:
+        raise ConfigError("config key 'data.static_weight': it finds the statics in the frames' occupancy "
+                          "labels; set data.bev_labels=true as well (its dataset is collected apart)")
     if cfg.world.hit_pedestrians == "fall" and cfg.world.suite_version == "v1":
         raise ConfigError("config key 'world.hit_pedestrians': 'fall' is for v2's solid contacts; "
                           "on v1 a hit pedestrian always lies down")

@@ -72,6 +72,7 @@ def test_hash_depends_on_content():
     ({"model": {"sensor_enc": "maybe"}}, "'model.sensor_enc': expected on | off | default"),
     ({"model": {"camera_tokens": [2]}}, "'model.camera_tokens': expected 2 values"),
     ({"sensors": {"bev_x_range": [40.0, -8.0]}}, "expected low < high"),
+    ({"data": {"static_weight": 4.0}}, "'data.static_weight': it finds the statics in the frames' occupancy"),
     ({"train": {"schedule": "linear"}}, "unknown schedule 'linear' (known: cosine, step, constant)"),
 ])
 def test_values_out_of_range_are_refused_where_the_config_is_built(over, needle):

@@ -99,8 +99,8 @@ def test_the_trainer_weights_turns_of_the_training_split(tmp_path):
 
 
 def test_static_weighting_needs_occupancy_labels_and_draws_their_frames_more_often(tmp_path):
-    cfg = tiny_cfg(tmp_path, data_over={"static_weight": 5.0})
-    plain = dataset.synthetic_dataset(cfg, tmp_path / "plain", routes=3, frames=32)
+    cfg = tiny_cfg(tmp_path, data_over={"static_weight": 5.0, "bev_labels": True})
+    plain = dataset.synthetic_dataset(cfg, tmp_path / "plain", routes=3, frames=32)   # collected without
     with pytest.raises(dataset.DataError, match="data.bev_labels"):
         train.Trainer(cfg, plain, tmp_path / "run0", progress=False)
     ds = dataset.synthetic_dataset(cfg, tmp_path / "ds", routes=3, frames=32, bev=True)
@@ -112,7 +112,7 @@ def test_static_weighting_needs_occupancy_labels_and_draws_their_frames_more_oft
     np.testing.assert_array_equal(t.weights, np.where(passing, 5.0, 1.0))
     drawn = t.frames(0)
     assert len(drawn) == len(t.train_ds) and passing[drawn].mean() > passing.mean()
-    assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path))
+    assert identity.train_hash(cfg) != identity.train_hash(tiny_cfg(tmp_path, data_over={"bev_labels": True}))
 
 
 # ---------------------------------------------------------------------------------------------
