@@ -265,8 +265,7 @@ def safety_box_mask(sensor_cfg) -> np.ndarray:
     """BEV cells of the box x in (1.5, 8.5) m, |y| < 1.5 m: from just inside the ego's front
     bumper (x = 2.3 m) to 6 m ahead of it, in its lane (TransFuser's creep safety box)."""
     from fusions.calibration import Calibration
-    c = Calibration.from_sensor_config(sensor_cfg).bev_cell_centres()
-    return (c[..., 0] > 1.5) & (c[..., 0] < 8.5) & (np.abs(c[..., 1]) < 1.5)
+    return Calibration.from_sensor_config(sensor_cfg).bev_box(1.5, 8.5, 1.5)
 
 
 class ExpertAgent:

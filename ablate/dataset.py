@@ -500,8 +500,7 @@ def static_ahead(bev: np.ndarray, corridor: np.ndarray) -> np.ndarray:
 def static_corridor(calib) -> np.ndarray:
     """[Hb,Wb] bool: the BEV cells from the ego's front bumper (x = 2.3 m) to STATIC_AHEAD_M ahead,
     within STATIC_HALF_WIDTH_M of its axis: a lane's width and the 20 m a swerve starts in."""
-    c = calib.bev_cell_centres()                                                  # [Hb,Wb,2]
-    return (c[..., 0] > 2.3) & (c[..., 0] < STATIC_AHEAD_M) & (np.abs(c[..., 1]) < STATIC_HALF_WIDTH_M)
+    return calib.bev_box(2.3, STATIC_AHEAD_M, STATIC_HALF_WIDTH_M)
 
 
 def frame_weights(turns=None, turn_weight: float = 1.0, statics=None, static_weight: float = 1.0):

@@ -116,9 +116,7 @@ def most_attended(weights: torch.Tensor, att: StageAttention) -> tuple[int, int]
 def lead_cell(lidar: np.ndarray, calib, grid) -> int | None:
     """The BEV grid cell with the most above-ground returns ahead in the ego lane (a lead
     vehicle, a pedestrian, a light pole): x in (2.5, 30) m, |y| < 2.5 m; None when empty."""
-    c = calib.bev_cell_centres()                              # [Hb,Wb,2]
-    ahead = (c[..., 0] > 2.5) & (c[..., 0] < 30.0) & (np.abs(c[..., 1]) < 2.5)
-    counts = np.where(ahead, lidar[1], 0.0)
+    counts = np.where(calib.bev_box(2.5, 30.0, 2.5), lidar[1], 0.0)
     pooled = pool_sum(counts, grid)
     return int(pooled.argmax()) if pooled.max() > 0 else None
 

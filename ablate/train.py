@@ -361,9 +361,11 @@ class Trainer:
         if cfg.model.aux_light > 0 and "light" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no light labels, which "
                             "model.aux_light needs; collect them with data.light_labels=true")
-        if cfg.model.aux_bev > 0 and "bev" not in self.train_ds.optional:
+        needs_bev = [k for k, on in (("model.aux_bev", cfg.model.aux_bev > 0),
+                                     ("data.static_weight", cfg.data.static_weight != 1.0)) if on]
+        if needs_bev and "bev" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no occupancy labels, "
-                            "which model.aux_bev needs; collect them with data.bev_labels=true")
+                            f"which {' and '.join(needs_bev)} read; collect them with data.bev_labels=true")
         if cfg.model.path_points and "path" not in self.train_ds.optional:
             raise DataError(f"the training frames of {root} (and data.extra) carry no path labels, which "
                             "model.path_points needs; collect them with the same model.path_points")
@@ -377,9 +379,6 @@ class Trainer:
         """[N] sampling weights of the training frames (`data.turn_weight`, `data.static_weight`),
         or None when every frame counts once."""
         data, ds = self.cfg.data, self.train_ds
-        if data.static_weight != 1.0 and "bev" not in ds.optional:
-            raise DataError(f"the training frames of {ds.root} (and data.extra) carry no occupancy labels, "
-                            "which data.static_weight needs; collect them with data.bev_labels=true")
         turns = turning(ds.column("waypoints")) if data.turn_weight != 1.0 else None
         statics = (static_ahead(ds.column("bev"), static_corridor(calib))
                    if data.static_weight != 1.0 else None)

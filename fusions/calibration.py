@@ -90,3 +90,9 @@ class Calibration:
         x = self.bev_x_range[1] - (np.arange(hb) + 0.5) * rx
         y = self.bev_y_range[1] - (np.arange(wb) + 0.5) * ry
         return np.stack(np.meshgrid(x, y, indexing="ij"), -1)
+
+    def bev_box(self, x_min: float, x_max: float, half_width: float) -> np.ndarray:
+        """[Hb, Wb] bool: the BEV cells whose centre lies in x_min < x < x_max, |y| < half_width
+        (ego metres): a stretch of the ego's lane ahead."""
+        c = self.bev_cell_centres()                                           # [Hb,Wb,2]
+        return (c[..., 0] > x_min) & (c[..., 0] < x_max) & (np.abs(c[..., 1]) < half_width)
