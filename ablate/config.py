@@ -287,6 +287,10 @@ class TrainConfig:
     schedule: str = opt("cosine", "learning-rate schedule: cosine (per step, to 0) | step (x0.1 at 3/4 "
                         "of the epochs) | constant", choices=_schedules)
     grad_clip: float = opt(1.0, "max global gradient norm; 0 = no clipping", ge=0.0)
+    lateral_weight: float = opt(1.0, "weight of the lateral (y) part of the training waypoint L1; the "
+                                     "validation loss stays unweighted. The models plan about half the "
+                                     "expert's lateral move in a lane change (docs/training.md)",
+                                gt=0.0, legacy=1.0)
 
 
 @dataclass

@@ -112,9 +112,13 @@ def light_loss(logit, light):
     return torch.nn.functional.binary_cross_entropy_with_logits(logit, red_ahead(light).float())
 
 
-def waypoint_loss(pred, gt):
-    """Eq. 2: sum over waypoints of the L1 distance, mean over the batch."""
-    return (pred.float() - gt.float()).abs().sum(dim=(1, 2)).mean()
+def waypoint_loss(pred, gt, lateral_weight: float = 1.0):
+    """Eq. 2: sum over waypoints of the L1 distance, mean over the batch; `lateral_weight`
+    (train.lateral_weight) scales the lateral (y) part of the training loss."""
+    err = (pred.float() - gt.float()).abs()                                   # [B,T,2]
+    if lateral_weight != 1.0:
+        err = err * err.new_tensor([1.0, float(lateral_weight)])
+    return err.sum(dim=(1, 2)).mean()
 
 
 def to_device(batch: dict, device) -> dict:
@@ -308,9 +312,10 @@ class TrainStep:
             group["lr"] = lr
         with autocast_ctx(self.cfg, self.device, self.bf16):
             out = self.forward(b)
-        loss = waypoint_loss(out["waypoints"], b["waypoints"])
+        lat = self.cfg.train.lateral_weight
+        loss = waypoint_loss(out["waypoints"], b["waypoints"], lat)
         if "path" in out:
-            loss = loss + waypoint_loss(out["path"], b["path"])      # the same L1, on the path points
+            loss = loss + waypoint_loss(out["path"], b["path"], lat)      # the same L1, on the path points
         if "light" in out:
             loss = loss + float(self.cfg.model.aux_light) * light_loss(out["light"], b["light"])
         if "bev" in out:

@@ -136,9 +136,9 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch
     orig = train.waypoint_loss
     steps_per_epoch = 4          # 2 routes x 16 frames, 1 route held out, batch 8 -> 2; be generous
 
-    def flaky(pred, gt):
+    def flaky(pred, gt, *weight):
         n["calls"] += 1
-        loss = orig(pred, gt)
+        loss = orig(pred, gt, *weight)
         return loss * float("nan") if n["calls"] > steps_per_epoch else loss
     monkeypatch.setattr(train, "waypoint_loss", flaky)
     run = tmp_path / "run"
@@ -290,6 +290,12 @@ def test_the_path_head_adds_its_l1_and_needs_path_labels(tmp_path):
     assert step(b, 0.0).item() == pytest.approx(float(want), rel=1e-6)
     assert train.train(cfg, ds.root, tmp_path / "run", progress=False).exists()
     assert train.build_model(tiny_cfg(tmp_path)).path_head is None           # off: the paper's model
+
+
+def test_the_lateral_weight_scales_the_y_part_of_the_training_l1_only():
+    pred, gt = torch.zeros(2, 3, 2), torch.tensor([[1.0, 2.0]]).repeat(2, 3, 1)
+    assert train.waypoint_loss(pred, gt).item() == pytest.approx(9.0)              # 3 x (1 + 2)
+    assert train.waypoint_loss(pred, gt, 4.0).item() == pytest.approx(27.0)        # 3 x (1 + 4 x 2)
 
 
 def test_the_compiled_step_trains_the_same_model_to_float_rounding(tmp_path):
