@@ -480,6 +480,7 @@ STATIC_AHEAD_M = 20.0      # static_corridor: how far ahead a static counts (sta
 STATIC_HALF_WIDTH_M = 2.0  # ... and how far to either side of the ego's axis
 TURN_DEG = 15.0            # a label whose last waypoint lies farther off the heading is a turn (turn_weight)
 TURN_MIN_M = 1.0           # ... and at least this far away (a standing label's bearing is noise)
+LATERAL_MOVE_M = 0.7       # a moving label, not a turn, whose last waypoint lies this far to a side
 
 
 def turning(waypoints: np.ndarray) -> np.ndarray:
@@ -487,6 +488,13 @@ def turning(waypoints: np.ndarray) -> np.ndarray:
     last = np.asarray(waypoints, np.float64)[:, -1]
     far = np.hypot(last[:, 0], last[:, 1]) >= TURN_MIN_M
     return far & (np.degrees(np.abs(np.arctan2(last[:, 1], last[:, 0]))) > TURN_DEG)
+
+
+def lateral_move(waypoints: np.ndarray, speed: np.ndarray) -> np.ndarray:
+    """[N] bool: labels [N,T,2] of moving frames, not turns, whose last waypoint lies more than
+    LATERAL_MOVE_M to a side: the lane changes (round a static, into a turn lane) and swerves."""
+    last_y = np.abs(np.asarray(waypoints, np.float64)[:, -1, 1])
+    return (last_y > LATERAL_MOVE_M) & ~turning(waypoints) & (np.asarray(speed) >= STANDSTILL_MPS)
 
 
 def static_ahead(bev: np.ndarray, corridor: np.ndarray) -> np.ndarray:

@@ -437,7 +437,7 @@ def add_arguments(p) -> None:
 def offline_report(cfg, ckpt) -> str:
     """`--offline`: the validation L1 breakdown of a run's kept checkpoint, as a text table."""
     from ablate.checkpoint import model_from_checkpoint
-    from ablate.dataset import ShardDataset, load_manifest, run_split
+    from ablate.dataset import LATERAL_MOVE_M, ShardDataset, load_manifest, run_split
     from ablate.identity import dataset_dir
     from ablate.train import validation_breakdown
     root = dataset_dir(cfg)
@@ -451,6 +451,10 @@ def offline_report(cfg, ckpt) -> str:
              f"{'speed m/s':<14}{'frames':>8}{'L1':>8}{'x':>8}{'y':>8}"]
     for row in [*b["bands"], *b["shapes"], dict(b, speed="all")]:
         lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
+    lat = b["lateral"]
+    lines += ["", f"lateral moves (moving, not turning, the label's last waypoint over {LATERAL_MOVE_M:g} m to a "
+                  f"side): {lat['frames']} frames; the model's move as a share of the expert's, per waypoint: "
+                  + " ".join(f"{v:.2f}" for v in lat["share"])]
     return "\n".join(lines + ["", light_report(cfg, model, ds, val), *occupancy_report(model, ds)])
 
 

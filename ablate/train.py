@@ -29,7 +29,7 @@ from ablate.checkpoint import (BEST, CKPT, CKPT_FORMAT, CheckpointError, build_m
                                read_sidecar, save_checkpoint)
 from ablate.dataset import (DataError, ShardDataset, YawAugment, load_manifest, run_split,
                             standstill_subsample, static_ahead, static_corridor,
-                            turning, frame_weights, weighted_draw)
+                            turning, lateral_move, frame_weights, weighted_draw)
 from ablate.files import atomic_write, ensure_dir, write_json_atomic
 from ablate.identity import dataset_dir, resolve_encodings, run_config, run_name, train_hash
 from ablate.occupancy import occupancy_loss
@@ -167,18 +167,20 @@ SPEED_BANDS = (0.0, 0.1, 3.0, 8.0, math.inf)   # m/s: standing, creeping, town, 
 def validation_breakdown(model, ds, batch: int = 256) -> dict:
     """Where a model's validation L1 (eq. 2) comes from: its longitudinal (x) and lateral (y)
     parts, over all frames of `ds`, per ego-speed band and for turning labels
-    (`dataset.turning`) apart from the rest. One frame shows little of the ego's
-    speed, so a model without speed input loses most in x at speed (docs/training.md)."""
+    (`dataset.turning`) apart from the rest; and, on the lateral moves (`dataset.lateral_move`),
+    how much of the expert's move the model plans. One frame shows little of the ego's speed,
+    so a model without speed input loses most in x at speed (docs/training.md)."""
     import torch
-    errs, speeds, turns = [], [], []
+    preds, labels, speeds = [], [], []
     model.eval()
     with torch.inference_mode():
         for i in range(0, len(ds), batch):
             b = ds[list(range(i, min(i + batch, len(ds))))]
-            errs.append((model(b).float() - b["waypoints"].float()).abs().numpy())   # [B,T,2]
+            preds.append(model(b).float().numpy())
+            labels.append(b["waypoints"].float().numpy())
             speeds.append(b["speed"].numpy())
-            turns.append(turning(b["waypoints"].numpy()))
-    err, speed, turn = np.concatenate(errs), np.concatenate(speeds), np.concatenate(turns)
+    pred, label, speed = np.concatenate(preds), np.concatenate(labels), np.concatenate(speeds)
+    err, turn = np.abs(pred - label), turning(label)                          # [N,T,2], [N]
     per_frame = {"L1": err.sum((1, 2)), "x": err[..., 0].sum(1), "y": err[..., 1].sum(1)}   # [N] each
 
     def part(mask) -> dict:
@@ -188,7 +190,18 @@ def validation_breakdown(model, ds, batch: int = 256) -> dict:
     bands = [dict(part((speed >= lo) & (speed < hi)), speed=f"[{lo:g}, {hi:g})")
              for lo, hi in zip(SPEED_BANDS[:-1], SPEED_BANDS[1:])]
     shapes = [dict(part(turn), speed="turning"), dict(part(~turn), speed="not turning")]
-    return dict(part(np.ones(len(err), bool)), bands=bands, shapes=shapes)
+    moves = lateral_move(label, speed)
+    lateral = {"frames": int(moves.sum()), "share": lateral_share(pred[moves], label[moves])}
+    return dict(part(np.ones(len(err), bool)), bands=bands, shapes=shapes, lateral=lateral)
+
+
+def lateral_share(pred: np.ndarray, label: np.ndarray) -> list[float]:
+    """Per waypoint, over frames [N,T,2]: the model's lateral move in the direction of the
+    expert's, as a share of the expert's (1 = as far, 0 = straight on; nan without frames)."""
+    if not len(label):
+        return [float("nan")] * label.shape[1]
+    y, y_hat = label[..., 1], pred[..., 1]                                    # [N,T]
+    return [float(v) for v in (y_hat * np.sign(y)).sum(0) / np.abs(y).sum(0)]
 
 
 def evaluate_loss(model, loader, cfg, device) -> float:

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 import torch
 
@@ -243,6 +244,19 @@ def test_the_validation_breakdown_splits_the_loss_the_trainer_reports(tmp_path):
     turn, rest = b["shapes"]
     assert turn["frames"] + rest["frames"] == len(ds)
     assert turn["frames"] == int(dataset.turning(ds[list(range(len(ds)))]["waypoints"].numpy()).sum())
+    assert 0 <= b["lateral"]["frames"] <= len(ds) and len(b["lateral"]["share"]) == cfg.model.n_waypoints
+
+
+def test_the_lateral_share_is_the_models_move_along_the_experts():
+    label = np.zeros((3, 2, 2))
+    label[:, :, 0] = [5.0, 10.0]                                     # ahead: not turns
+    label[:, :, 1] = [[1.0, 2.0], [-1.0, -2.0], [1.0, 2.0]]          # two moves left, one right
+    pred = label.copy()
+    pred[0, :, 1] = [0.5, 1.0]                                       # half of it
+    pred[1, :, 1] = [1.0, 2.0]                                       # the wrong way
+    assert train.lateral_share(pred, label) == pytest.approx([(0.5 - 1 + 1) / 3, (1 - 2 + 2) / 6])
+    moving = np.array([1.0, 1.0, 0.0])
+    assert dataset.lateral_move(label, moving).tolist() == [True, True, False]   # the third stands
 
 
 def test_the_light_loss_adds_a_head_and_its_cross_entropy(tmp_path):
