@@ -455,7 +455,8 @@ def offline_report(cfg, ckpt) -> str:
     lines += ["", f"lateral moves (moving, not turning, the label's last waypoint over {LATERAL_MOVE_M:g} m to a "
                   f"side): {lat['frames']} frames; the model's move as a share of the expert's, per waypoint: "
                   + " ".join(f"{v:.2f}" for v in lat["share"])]
-    return "\n".join(lines + ["", light_report(cfg, model, ds, val), *occupancy_report(model, ds)])
+    return "\n".join(lines + ["", light_report(cfg, model, ds, val), *occupancy_report(model, ds),
+                              *static_plan_report(cfg, model, ds)])
 
 
 def occupancy_report(model, ds) -> list[str]:
@@ -468,6 +469,40 @@ def occupancy_report(model, ds) -> list[str]:
     iou = validation_iou(model, ds)
     return ["", "the BEV head (model.aux_bev) on the validation frames: intersection over union",
             "  ".join(f"{c} {v:.3f}" for c, v in zip(BEV_CLASSES, iou))]
+
+
+def static_plan_report(cfg, model, ds, batch: int = 256) -> list[str]:
+    """On the moving validation frames with a static ahead (`dataset.static_ahead`, read from
+    the occupancy labels: `--set data.bev_labels=true`), how often the expert's label and the
+    model's plan pass a static closer than the ego's half width, and how far each goes in the
+    horizon; nothing for a dataset without the labels."""
+    import numpy as np
+    import torch
+    from ablate.dataset import STANDSTILL_MPS, static_ahead, static_corridor
+    from ablate.occupancy import PLAN_CLEARANCE_M, plan_clearance
+    from fusions.calibration import Calibration
+    if "bev" not in ds.optional:
+        return []
+    calib = Calibration.from_sensor_config(cfg.sensors)
+    preds, labels, bevs = [], [], []
+    with torch.inference_mode():
+        for i in range(0, len(ds), batch):
+            b = ds[list(range(i, min(i + batch, len(ds))))]
+            near = static_ahead(b["bev"].numpy(), static_corridor(calib)) & (b["speed"].numpy() >= STANDSTILL_MPS)
+            if near.any():
+                preds.append(model(b).float().numpy()[near])
+                labels.append(b["waypoints"].numpy()[near])
+                bevs.append(b["bev"].numpy()[near])
+    if not labels:
+        return ["", "(no moving validation frame with a static ahead)"]
+    pred, label, bev = np.concatenate(preds), np.concatenate(labels), np.concatenate(bevs)
+    hit = {k: float((plan_clearance(w, bev, calib) < PLAN_CLEARANCE_M).mean()) for k, w in
+           (("expert", label), ("model", pred))}
+    reach = {k: float(np.hypot(*w[:, -1].T).mean()) for k, w in (("expert", label), ("model", pred))}
+    return ["", f"moving validation frames with a static or pole in the lane ahead (occupancy labels): "
+                f"{len(label)}; plans passing closer than {PLAN_CLEARANCE_M:g} m to one: expert "
+                f"{hit['expert']:.1%}, model {hit['model']:.1%}; distance to the last waypoint: expert "
+                f"{reach['expert']:.1f} m, model {reach['model']:.1f} m"]
 
 
 def light_report(cfg, model, ds, val) -> str:

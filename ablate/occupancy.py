@@ -15,6 +15,7 @@ import functools
 
 import numpy as np
 
+from ablate.sim.actors import EgoVehicle
 from ablate.sim.frames import ego_to_world
 from ablate.sim.scene import (CROSSWALK, MARK_WHITE, MARK_YELLOW, PEDESTRIAN, POLE, ROAD, STATIC, STOP_LINE,
                               VEHICLE, not_ego)
@@ -104,3 +105,31 @@ def validation_iou(model, ds, batch: int = 256) -> np.ndarray:
             inter, union = inter + n, union + u
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(union > 0, inter / union, np.nan)
+
+
+FRONT_M = EgoVehicle.LENGTH / 2                      # the ego's front bumper, ego x
+PLAN_CLEARANCE_M = EgoVehicle.WIDTH / 2 + 0.375      # half the ego's width and half a 0.75 m cell
+
+
+def plan_clearance(waypoints: np.ndarray, label: np.ndarray, calib, step: float = 0.25) -> np.ndarray:
+    """[N] least distance (m) from the path ego -> waypoints [N,T,2] to a cell ahead of the front
+    bumper holding a static or pole in the occupancy labels [N,1,Hb,Wb]; inf without one. A plan
+    nearer than PLAN_CLEARANCE_M drives the ego into it."""
+    bit = np.uint8(1 << BEV_CLASSES.index("static"))
+    centres = calib.bev_cell_centres()                                        # [Hb,Wb,2]
+    out = np.full(len(label), np.inf)
+    for n in range(len(label)):
+        cells = centres[(np.asarray(label[n, 0]) & bit) != 0]                 # [M,2]
+        cells = cells[cells[:, 0] > FRONT_M]
+        if len(cells):
+            path = _densify(np.asarray(waypoints[n], np.float64), step)       # [K,2]
+            out[n] = np.linalg.norm(path[:, None] - cells[None], axis=-1).min()
+    return out
+
+
+def _densify(waypoints: np.ndarray, step: float) -> np.ndarray:
+    """[K,2] points about `step` m apart along the polyline from the ego through [T,2]."""
+    pts = np.concatenate([np.zeros((1, 2)), waypoints])
+    parts = [a + (b - a) * np.linspace(0.0, 1.0, max(2, int(np.linalg.norm(b - a) / step) + 1))[:, None]
+             for a, b in zip(pts[:-1], pts[1:])]
+    return np.concatenate(parts)

@@ -144,3 +144,28 @@ def test_the_bev_loss_needs_labelled_frames(tmp_path):
     with pytest.raises(dataset.DataError, match="carry no occupancy labels"):
         train.Trainer(cfg, dataset.synthetic_dataset(cfg, tmp_path / "ds"), tmp_path / "run", progress=False)
     assert train.build_model(tiny_cfg(tmp_path)).bev_head is None            # off: the paper's model
+
+
+def test_a_plan_through_a_static_is_nearer_than_the_clearance_and_one_round_it_is_not():
+    from ablate.occupancy import PLAN_CLEARANCE_M, plan_clearance
+    label = np.zeros((3, 1, *CAL.bev_hw), np.uint8)
+    r, c = CAL.ego_to_bev(np.array([[12.0, 0.0]]))[0]
+    label[:2, 0, r, c] = 1 << 1                                 # a static 12 m ahead in frames 0 and 1
+    straight = np.stack([np.linspace(4.0, 16.0, 4), np.zeros(4)], 1)
+    swerve = straight + np.array([0.0, 3.5])                    # a lane to the left
+    d = plan_clearance(np.stack([straight, swerve, straight]), label, CAL)
+    assert d[0] < 0.5 and d[1] > PLAN_CLEARANCE_M and d[2] == np.inf
+
+
+def test_the_offline_static_report_counts_the_frames_with_a_static_ahead(tmp_path):
+    from ablate.evaluate import static_plan_report
+    cfg = tiny_cfg(tmp_path)
+    model = train.build_model(cfg).eval()
+    plain = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "plain", frames=16))
+    assert static_plan_report(cfg, model, plain) == []                # no labels, no report
+    ds = dataset.ShardDataset(dataset.synthetic_dataset(cfg, tmp_path / "bev", frames=16, bev=True))
+    b = ds[list(range(len(ds)))]
+    cal = Calibration.from_sensor_config(cfg.sensors)
+    near = dataset.static_ahead(b["bev"].numpy(), dataset.static_corridor(cal)) & (b["speed"].numpy() >= 0.1)
+    line = static_plan_report(cfg, model, ds)[-1]
+    assert near.any() and f"(occupancy labels): {int(near.sum())};" in line
