@@ -452,9 +452,9 @@ def offline_report(cfg, ckpt) -> str:
     for row in [*b["bands"], *b["shapes"], dict(b, speed="all")]:
         lines.append(f"{row['speed']:<14}{row['frames']:>8}{row['L1']:>8.2f}{row['x']:>8.2f}{row['y']:>8.2f}")
     lat = b["lateral"]
-    lines += ["", f"lateral moves (moving, not turning, the label's last waypoint over {LATERAL_MOVE_M:g} m to a "
-                  f"side): {lat['frames']} frames; the model's move as a share of the expert's, per waypoint: "
-                  + " ".join(f"{v:.2f}" for v in lat["share"])]
+    lines += ["", f"lateral moves (moving, not turning, the label's last waypoint over {LATERAL_MOVE_M:g} m "
+                  f"to a side): {lat['frames']} frames; the model's move as a share of the expert's, "
+                  "per waypoint: " + " ".join(f"{v:.2f}" for v in lat["share"])]
     return "\n".join(lines + ["", light_report(cfg, model, ds, val), *occupancy_report(model, ds),
                               *static_plan_report(cfg, model, ds)])
 
@@ -484,18 +484,15 @@ def static_plan_report(cfg, model, ds, batch: int = 256) -> list[str]:
     if "bev" not in ds.optional:
         return []
     calib = Calibration.from_sensor_config(cfg.sensors)
-    preds, labels, bevs = [], [], []
-    with torch.inference_mode():
-        for i in range(0, len(ds), batch):
-            b = ds[list(range(i, min(i + batch, len(ds))))]
-            near = static_ahead(b["bev"].numpy(), static_corridor(calib)) & (b["speed"].numpy() >= STANDSTILL_MPS)
-            if near.any():
-                preds.append(model(b).float().numpy()[near])
-                labels.append(b["waypoints"].numpy()[near])
-                bevs.append(b["bev"].numpy()[near])
-    if not labels:
+    bev = ds.column("bev")                                                   # [N,1,Hb,Wb], no sensors read
+    near = np.flatnonzero(static_ahead(bev, static_corridor(calib)) & (ds.column("speed") >= STANDSTILL_MPS))
+    if not len(near):
         return ["", "(no moving validation frame with a static ahead)"]
-    pred, label, bev = np.concatenate(preds), np.concatenate(labels), np.concatenate(bevs)
+    preds = []
+    with torch.inference_mode():
+        for i in range(0, len(near), batch):
+            preds.append(model(ds[near[i:i + batch].tolist()]).float().numpy())
+    pred, label, bev = np.concatenate(preds), ds.column("waypoints")[near], bev[near]
     hit = {k: float((plan_clearance(w, bev, calib) < PLAN_CLEARANCE_M).mean()) for k, w in
            (("expert", label), ("model", pred))}
     reach = {k: float(np.hypot(*w[:, -1].T).mean()) for k, w in (("expert", label), ("model", pred))}
