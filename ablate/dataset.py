@@ -431,6 +431,13 @@ class ShardDataset:
                 out[k][at] = a[k][rows]
         return out
 
+    def batches(self, size: int = 256, indices=None):
+        """Batches (`batch`) of `size` frames over `indices` (every frame by default), in order:
+        the offline reports' one pass over a validation set."""
+        idx = np.arange(len(self)) if indices is None else np.asarray(indices, np.int64)
+        for i in range(0, len(idx), size):
+            yield self.batch(idx[i:i + size])
+
     def batch(self, indices) -> dict:
         """A whole batch, bit-identical to stacking `self[i]` (what the DataLoader's default
         collation did), augmented in one warp per sensor (`YawAugment.batch`)."""

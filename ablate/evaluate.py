@@ -488,10 +488,8 @@ def static_plan_report(cfg, model, ds, batch: int = 256) -> list[str]:
     near = np.flatnonzero(static_ahead(bev, static_corridor(calib)) & (ds.column("speed") >= STANDSTILL_MPS))
     if not len(near):
         return ["", "(no moving validation frame with a static ahead)"]
-    preds = []
     with torch.inference_mode():
-        for i in range(0, len(near), batch):
-            preds.append(model(ds[near[i:i + batch].tolist()]).float().numpy())
+        preds = [model(b).float().numpy() for b in ds.batches(batch, near)]
     pred, label, bev = np.concatenate(preds), ds.column("waypoints")[near], bev[near]
     hit = {k: float((plan_clearance(w, bev, calib) < PLAN_CLEARANCE_M).mean()) for k, w in
            (("expert", label), ("model", pred))}

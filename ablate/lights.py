@@ -81,8 +81,7 @@ def outputs(model, ds, batch: int = 256) -> dict:
     plan, label, head = [], [], []
     model.eval()
     with torch.inference_mode():
-        for i in range(0, len(ds), batch):
-            b = ds[list(range(i, min(i + batch, len(ds))))]
+        for b in ds.batches(batch):
             out = model.outputs(b)
             plan += [planned_speed(w) for w in out["waypoints"].float().numpy()]
             label += [planned_speed(w) for w in b["waypoints"].numpy()]

@@ -99,8 +99,7 @@ def validation_iou(model, ds, batch: int = 256) -> np.ndarray:
     inter, union = np.zeros(len(BEV_CLASSES)), np.zeros(len(BEV_CLASSES))
     model.eval()
     with torch.inference_mode():
-        for i in range(0, len(ds), batch):
-            b = ds[list(range(i, min(i + batch, len(ds))))]
+        for b in ds.batches(batch):
             n, u = occupancy_counts(model.outputs(b)["bev"], b["bev"])
             inter, union = inter + n, union + u
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -174,8 +174,7 @@ def validation_breakdown(model, ds, batch: int = 256) -> dict:
     preds, labels, speeds = [], [], []
     model.eval()
     with torch.inference_mode():
-        for i in range(0, len(ds), batch):
-            b = ds[list(range(i, min(i + batch, len(ds))))]
+        for b in ds.batches(batch):
             preds.append(model(b).float().numpy())
             labels.append(b["waypoints"].float().numpy())
             speeds.append(b["speed"].numpy())

@@ -80,6 +80,16 @@ def test_dataset_items_are_batches_from_memmaps(collected):
     assert b["waypoints"].shape == (4, cfg.model.n_waypoints, 2) and b["speed"].shape == (4,)
 
 
+def test_batches_cover_the_frames_asked_for_in_order(collected):
+    import torch
+    _, root = collected
+    ds = dataset.ShardDataset(root)
+    whole = torch.cat([b["waypoints"] for b in ds.batches(3)])
+    assert torch.equal(whole, ds[list(range(len(ds)))]["waypoints"])
+    some = [len(ds) - 1, 0, 2]
+    picked = torch.cat([b["speed"] for b in ds.batches(2, some)])
+    assert torch.equal(picked, torch.stack([ds[i]["speed"] for i in some]))
+
 def test_cache_key_ignores_workers_but_not_content():
     base = C.preset("tiny")
     key = identity.dataset_key(base)
