@@ -19,6 +19,7 @@ the env's convention (positive = right, as in CARLA).
 
 from __future__ import annotations
 
+import copy
 import math
 from collections import deque
 
@@ -153,14 +154,12 @@ def planned_speed(wp, rule: str = "first") -> float:
     return float(np.linalg.norm(wp[1] - wp[0])) / WAYPOINT_DT
 
 
-class ModelAgent:
-    """A trained DrivingModel driving through the PID controller; `act(obs) -> action`."""
+class WaypointAgent:
+    """Plans -> action through the PID controller and the creep rule; `act(obs) -> action`. A
+    subclass says where the plans come from (`predict`)."""
 
-    def __init__(self, model, cfg, device="cpu"):
+    def __init__(self, cfg):
         """cfg: the RunConfig (its agent, world.sim_hz and sensors)."""
-        import torch
-        self.model = model.to(device).eval()
-        self.device = torch.device(device)
         self.cfg = cfg.agent
         self.sim_hz = float(cfg.world.sim_hz)
         self.controller = PIDController(cfg.agent, self.sim_hz)
@@ -175,10 +174,6 @@ class ModelAgent:
         self.stopped_s = 0.0
         self.creep_left_s = 0.0
         self.last = {}
-
-    def _batch(self, obs) -> dict:
-        """One observation as a batch of 1 (the model's input)."""
-        return observation_batch(obs, self.device)
 
     def _obstacle_ahead(self, obs) -> bool:
         """TransFuser's safety box for creeping: LiDAR returns above ground just ahead."""
@@ -211,9 +206,8 @@ class ModelAgent:
         return self._control(obs, speed, self.wp)
 
     def predict(self, obs) -> dict:
-        """The network's plan for one observation (batch of 1): `waypoints` [T,2] (and `path`
-        [K,2] from a path head)."""
-        return predict_batch(self.model, [obs], self.device)[0]
+        """This step's plan: `waypoints` [T,2] (ego frame, 0.5 s apart) and optionally `path` [K,2]."""
+        raise NotImplementedError
 
     def _control(self, obs, speed: float, wp):
         """Waypoints -> action through this agent's PID controller and its creep rule."""
@@ -230,6 +224,92 @@ class ModelAgent:
                                                path=self.path)
         self.last = dict(info, waypoints=wp)
         return action
+
+
+class ModelAgent(WaypointAgent):
+    """A trained DrivingModel driving through the PID controller."""
+
+    def __init__(self, model, cfg, device="cpu"):
+        import torch
+        self.model = model.to(device).eval()
+        self.device = torch.device(device)
+        super().__init__(cfg)
+
+    def _batch(self, obs) -> dict:
+        """One observation as a batch of 1 (the model's input)."""
+        return observation_batch(obs, self.device)
+
+    def predict(self, obs) -> dict:
+        """The network's plan for one observation (batch of 1): `waypoints` [T,2] (and `path`
+        [K,2] from a path head)."""
+        return predict_batch(self.model, [obs], self.device)[0]
+
+
+def expert_rollout(env, n: int, every: int, expert=None) -> np.ndarray:
+    """[k,2], k <= n: the privileged expert (`expert` with its state, or a fresh one) driven on a
+    copy of `env` from now, its positions at steps every*j (j = 1..n) in the current ego frame;
+    fewer than n when the route ends first. The copy shares the map but its lights
+    (`World.__deepcopy__`)."""
+    from ablate.sim.expert import Expert
+    from ablate.sim.frames import world_to_ego
+    sim, ahead = copy.deepcopy((env, expert))
+    sim.set_sensors(False)
+    ahead = Expert(sim) if ahead is None else ahead
+    out = []
+    for step in range(1, n * every + 1):
+        _, _, terminated, truncated, _ = sim.step(ahead.act())
+        if step % every == 0:
+            out.append(sim.ego.position.copy())
+        if terminated or truncated:
+            break
+    return world_to_ego(np.array(out).reshape(-1, 2), env.ego.position, env.ego.heading).astype(np.float32)
+
+
+class ExpertPlanAgent(WaypointAgent):
+    """The expert's own plan in the models' format (its positions over the next T x 0.5 s, driven
+    on a copy of the world) through the same controller: the most that imitating its waypoints
+    can give this agent (`eval.expert_control = pid`, docs/agent.md). No creep: the expert's plan
+    knows when to go, and it renders no LiDAR for the creep's safety box."""
+
+    needs_sensors = False
+
+    def __init__(self, cfg, blind: str = "none"):
+        import dataclasses
+        super().__init__(dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, creep=False)))
+        self.blind = None if blind == "none" else blind
+        self.n = int(cfg.model.n_waypoints)
+        self.wp_step = max(1, int(round(WAYPOINT_DT * self.sim_hz)))
+        self.env = self.expert = None
+
+    def reset(self, env=None) -> None:
+        from ablate.sim.expert import Expert
+        super().reset()
+        if env is not None:
+            self.env, self.expert = env, Expert(env, blind=self.blind)
+
+    def needs_sensors_next(self) -> bool:
+        return False
+
+    def act(self, obs, plan=None):
+        action = super().act(obs, plan)
+        self.expert.act()      # not driven: it keeps the expert's state (avoidance zones,
+        return action          # commitments, what its sensor saw) along the ego's drive
+
+    def predict(self, obs) -> dict:
+        return {"waypoints": extend_plan(expert_rollout(self.env, self.n, self.wp_step, self.expert), self.n)}
+
+
+def extend_plan(points: np.ndarray, n: int) -> np.ndarray:
+    """[n,2]: a plan cut short by the route's end, continued at its last step (a standstill plan
+    when none was driven)."""
+    if len(points) >= n:
+        return points[:n]
+    if len(points) == 0:
+        return np.zeros((n, 2), np.float32)
+    prev = points[-2] if len(points) > 1 else np.zeros(2, np.float32)
+    step = points[-1] - prev
+    more = points[-1] + step * np.arange(1, n - len(points) + 1)[:, None]
+    return np.vstack([points, more]).astype(np.float32)
 
 
 def observation_batch(obs, device="cpu") -> dict:

@@ -367,6 +367,10 @@ class EvalConfig:
                              "only) | "
                              "lidar (on what the camera shows only); docs/benchmark.md",
                      choices=("none", "camera", "lidar"))
+    expert_control: str = opt("own", "how the expert drives: own (its own steering and acceleration) | "
+                                     "pid (its plan as the models' waypoints, through their PID "
+                                     "controller: the most imitation can give that agent); "
+                                     "docs/agent.md", choices=("own", "pid"), legacy="own")
 
 
 @dataclass

@@ -41,7 +41,9 @@ EXPERT = "expert"
 # ---------------------------------------------------------------------------------------------
 def make_agent(agent_spec, cfg):
     """agent_spec: "expert" or a checkpoint path. Returns (agent, needs_sensors)."""
-    from ablate.agent import ExpertAgent
+    from ablate.agent import ExpertAgent, ExpertPlanAgent
+    if str(agent_spec) == EXPERT and cfg.eval.expert_control == "pid":
+        return ExpertPlanAgent(cfg, blind=cfg.eval.blind), False
     if str(agent_spec) == EXPERT:
         return ExpertAgent(blind=cfg.eval.blind), False
     return make_agents(agent_spec, cfg, 1)[0], True
@@ -557,11 +559,21 @@ def _target(args):
     return cfg, EXPERT, expert_root(cfg)
 
 
+def check_expert_settings(cfg) -> None:
+    """eval.blind and eval.expert_control say how the expert drives: set for a model, they would
+    name an evaluation that is not what was driven."""
+    for key, value, own in (("blind", cfg.eval.blind, "none"), ("expert_control", cfg.eval.expert_control, "own")):
+        if value != own:
+            raise C.ConfigError(f"config key 'eval.{key}' = {value!r} applies to the expert (--agent expert), "
+                                f"not to a trained model")
+
+
 def main(args) -> int:
     try:
         cfg, spec, base = _target(args)
         if spec != EXPERT:
             load_checkpoint(spec)     # named error before any worker starts
+            check_expert_settings(cfg)
     except CheckpointError as e:
         print(f"ablate evaluate: error: {e}", file=sys.stderr)
         return 1

@@ -23,7 +23,6 @@ feature map are drawn as blocks: a 2x6 grid is a 2x6 grid, not a smooth heatmap.
 
 from __future__ import annotations
 
-import copy
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -165,20 +164,11 @@ def route_ahead(env, metres: float = 60.0) -> np.ndarray:
 
 
 def expert_waypoints(env, n: int, every: int) -> np.ndarray | None:
-    """[n,2]: the privileged expert driven on a copy of the world from now, its positions at
-    steps every*j (j = 1..n) in the current ego frame; None when the route ends first."""
-    from ablate.sim.expert import Expert
-    from ablate.sim.frames import world_to_ego
-    sim = copy.deepcopy(env)
-    sim.set_sensors(False)
-    expert, out = Expert(sim), []
-    for step in range(1, n * every + 1):
-        _, _, terminated, truncated, _ = sim.step(expert.act())
-        if step % every == 0:
-            out.append(sim.ego.position.copy())
-        if (terminated or truncated) and len(out) < n:
-            return None
-    return world_to_ego(np.array(out), env.ego.position, env.ego.heading).astype(np.float32)
+    """[n,2]: a fresh expert driven on a copy of the world from now (`agent.expert_rollout`);
+    None when the route ends first."""
+    from ablate.agent import expert_rollout
+    points = expert_rollout(env, n, every)
+    return points if len(points) == n else None
 
 
 @dataclass

@@ -113,8 +113,11 @@ def split_evaluation(mid: str) -> tuple[str, str]:
 
 
 def _setting_label(setting: str) -> str:
-    """"blind=camera" -> "w/o camera" (eval.blind names the sensor the agent goes without)."""
+    """"blind=camera" -> "w/o camera" (eval.blind names the sensor the agent goes without),
+    "expert_control=pid" -> "plan via PID"."""
     key, _, value = setting.partition("=")
+    if key == "expert_control" and value == "pid":
+        return "plan via PID"
     return f"w/o {value}" if key == "blind" else setting
 
 

@@ -222,3 +222,57 @@ def test_a_path_steers_at_its_point_of_the_lookahead_and_the_waypoints_set_the_s
     assert info["desired_speed"] == pytest.approx(1.0)                          # from the waypoints
     _, without = PIDController(agent_cfg).control(straight_slow, speed=speed)
     assert without["aim"][1] == 0.0
+
+
+def _tiny_route(cfg):
+    from ablate.sim.suites import get_suite
+    return get_suite("longest6", cfg.world)[0]
+
+
+def test_an_expert_rollout_looks_ahead_without_touching_the_route_it_looks_at():
+    """The copy the expert drives ahead on shares only the map: the route driven with rollouts
+    between its steps is the route driven without them, step for step."""
+    from ablate.agent import expert_rollout
+    from ablate.sim.env import DrivingEnv
+    from ablate.sim.expert import Expert
+    cfg = C.preset("tiny")
+    poses = []
+    for look in (False, True):
+        env = DrivingEnv(_tiny_route(cfg), cfg, sensors=False, seed=3)
+        env.reset(seed=3)
+        expert, seen = Expert(env), []
+        for step in range(60):
+            if look and step % 5 == 0:
+                ahead = expert_rollout(env, 4, 5, expert)
+                assert ahead.shape == (4, 2) and ahead[-1][0] > ahead[0][0] - 1e-3
+            env.step(expert.act())
+            seen.append((*env.ego.position, env.ego.heading, env.t))
+        poses.append(np.array(seen))
+        env.close()
+    np.testing.assert_array_equal(poses[0], poses[1])
+
+
+def test_the_expert_plan_through_the_pid_drives_the_route():
+    from ablate.agent import ExpertPlanAgent
+    from ablate.evaluate import make_agent, run_route
+    cfg = C.preset("tiny", {"eval": {"expert_control": "pid"}})
+    agent, sensors = make_agent("expert", cfg)
+    assert isinstance(agent, ExpertPlanAgent) and not sensors and not agent.cfg.creep
+    rec = run_route(cfg, _tiny_route(cfg), agent, sensors, max_steps=3000)
+    assert rec.completion > 0.5, rec.status
+
+
+def test_a_plan_cut_short_by_the_route_end_goes_on_at_its_last_step():
+    from ablate.agent import extend_plan
+    pts = np.array([[1.0, 0.0], [2.0, 0.5]], np.float32)
+    np.testing.assert_allclose(extend_plan(pts, 4), [[1, 0], [2, 0.5], [3, 1.0], [4, 1.5]])
+    np.testing.assert_array_equal(extend_plan(np.zeros((0, 2), np.float32), 3), np.zeros((3, 2)))
+    np.testing.assert_allclose(extend_plan(pts[:1], 3), [[1, 0], [2, 0], [3, 0]])
+
+
+def test_expert_settings_are_refused_for_a_trained_model():
+    from ablate.evaluate import check_expert_settings
+    check_expert_settings(C.preset("tiny"))
+    for over in ({"blind": "camera"}, {"expert_control": "pid"}):
+        with pytest.raises(C.ConfigError, match=f"eval.{next(iter(over))}"):
+            check_expert_settings(C.preset("tiny", {"eval": over}))

@@ -198,3 +198,20 @@ def test_a_phased_view_shares_the_maps_raster():
     assert view.raster is world.raster and view.junctions is not world.junctions
     own = W.build_raster(view)
     assert np.array_equal(own.sem, world.raster.sem) and np.array_equal(own.height, world.raster.height)
+
+
+def test_each_env_times_its_own_lights_on_the_shared_map():
+    """A scenario that re-times a light (LateLight) does it for its own route: the other envs of
+    the process, driving the same cached map side by side or after it, keep theirs."""
+    from ablate.sim.env import DrivingEnv
+    cfg = C.preset("tiny")
+    route = get_suite("longest6", cfg.world)[0]
+    a, b = (DrivingEnv(route, cfg, sensors=False, seed=0) for _ in range(2))
+    shared = W.get_world(route.map_name, route.map_seed)
+    assert a.world.lanes is shared.lanes and a.world.raster is shared.raster
+    J = next(j for j in range(len(shared.junctions)) if shared.junctions[j].signalised)
+    before = shared.junctions[J].offset
+    a.world.junctions[J].yellow_at(0, 3.0)
+    assert a.world.junctions[J].offset != before
+    assert b.world.junctions[J].offset == before == shared.junctions[J].offset
+    assert DrivingEnv(route, cfg, sensors=False, seed=0).world.junctions[J].offset == before

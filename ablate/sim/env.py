@@ -173,7 +173,7 @@ class DrivingEnv(gym.Env):
         # a hit pedestrian lies down (not drawn, passed over) unless solid contacts keep it standing
         self.peds_fall = not self.rules.solid_contacts or cfg.world.hit_pedestrians == "fall"
         self.slide = self.rules.solid_contacts and cfg.world.contacts == "slide"
-        self.world = get_world(route.map_name, route.map_seed)
+        self.world = get_world(route.map_name, route.map_seed).with_own_lights()
         self.route = _route_for(route)
         obs = {"target_point": spaces.Box(-1e3, 1e3, (2,), np.float32),
                "speed": spaces.Box(0.0, 50.0, (), np.float32)}

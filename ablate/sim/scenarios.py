@@ -49,11 +49,18 @@ def attach_scenarios(env) -> list:
     of the route's suite version and hook them into the actor manager."""
     policy = SCENARIO_SETS[env.cfg.world.suite_version]
     events = policy.plan(env)
+    env.actors.scenario_hooks.append(ScenarioHook(events))
+    return events
 
-    def hook(actors, ego, t):
-        for ev in events:
+
+class ScenarioHook:
+    """The actor manager's call into a route's events each step. An object, not a closure, so
+    that a copy of the env (a look ahead, agent.expert_rollout) updates its own events."""
+
+    def __init__(self, events: list):
+        self.events = events
+
+    def __call__(self, actors, ego, t) -> None:
+        for ev in self.events:
             if not ev.done:
                 ev.update(actors, ego, t)
-
-    env.actors.scenario_hooks.append(hook)
-    return events

@@ -275,7 +275,7 @@ class World:
         self.crosswalks: list[Crosswalk] = []
         self.fixed_boxes: list = []     # (xy, yaw, (l, w, h), z0, kind, color)
         self.bridges: list = []         # (lane idxs) painted as bridges
-        self._raster = None
+        self._shared: dict = {}        # lazily built, shared with with_own_lights() copies
 
     # ---------------------------------------------------------------- building
     def add_lane(self, frm: str, to: str, lane: AbstractLane, kind: str, pos: int, speed: float,
@@ -362,9 +362,21 @@ class World:
 
     @property
     def raster(self) -> MapRaster:
-        if self._raster is None:
-            self._raster = build_raster(self)
-        return self._raster
+        if "raster" not in self._shared:
+            self._shared["raster"] = build_raster(self)
+        return self._shared["raster"]
+
+    def with_own_lights(self) -> World:
+        """This map with its own copy of the junctions, whose light timing a scenario re-times
+        (`Junction.yellow_at`): one map is cached for every env of a process (`get_world`), the
+        timing of its lights must be each env's. Everything else is shared: nothing writes it."""
+        w = copy.copy(self)
+        w.junctions = [copy.copy(J) for J in self.junctions]
+        return w
+
+    def __deepcopy__(self, memo) -> World:
+        # an env copied to look ahead (agent.expert_rollout) re-times lights on its own copy
+        return self.with_own_lights()
 
 
 # --------------------------------------------------------------------------- towns
