@@ -562,10 +562,11 @@ def _target(args):
 def check_expert_settings(cfg) -> None:
     """eval.blind and eval.expert_control say how the expert drives: set for a model, they would
     name an evaluation that is not what was driven."""
-    for key, value, own in (("blind", cfg.eval.blind, "none"), ("expert_control", cfg.eval.expert_control, "own")):
+    for key, own in (("blind", "none"), ("expert_control", "own")):
+        value = getattr(cfg.eval, key)
         if value != own:
-            raise C.ConfigError(f"config key 'eval.{key}' = {value!r} applies to the expert (--agent expert), "
-                                f"not to a trained model")
+            raise C.ConfigError(f"config key 'eval.{key}' = {value!r} applies to the expert "
+                                f"(--agent expert), not to a trained model")
 
 
 def main(args) -> int:

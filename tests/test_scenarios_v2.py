@@ -46,7 +46,7 @@ def test_each_family_on_its_seeded_v2_route(suite, index, kind):
 def test_v1_routes_keep_their_scenarios_and_map():
     env = _env("v1", "longest6", 7)
     assert set(_kinds(env)) <= set(SCENARIO_KINDS)
-    assert env.world.lanes is get_world(env.spec_route.map_name, env.spec_route.map_seed).lanes   # its own lights
+    assert env.world.lanes is get_world(env.spec_route.map_name, env.spec_route.map_seed).lanes
     assert all(J.phases is None for J in env.world.junctions)
 
 
