@@ -19,7 +19,6 @@ the env's convention (positive = right, as in CARLA).
 
 from __future__ import annotations
 
-import copy
 import math
 from collections import deque
 
@@ -245,26 +244,6 @@ class ModelAgent(WaypointAgent):
         return predict_batch(self.model, [obs], self.device)[0]
 
 
-def expert_rollout(env, n: int, every: int, expert=None) -> np.ndarray:
-    """[k,2], k <= n: the privileged expert (`expert` with its state, or a fresh one) driven on a
-    copy of `env` from now, its positions at steps every*j (j = 1..n) in the current ego frame;
-    fewer than n when the route ends first. The copy shares the map but its lights
-    (`World.__deepcopy__`)."""
-    from ablate.sim.expert import Expert
-    from ablate.sim.frames import world_to_ego
-    sim, ahead = copy.deepcopy((env, expert))
-    sim.set_sensors(False)
-    ahead = Expert(sim) if ahead is None else ahead
-    out = []
-    for step in range(1, n * every + 1):
-        _, _, terminated, truncated, _ = sim.step(ahead.act())
-        if step % every == 0:
-            out.append(sim.ego.position.copy())
-        if terminated or truncated:
-            break
-    return world_to_ego(np.array(out).reshape(-1, 2), env.ego.position, env.ego.heading).astype(np.float32)
-
-
 class ExpertPlanAgent(WaypointAgent):
     """The expert's own plan in the models' format (its positions over the next T x 0.5 s, driven
     on a copy of the world) through the same controller: the most that imitating its waypoints
@@ -296,7 +275,8 @@ class ExpertPlanAgent(WaypointAgent):
         return action          # commitments, what its sensor saw) along the ego's drive
 
     def predict(self, obs) -> dict:
-        return {"waypoints": extend_plan(expert_rollout(self.env, self.n, self.wp_step, self.expert), self.n)}
+        from ablate.sim.expert import plan_ahead
+        return {"waypoints": extend_plan(plan_ahead(self.env, self.n, self.wp_step, self.expert), self.n)}
 
 
 def extend_plan(points: np.ndarray, n: int) -> np.ndarray:

@@ -164,10 +164,10 @@ def route_ahead(env, metres: float = 60.0) -> np.ndarray:
 
 
 def expert_waypoints(env, n: int, every: int) -> np.ndarray | None:
-    """[n,2]: a fresh expert driven on a copy of the world from now (`agent.expert_rollout`);
-    None when the route ends first."""
-    from ablate.agent import expert_rollout
-    points = expert_rollout(env, n, every)
+    """[n,2]: a fresh expert driven on a copy of the world from now (`expert.plan_ahead`); None
+    when the route ends first."""
+    from ablate.sim.expert import plan_ahead
+    points = plan_ahead(env, n, every)
     return points if len(points) == n else None
 
 

@@ -19,7 +19,6 @@ never reuses a run of the base data.
 
 from __future__ import annotations
 
-import copy
 import sys
 import time
 from pathlib import Path
@@ -29,13 +28,13 @@ import numpy as np
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
 from ablate.config import WAYPOINT_DT
-from ablate.data import _frame, _pose, _route_done, frame_labels, future_waypoints
+from ablate.data import _frame, _pose, _route_done, frame_labels
 from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import as_collected, dataset_dir, dataset_key, short_hash
 from ablate.sim.suites import collection_seed
 
-ONPOLICY_VERSION = 1
+ONPOLICY_VERSION = 2      # 2: the labelling copy no longer re-times the drive's lights and events
 
 
 def onpolicy_spec(cfg, ckpt: Path, routes: list[int]) -> dict:
@@ -51,18 +50,11 @@ def training_routes(cfg) -> list[int]:
 
 
 def expert_label(env, expert, wp_step: int, T: int) -> np.ndarray | None:
-    """[T,2] the waypoints the expert drives from env's current state (None if the route ends
-    first): env and expert copied together (the map, route and renderer shared, not copied; the
-    copy renders nothing) and stepped by the expert for T x wp_step steps."""
-    memo = {id(env.world): env.world, id(env.route): env.route, id(env.cfg): env.cfg, id(env.rig): None}
-    sim, ex = copy.deepcopy((env, expert), memo)
-    poses = [_pose(sim._info())]
-    for _ in range(T * wp_step):
-        _, _, terminated, truncated, info = sim.step(ex.act())
-        poses.append(_pose(info))
-        if terminated or truncated:
-            break
-    return future_waypoints(np.asarray(poses, np.float64), 0, wp_step, T)
+    """[T,2] the waypoints the expert drives from env's current state, on a copy of both
+    (`expert.plan_ahead`); None if the route ends first."""
+    from ablate.sim.expert import plan_ahead
+    label = plan_ahead(env, T, wp_step, expert)
+    return label if len(label) == T else None
 
 
 def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None) -> dict:

@@ -232,7 +232,7 @@ def _tiny_route(cfg):
 def test_an_expert_rollout_looks_ahead_without_touching_the_route_it_looks_at():
     """The copy the expert drives ahead on shares only the map: the route driven with rollouts
     between its steps is the route driven without them, step for step."""
-    from ablate.agent import expert_rollout
+    from ablate.sim.expert import plan_ahead
     from ablate.sim.env import DrivingEnv
     from ablate.sim.expert import Expert
     cfg = C.preset("tiny")
@@ -243,7 +243,7 @@ def test_an_expert_rollout_looks_ahead_without_touching_the_route_it_looks_at():
         expert, seen = Expert(env), []
         for step in range(60):
             if look and step % 5 == 0:
-                ahead = expert_rollout(env, 4, 5, expert)
+                ahead = plan_ahead(env, 4, 5, expert)
                 assert ahead.shape == (4, 2) and ahead[-1][0] > ahead[0][0] - 1e-3
             env.step(expert.act())
             seen.append((*env.ego.position, env.ego.heading, env.t))

@@ -21,6 +21,7 @@ reference speed, the corridor (what is in or will enter the ego's path) and the 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
@@ -678,3 +679,23 @@ class Expert:
             if ln.kind == "road" and (ln.length - v.s) / max(v.speed, 0.5) < ONCOMING_GAP_S:
                 return True
         return False
+
+
+def plan_ahead(env, n: int, every: int, expert: Expert | None = None) -> np.ndarray:
+    """[k,2], k <= n: the expert (`expert` with its memory, or a fresh one) driven on a copy of
+    `env` from now, its positions at steps every*j (j = 1..n) in the current ego frame; k < n when
+    the route ends first. The copy shares the map, route and config and renders nothing; its
+    lights (`World.__deepcopy__`), actors and events are its own, so `env` is left as it was."""
+    from ablate.sim.frames import world_to_ego
+    memo = {id(env.route): env.route, id(env.cfg): env.cfg, id(env.rig): None}
+    sim, ahead = copy.deepcopy((env, expert), memo)
+    sim.set_sensors(False)
+    ahead = Expert(sim) if ahead is None else ahead
+    out = []
+    for step in range(1, n * every + 1):
+        _, _, terminated, truncated, _ = sim.step(ahead.act())
+        if step % every == 0:
+            out.append(sim.ego.position.copy())
+        if terminated or truncated:
+            break
+    return world_to_ego(np.array(out).reshape(-1, 2), env.ego.position, env.ego.heading).astype(np.float32)

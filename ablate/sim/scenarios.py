@@ -55,7 +55,7 @@ def attach_scenarios(env) -> list:
 
 class ScenarioHook:
     """The actor manager's call into a route's events each step. An object, not a closure, so
-    that a copy of the env (a look ahead, agent.expert_rollout) updates its own events."""
+    that a copy of the env (a look ahead, expert.plan_ahead) updates its own events."""
 
     def __init__(self, events: list):
         self.events = events

@@ -375,7 +375,7 @@ class World:
         return w
 
     def __deepcopy__(self, memo) -> World:
-        # an env copied to look ahead (agent.expert_rollout) re-times lights on its own copy
+        # an env copied to look ahead (expert.plan_ahead) re-times lights on its own copy
         return self.with_own_lights()
 
 
