@@ -30,6 +30,8 @@ def test_method_ids_and_labels():
     assert R.method_label("spatial", {"spatial": "Spatial fusion"}) == "Spatial fusion"
     assert R.method_label("spatial,sensor_enc=off", {"spatial": "SF"}) == "SF w/o sensor enc."
     assert R.canonical_method("TransFuser") == "transfuser" and R.canonical_method("Ours") == "spatial"
+    assert R.method_label("expert [blind=camera]") == "Expert [w/o camera]"
+    assert R.method_label("expert [expert_control=pid]") == "Expert [plan via PID]"
     order = R.default_order(["spatial,pos_enc=none", "lidar_only", "spatial", "late", "latent", "camera_only",
                              "transfuser", "geometric", "spatial,sensor_enc=off"])
     assert order == ["latent", "late", "geometric", "transfuser", "spatial", "spatial,pos_enc=none",
