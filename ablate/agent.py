@@ -24,7 +24,7 @@ from collections import deque
 
 import numpy as np
 
-from ablate.config import WAYPOINT_DT
+from ablate.config import WAYPOINT_DT, waypoint_steps
 from ablate.sim.sensors import BEV_CLIP
 
 #: Sign of a left turn in the env's steering action: our env follows CARLA (positive = right).
@@ -257,7 +257,7 @@ class ExpertPlanAgent(WaypointAgent):
         super().__init__(dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, creep=False)))
         self.blind = None if blind == "none" else blind
         self.n = int(cfg.model.n_waypoints)
-        self.wp_step = max(1, int(round(WAYPOINT_DT * self.sim_hz)))
+        self.wp_step = waypoint_steps(self.sim_hz)
         self.env = self.expert = None
 
     def reset(self, env=None) -> None:

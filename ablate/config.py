@@ -26,6 +26,11 @@ PRESETS = ("tiny", "quick", "paper")
 WAYPOINT_DT = 0.5
 
 
+def waypoint_steps(sim_hz: float) -> int:
+    """Simulation steps between two waypoints (WAYPOINT_DT) at `sim_hz`, at least 1."""
+    return max(1, int(round(WAYPOINT_DT * float(sim_hz))))
+
+
 #: The stages of a run, in order. A field's `stage` is the first whose output it changes (so it
 #: changes every later one too); `None` marks a field that never changes a result (speed,
 #: placement, directories). The dataset key, the training hash, the run name and the method id of

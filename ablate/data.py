@@ -41,7 +41,7 @@ import numpy as np
 
 from ablate import config as C
 from ablate import lights
-from ablate.config import WAYPOINT_DT
+from ablate.config import waypoint_steps
 from ablate.dataset import DataError, load_manifest, verify_shard, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
 from ablate.identity import as_collected, dataset_dir, dataset_spec
@@ -218,7 +218,7 @@ class RouteFrames:
 
     def __init__(self, root: Path, rid: int, cfg, perturb: Perturbations):
         self.root, self.rid, self.perturb = root, rid, perturb
-        self.wp_step = max(1, int(round(WAYPOINT_DT * float(cfg.world.sim_hz))))
+        self.wp_step = waypoint_steps(cfg.world.sim_hz)
         self.T, self.shard_frames = int(cfg.model.n_waypoints), int(cfg.data.shard_frames)
         self.K = int(cfg.model.path_points)                # path points (0: no path labels)
         self.poses: list = []

@@ -201,13 +201,13 @@ class Moments:
 def drive(cfg, route, agent, moments: Moments, repeat: int = 0, expert: bool = True,
           max_steps: int = 100_000) -> list[Frame]:
     """Drive `route` as `ablate.evaluate.run_route` does; a Frame at each wanted network step."""
-    from ablate.config import WAYPOINT_DT
+    from ablate.config import waypoint_steps
     from ablate.sim.env import DrivingEnv
     seed = int(cfg.eval.seed) + int(repeat)
     env = DrivingEnv(route, cfg, sensors=True, seed=seed)
     obs, _ = env.reset(seed=seed)
     agent.reset(env)
-    every = max(1, int(round(WAYPOINT_DT * float(cfg.world.sim_hz))))
+    every = waypoint_steps(cfg.world.sim_hz)
     frames, step, ended = [], 0, False
     try:
         while not ended and step < max_steps and not moments.done(step / cfg.world.sim_hz):

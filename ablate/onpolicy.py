@@ -27,7 +27,7 @@ import numpy as np
 
 from ablate import config as C
 from ablate.checkpoint import kept_checkpoint, read_sidecar
-from ablate.config import WAYPOINT_DT
+from ablate.config import waypoint_steps
 from ablate.data import _frame, _pose, _route_done, frame_labels
 from ablate.dataset import DataError, load_manifest, run_split, write_manifest, write_route_shard
 from ablate.files import ensure_dir, sweep_temp_files, write_json_atomic
@@ -66,7 +66,7 @@ def drive_route(cfg, ckpt: Path, route, root: Path, max_steps: int | None = None
 
     rid, sim_hz = int(route.index), float(cfg.world.sim_hz)
     seed, frame_every = collection_seed(rid), max(1, int(round(sim_hz / float(cfg.data.frame_hz))))
-    wp_step, T = max(1, int(round(WAYPOINT_DT * sim_hz))), int(cfg.model.n_waypoints)
+    wp_step, T = waypoint_steps(sim_hz), int(cfg.model.n_waypoints)
     agent, _ = make_agent(ckpt, cfg)
     env = DrivingEnv(route, as_collected(cfg), sensors=True, seed=seed)
     t0, n, status, frames, shards, unlabelled = time.time(), 0, "Completed", [], [], 0
