@@ -114,10 +114,12 @@ def split_evaluation(mid: str) -> tuple[str, str]:
 
 def _setting_label(setting: str) -> str:
     """"blind=camera" -> "w/o camera" (eval.blind names the sensor the agent goes without),
-    "expert_control=pid" -> "plan via PID"."""
+    "expert_control=pid" -> "plan via PID", "repeats=1" -> "1 repeat"."""
     key, _, value = setting.partition("=")
     if key == "expert_control" and value == "pid":
         return "plan via PID"
+    if key == "repeats":
+        return f"{value} repeat" + ("" if value == "1" else "s")
     return f"w/o {value}" if key == "blind" else setting
 
 
@@ -130,7 +132,7 @@ def method_label(mid: str, labels: dict | None = None) -> str:
         return labels[mid]
     standard, evaluation = split_evaluation(mid)
     if evaluation:
-        return f"{method_label(standard, labels)} [{' '.join(map(_setting_label, evaluation[1:-1].split()))}]"
+        return f"{method_label(standard, labels)} [{', '.join(map(_setting_label, evaluation[1:-1].split()))}]"
     base, *parts = mid.split(",")
     if base == EXPERT and not parts:
         return labels.get(base, "Expert")

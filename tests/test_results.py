@@ -32,6 +32,7 @@ def test_method_ids_and_labels():
     assert R.canonical_method("TransFuser") == "transfuser" and R.canonical_method("Ours") == "spatial"
     assert R.method_label("expert [blind=camera]") == "Expert [w/o camera]"
     assert R.method_label("expert [expert_control=pid]") == "Expert [plan via PID]"
+    assert R.method_label("expert [expert_control=pid repeats=1]") == "Expert [plan via PID, 1 repeat]"
     order = R.default_order(["spatial,pos_enc=none", "lidar_only", "spatial", "late", "latent", "camera_only",
                              "transfuser", "geometric", "spatial,sensor_enc=off"])
     assert order == ["latent", "late", "geometric", "transfuser", "spatial", "spatial,pos_enc=none",
