@@ -5,11 +5,14 @@ trained row and metric whose plain p or Holm-adjusted p fell on both sides of 0.
     python paper_tables/history.py        # writes paper_tables/history_longest6.{md,png,pdf}
 
 A verdict that moves with a seed is not one the study supports; the README's "Differences that
-did not hold" cite this table.
+did not hold" cite this table. Each seed count's tests are kept in the temporary directory's
+`ablate-history/`, keyed by the bytes of the runs and of the `ablate` package: a new seed reruns
+only the counts it changes.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -23,6 +26,7 @@ from refresh_claims import records  # noqa: E402
 
 EXPERT = ROOT / "results" / "expert-quick" / "eval"
 OUT = ROOT / "paper_tables" / "history_longest6"
+CACHE = Path(tempfile.gettempdir()) / "ablate-history"
 ALPHA = 0.05
 FLOOR = 0.001               # the comparisons print p to 3 decimals: 0.000 is drawn as < 0.001
 P, HOLM = 3, 4              # positions in a record (diff, lo, hi, p, holm)
@@ -38,14 +42,26 @@ def runs_by_seed(results: Path) -> dict[int, list[Path]]:
     return out
 
 
+def content_key(runs: list[Path]) -> str:
+    """sha256 of every file the comparison reads or runs: the runs, the expert rows, the package."""
+    h = hashlib.sha256()
+    for d in [EXPERT, *runs, ROOT / "ablate"]:
+        for f in sorted(p for p in d.rglob("*") if p.is_file() and p.suffix in (".json", ".jsonl", ".py")):
+            h.update(str(f.relative_to(ROOT)).encode() + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def comparisons(runs: list[Path]) -> dict:
     """{(row, metric): (diff, lo, hi, p, holm)} of `ablate table --compare spatial` on `runs`."""
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "compare.txt"
+    out = CACHE / f"{content_key(runs)}.txt"
+    if not out.exists():
+        CACHE.mkdir(parents=True, exist_ok=True)
+        part = out.with_suffix(".part")
         subprocess.run([sys.executable, "-m", "ablate", "table", str(EXPERT), *map(str, runs),
-                        "--compare", "spatial", "--compare-output", str(out), "-o", "/dev/null"],
+                        "--compare", "spatial", "--compare-output", str(part), "-o", "/dev/null"],
                        cwd=ROOT, check=True, capture_output=True)
-        return {k: v for k, v in records(out.read_text()).items() if not k[0].startswith("Expert")}
+        part.rename(out)                  # a stopped test leaves no cached half
+    return {k: v for k, v in records(out.read_text()).items() if not k[0].startswith("Expert")}
 
 
 def moved(history: dict[int, dict]) -> list[tuple[str, str]]:
