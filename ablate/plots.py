@@ -68,7 +68,7 @@ def _colors(n):
 
 
 #: The expert references: white bars told apart by their hatch, so no method's colour is theirs.
-REFERENCE_HATCHES = ("//", "xx", "..")
+REFERENCE_HATCHES = ("//", "xx", "..", "\\\\", "++", "oo")
 
 
 def _row_colors(rows) -> list:
