@@ -285,8 +285,10 @@ def test_the_committed_reference_study_has_every_trained_row_at_the_same_seeds()
     assert {s for _, s in seeds} == {"longest6", "town05long"}
     assert len({m for m, _ in seeds}) == 9
     assert len({frozenset(v) for v in seeds.values()}) == 1, seeds          # the same seeds everywhere
+    assert (trained.groupby("suite")["n_routes"].nunique() == 1).all()   # and the same routes
     experts = set(runs["method"]) - set(trained["method"])
-    assert experts == {"expert", "expert [blind=camera]", "expert [blind=lidar]"}
+    assert experts == {"expert", "expert [blind=camera]", "expert [blind=lidar]",
+                       "expert [expert_control=pid repeats=1]"}     # the references and the plan via PID
 
 
 def test_each_committed_run_is_finished_under_its_own_config():
