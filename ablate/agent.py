@@ -1,4 +1,6 @@
-"""Closed-loop agents: model -> waypoints -> PID controller -> action; and the expert wrapper.
+"""Closed-loop agents: model -> waypoints -> PID controller -> action (`ModelAgent`); the
+expert's own plan through the same controller (`ExpertPlanAgent`, `eval.expert_control=pid`);
+and the expert wrapper (`ExpertAgent`).
 
 `PIDController` follows TransFuser's controller (team_code_transfuser/model.py `control_pid`
 of the TPAMI 2022 code; gains in its config.py): the desired speed is the spacing of the first
