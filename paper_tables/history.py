@@ -6,7 +6,7 @@ trained row and metric whose plain p or Holm-adjusted p fell on both sides of 0.
 
 A verdict that moves with a seed is not one the study supports; the README's "Differences that
 did not hold" cite this table. Each seed count's tests are kept in the temporary directory's
-`ablate-history/`, keyed by the bytes of the runs and of the `ablate` package: a new seed reruns
+`ablate-history/`, keyed by the bytes of the runs and by `ablate.identity.code_hash`: a new seed reruns
 only the counts it changes.
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path[:0] = [str(ROOT), str(ROOT / "paper_tables")]
-from ablate.identity import git_revision  # noqa: E402
+from ablate.identity import code_hash, git_revision  # noqa: E402
 from refresh_claims import records  # noqa: E402
 
 EXPERT = ROOT / "results" / "expert-quick" / "eval"
@@ -43,10 +43,10 @@ def runs_by_seed(results: Path) -> dict[int, list[Path]]:
 
 
 def content_key(runs: list[Path]) -> str:
-    """sha256 of every file the comparison reads or runs: the runs, the expert rows, the package."""
-    h = hashlib.sha256()
-    for d in [EXPERT, *runs, ROOT / "ablate"]:
-        for f in sorted(p for p in d.rglob("*") if p.is_file() and p.suffix in (".json", ".jsonl", ".py")):
+    """sha256 of what the comparison reads and runs: the runs, the expert rows, the code."""
+    h = hashlib.sha256(code_hash().encode())
+    for d in [EXPERT, *runs]:
+        for f in sorted(p for p in d.rglob("*") if p.is_file() and p.suffix in (".json", ".jsonl")):
             h.update(str(f.relative_to(ROOT)).encode() + f.read_bytes())
     return h.hexdigest()[:16]
 
