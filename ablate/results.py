@@ -132,7 +132,8 @@ def method_label(mid: str, labels: dict | None = None) -> str:
         return labels[mid]
     standard, evaluation = split_evaluation(mid)
     if evaluation:
-        return f"{method_label(standard, labels)} [{', '.join(map(_setting_label, evaluation[1:-1].split()))}]"
+        settings = ", ".join(map(_setting_label, evaluation[1:-1].split()))
+        return f"{method_label(standard, labels)} [{settings}]"
     base, *parts = mid.split(",")
     if base == EXPERT and not parts:
         return labels.get(base, "Expert")
